@@ -1,0 +1,138 @@
+"""Forward dynamics of the plant (given u), in the four formulations of the source text.
+
+All four give the same q'' on a consistent state (tested):
+
+- "hypermatrix" (3.28): [[M, A^T], [A, 0]] [q''; lam] = [H u - C; b]
+- "multipliers" (3.32): lam = (A M^-1 A^T)^-1 (A M^-1 (H u - C) - b), q'' = M^-1 (H u - C - A^T lam)
+- "projection" (3.37)-(3.39): P_a^T (M q'' + C - H u) = 0 with P_a = I - A^+ A, and A q'' = b
+- "weighted_projection" (3.40)-(3.41): the same with the mass-weighted pseudoinverse
+  A~ = L^-1 (A L^-1)^+ (M = L^T L), P_a = I - A~ A
+
+where A = phi_q and b = -gamma - 2 alpha phi' - beta^2 phi is the Baumgarte-stabilised
+acceleration-level constraint (3.27).  The projection forms yield lam by least squares from (3.1).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .kinematics import Levels, baumgarte_rhs, constraint_levels
+from .model import Model
+
+__all__ = ["forward_dynamics", "METHODS", "DynamicsTerms", "dynamics_terms"]
+
+Array = jax.Array
+
+METHODS = ("hypermatrix", "multipliers", "projection", "weighted_projection")
+
+
+class DynamicsTerms(NamedTuple):
+    """The terms of (3.1), (3.27) at one state: M, C, H, the constraint levels and b."""
+
+    M: Array
+    C: Array
+    H: Array
+    phi: Levels
+    b: Array
+
+
+def dynamics_terms(model: Model, q: Array, qd: Array, t, alpha=0.0, beta=0.0) -> DynamicsTerms:
+    """Evaluate M, C, H, phi levels and the Baumgarte right-hand side b of (3.27) at one state."""
+    lv = constraint_levels(model, q, qd, t)
+    alpha = jnp.asarray(alpha, q.dtype)
+    beta = jnp.asarray(beta, q.dtype)
+    b = baumgarte_rhs(lv, 2.0 * alpha, beta**2)
+    return DynamicsTerms(model.M(q), model.C(q, qd, t), model.H(q), lv, b)
+
+
+def _hypermatrix(M, A, f, b):
+    n, m = M.shape[0], A.shape[0]
+    K = jnp.block([[M, A.T], [A, jnp.zeros((m, m), M.dtype)]])
+    x = jnp.linalg.solve(K, jnp.concatenate([f, b]))
+    return x[:n], x[n:]
+
+
+def _multipliers(M, A, f, b):
+    cf = jax.scipy.linalg.cho_factor(M)
+    Minv_f = jax.scipy.linalg.cho_solve(cf, f)
+    Minv_At = jax.scipy.linalg.cho_solve(cf, A.T)
+    lam = jnp.linalg.solve(A @ Minv_At, A @ Minv_f - b)  # (3.32) with the stabilised rhs
+    return Minv_f - Minv_At @ lam, lam
+
+
+def _projected(M, A, f, b, pinv_A):
+    """Solve P_a^T (M q'' - f) = 0, A q'' = b with P_a = I - pinv_A A  (3.39)."""
+    n = M.shape[0]
+    Pa = jnp.eye(n, dtype=M.dtype) - pinv_A @ A
+    S = jnp.concatenate([Pa.T @ M, A], axis=0)  # full column rank, consistent: exact solution
+    r = jnp.concatenate([Pa.T @ f, b])
+    qdd = jnp.linalg.lstsq(S, r)[0]
+    lam = jnp.linalg.lstsq(A.T, f - M @ qdd)[0]  # lam from (3.1) by least squares
+    return qdd, lam
+
+
+def _projection(M, A, f, b):
+    return _projected(M, A, f, b, jnp.linalg.pinv(A))  # Moore-Penrose, (3.38)
+
+
+def _weighted_projection(M, A, f, b):
+    U = jnp.linalg.cholesky(M).T  # M = U^T U, the text's L
+    Uinv = jax.scipy.linalg.solve_triangular(U, jnp.eye(M.shape[0], dtype=M.dtype), lower=False)
+    A_tilde = Uinv @ jnp.linalg.pinv(A @ Uinv)  # (3.40)
+    return _projected(M, A, f, b, A_tilde)  # (3.41)
+
+
+_SOLVERS = dict(
+    hypermatrix=_hypermatrix,
+    multipliers=_multipliers,
+    projection=_projection,
+    weighted_projection=_weighted_projection,
+)
+
+
+def forward_dynamics(
+    model: Model,
+    q: Array,
+    qd: Array,
+    t,
+    u: Array,
+    *,
+    alpha=0.0,
+    beta=0.0,
+    method: str = "hypermatrix",
+    f_ext: Array | None = None,
+) -> tuple[Array, Array]:
+    """Accelerations and multipliers of the constrained plant for a given input u.
+
+    Arguments:
+        model: the `Model`.
+        q, qd: state, (n,) each.
+        t: time (scalar).
+        u: inputs, (l,).
+        alpha, beta: Baumgarte gains of (3.27) (0 = no stabilisation).
+        method: "hypermatrix" (3.28), "multipliers" (3.32), "projection" (3.37)-(3.39) or
+            "weighted_projection" (3.40)-(3.41).
+        f_ext: optional external generalised force (n,) added to the right-hand side of (3.1)
+            (disturbances): M q'' + C + phi_q^T lam = H u + f_ext.
+
+    Returns:
+        (qdd, lam): (n,) accelerations and (m,) Lagrange multipliers.
+    """
+    if method not in _SOLVERS:
+        raise ValueError(f"forward_dynamics: method must be one of {METHODS}, got {method!r}")
+    q = jnp.asarray(q)
+    qd = jnp.asarray(qd, q.dtype)
+    u = jnp.asarray(u, q.dtype)
+    terms = dynamics_terms(model, q, qd, t, alpha, beta)
+    if u.shape != (terms.H.shape[1],):
+        raise ValueError(f"forward_dynamics: 'u' must have shape ({terms.H.shape[1]},), got {u.shape}")
+    f = terms.H @ u - terms.C
+    if f_ext is not None:
+        f = f + f_ext
+    A = terms.phi.jac
+    if A.shape[0] == 0:  # no geometric constraints: M q'' = f
+        return jnp.linalg.solve(terms.M, f), jnp.zeros((0,), q.dtype)
+    return _SOLVERS[method](terms.M, A, f, terms.b)

@@ -1,0 +1,367 @@
+"""The model layer: `Model` (eqs. (3.1)-(3.2)) and `ServoConstraint` (eqs. (3.3), (3.8), (3.9)).
+
+Both are frozen dataclasses registered as pytrees: user callables are static (part of the tree
+structure, so jit caches on them), arrays and `params` are leaves, so a batch over `params` is a
+plain `jax.vmap` and gradients with respect to `params` flow through every solver.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Model", "ServoConstraint", "Dims"]
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Dims:
+    """Sizes of a model and its task: n coordinates, m geometric constraints, l inputs."""
+
+    n: int
+    m: int
+    l: int
+
+    @property
+    def dof(self) -> int:
+        """Degrees of freedom n - m."""
+        return self.n - self.m
+
+    @property
+    def underactuated(self) -> bool:
+        """True when there are fewer inputs than degrees of freedom (l < n - m)."""
+        return self.l < self.n - self.m
+
+
+def _is_array_like(x) -> bool:
+    return isinstance(x, (jax.Array, np.ndarray, list, tuple, float, int)) or hasattr(x, "__jax_array__")
+
+
+def _shape_of(fn: Callable, *args) -> tuple[int, ...]:
+    return tuple(jax.eval_shape(fn, *args).shape)
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True, eq=False)
+class Model:
+    """A multibody system in descriptor coordinates q (n of them), eqs. (3.1)-(3.2):
+
+        M(q) q'' + C(q, q', t) + phi_q(q, t)^T lam = H(q) u,      phi(q, t) = 0.
+
+    Arguments:
+        mass: (n, n) array, or callable ``mass(q, params) -> (n, n)``; symmetric positive definite.
+        forces: callable ``forces(q, qd, t, params) -> (n,)``: the C of (3.1) (Coriolis, springs,
+            dampers, and gravity with a minus sign: C = -M g for a point mass in a field g).
+        inputs: (n, l) array, or callable ``inputs(q, params) -> (n, l)``: the input matrix H.
+        constraints: callable ``constraints(q, t, params) -> (m,)``, or None (m = 0).
+        params: any pytree, passed as the last argument of every callable.
+        constant_mass: declare that a callable `mass` does not depend on q (natural coordinates);
+            solvers then evaluate and factor it once per step instead of per stage.
+        names: optional metadata for plots and messages: a dict with keys "q", "u", "phi" mapping
+            to tuples of strings.
+    """
+
+    mass: Any
+    forces: Callable
+    inputs: Any
+    constraints: Optional[Callable] = None
+    params: Any = None
+    constant_mass: bool = False
+    names: Any = None
+
+    def __post_init__(self):
+        if not callable(self.forces):
+            raise TypeError(
+                f"Model: argument 'forces' must be a callable forces(q, qd, t, params) -> (n,), "
+                f"got {type(self.forces).__name__}"
+            )
+        if self.constraints is not None and not callable(self.constraints):
+            raise TypeError(
+                "Model: argument 'constraints' must be a callable constraints(q, t, params) -> (m,) "
+                f"or None, got {type(self.constraints).__name__}"
+            )
+        for name in ("mass", "inputs"):
+            value = getattr(self, name)
+            if callable(value):
+                continue
+            # leaves may be tracers / object() placeholders during pytree transforms
+            if not hasattr(value, "shape") and _is_array_like(value):
+                object.__setattr__(self, name, jnp.asarray(value))
+                value = getattr(self, name)
+            shape = getattr(value, "shape", None)
+            if shape is None:
+                continue
+            if name == "mass" and (len(shape) != 2 or shape[0] != shape[1]):
+                raise ValueError(f"Model: argument 'mass' must be an (n, n) array, got shape {shape}")
+            if name == "inputs" and len(shape) != 2:
+                raise ValueError(f"Model: argument 'inputs' must be an (n, l) array, got shape {shape}")
+        if (
+            hasattr(self.mass, "shape")
+            and hasattr(self.inputs, "shape")
+            and len(self.mass.shape) == 2
+            and len(self.inputs.shape) == 2
+            and self.inputs.shape[0] != self.mass.shape[0]
+        ):
+            raise ValueError(
+                f"Model: argument 'inputs' must have n = {self.mass.shape[0]} rows (the size of "
+                f"'mass'), got shape {self.inputs.shape}"
+            )
+        if not callable(self.mass) and not self.constant_mass:
+            object.__setattr__(self, "constant_mass", True)
+        if self.names is not None and not isinstance(self.names, _Names):
+            object.__setattr__(self, "names", _Names(self.names))
+
+    # --- pytree -------------------------------------------------------------------------------
+    def tree_flatten(self):
+        mass_leaf = None if callable(self.mass) else self.mass
+        inputs_leaf = None if callable(self.inputs) else self.inputs
+        aux = (
+            self.mass if callable(self.mass) else None,
+            self.forces,
+            self.inputs if callable(self.inputs) else None,
+            self.constraints,
+            self.constant_mass,
+            self.names,
+        )
+        return (mass_leaf, inputs_leaf, self.params), aux
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        mass_fn, forces, inputs_fn, constraints, constant_mass, names = aux
+        mass_leaf, inputs_leaf, params = children
+        obj = object.__new__(cls)
+        for k, v in dict(
+            mass=mass_fn if mass_fn is not None else mass_leaf,
+            forces=forces,
+            inputs=inputs_fn if inputs_fn is not None else inputs_leaf,
+            constraints=constraints,
+            params=params,
+            constant_mass=constant_mass,
+            names=names,
+        ).items():
+            object.__setattr__(obj, k, v)
+        return obj
+
+    # --- evaluation (the terms of (3.1)-(3.2)) --------------------------------------------------
+    def M(self, q: Array) -> Array:
+        """Mass matrix M(q), (n, n)."""
+        return self.mass(q, self.params) if callable(self.mass) else jnp.asarray(self.mass)
+
+    def C(self, q: Array, qd: Array, t) -> Array:
+        """Force vector C(q, q', t) of (3.1), (n,)."""
+        return self.forces(q, qd, t, self.params)
+
+    def H(self, q: Array) -> Array:
+        """Input matrix H(q), (n, l)."""
+        return self.inputs(q, self.params) if callable(self.inputs) else jnp.asarray(self.inputs)
+
+    def phi(self, q: Array, t) -> Array:
+        """Geometric constraints phi(q, t), (m,) (3.2); empty when the model has none."""
+        if self.constraints is None:
+            return jnp.zeros((0,), dtype=q.dtype)
+        return self.constraints(q, t, self.params)
+
+    def replace(self, **changes) -> "Model":
+        """A copy with some fields replaced (e.g. ``model.replace(params=other)``)."""
+        return dataclasses.replace(self, **changes)
+
+    def dims(self, q: Array) -> Dims:
+        """Sizes (n, m, l) found by shape evaluation at q, after validating every callable.
+
+        Raises ValueError naming the callable and the shapes when an output is malformed.
+        """
+        return validate_model(self, q)
+
+    def name_of(self, kind: str, n: int) -> tuple[str, ...]:
+        """Names for plotting: kind in {"q", "u", "phi"}; defaults q0, q1, ..."""
+        if self.names is not None and kind in self.names.mapping:
+            return tuple(self.names.mapping[kind])
+        return tuple(f"{kind}{i}" for i in range(n))
+
+
+class _Names:
+    """Hashable, static container of coordinate/input/constraint names."""
+
+    def __init__(self, mapping):
+        self.mapping = {k: tuple(v) for k, v in dict(mapping).items()}
+        self._key = tuple(sorted(self.mapping.items()))
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Names) and self._key == other._key
+
+    def __getitem__(self, k):
+        return self.mapping[k]
+
+    def __repr__(self):
+        return f"names({self.mapping})"
+
+
+def validate_model(model: Model, q: Array) -> Dims:
+    """Check every callable of `model` at q by shape evaluation (no compilation) and return Dims."""
+    q = jnp.asarray(q)
+    if q.ndim != 1:
+        raise ValueError(f"q must be a vector (n,), got shape {q.shape}")
+    n = q.shape[0]
+    t = jnp.zeros((), q.dtype)
+    p = model.params
+
+    def call(name, fn, *args):
+        try:
+            return _shape_of(fn, *args)
+        except (TypeError, ValueError, IndexError) as e:
+            raise type(e)(f"Model: calling '{name}' with q of shape {q.shape} failed: {e}") from e
+
+    ms = call("mass", lambda q: model.M(q), q) if callable(model.mass) else tuple(model.mass.shape)
+    if ms != (n, n):
+        raise ValueError(f"Model: 'mass' must be ({n}, {n}) for q of length {n}, got shape {ms}")
+    cs = call("forces", lambda q, qd, t: model.C(q, qd, t), q, q, t)
+    if cs != (n,):
+        raise ValueError(f"Model: 'forces' must return shape ({n},), got {cs}")
+    hs = call("inputs", lambda q: model.H(q), q) if callable(model.inputs) else tuple(model.inputs.shape)
+    if len(hs) != 2 or hs[0] != n:
+        raise ValueError(f"Model: 'inputs' must be ({n}, l) (n rows = length of q), got shape {hs}")
+    m = 0
+    if model.constraints is not None:
+        ps = call("constraints", lambda q, t: model.phi(q, t), q, t)
+        if len(ps) != 1:
+            raise ValueError(f"Model: 'constraints' must return a vector (m,), got shape {ps}")
+        m = ps[0]
+    del p
+    return Dims(n=n, m=m, l=hs[1])
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True, eq=False)
+class ServoConstraint:
+    """The task as servo-constraints sigma(q, t) = 0 (3.3), one per input.
+
+    Arguments:
+        fn: callable ``fn(q, t, params) -> (l,)``.
+        params: any pytree, passed as the last argument of `fn` (reference parameters).
+
+    Use the constructors `ServoConstraint.output` (3.8) and `ServoConstraint.coordinates`
+    (3.9)-(3.12) for the special forms; `kind` records which form was used, and `Sc` holds the
+    selector matrix of the coordinate form (None otherwise).
+    """
+
+    fn: Callable
+    params: Any = None
+    kind: str = "general"
+    Sc: Any = None
+
+    def __post_init__(self):
+        if not callable(self.fn):
+            raise TypeError(
+                f"ServoConstraint: argument 'fn' must be a callable fn(q, t, params) -> (l,), "
+                f"got {type(self.fn).__name__}"
+            )
+
+    def tree_flatten(self):
+        return (self.params, self.Sc), (self.fn, self.kind)
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        obj = object.__new__(cls)
+        fn, kind = aux
+        params, Sc = children
+        for k, v in dict(fn=fn, params=params, kind=kind, Sc=Sc).items():
+            object.__setattr__(obj, k, v)
+        return obj
+
+    def __call__(self, q: Array, t) -> Array:
+        """sigma(q, t), (l,)."""
+        if isinstance(self.fn, _CoordinateFn):
+            return self.Sc.T @ q - self.fn.qc_ref(t, self.params)
+        return self.fn(q, t, self.params)
+
+    def replace(self, **changes) -> "ServoConstraint":
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def output(cls, h: Callable, p: Callable, params=None) -> "ServoConstraint":
+        """Output form sigma(q, t) = h(q, params) - p(t, params), eq. (3.8).
+
+        Arguments:
+            h: callable ``h(q, params) -> (l,)``, the system outputs.
+            p: callable ``p(t, params) -> (l,)``, their desired values.
+        """
+        if not callable(h) or not callable(p):
+            raise TypeError("ServoConstraint.output: arguments 'h' and 'p' must both be callables")
+        return cls(_OutputFn(h, p), params, kind="output")
+
+    @classmethod
+    def coordinates(cls, Sc, qc_ref: Callable, params=None) -> "ServoConstraint":
+        """Coordinate form sigma(q, t) = Sc^T q - qc_ref(t, params), eqs. (3.9)-(3.12).
+
+        Arguments:
+            Sc: (n, l) selector matrix: q_c = Sc^T q (3.10).
+            qc_ref: callable ``qc_ref(t, params) -> (l,)``, the desired controlled coordinates.
+        """
+        Sc = jnp.asarray(Sc)
+        if Sc.ndim != 2:
+            raise ValueError(f"ServoConstraint.coordinates: 'Sc' must be an (n, l) matrix, got shape {Sc.shape}")
+        if not callable(qc_ref):
+            raise TypeError("ServoConstraint.coordinates: argument 'qc_ref' must be a callable qc_ref(t, params)")
+        return cls(_CoordinateFn(qc_ref), params, kind="coordinates", Sc=Sc)
+
+
+class _OutputFn:
+    """sigma = h(q) - p(t): a hashable static callable (jit caches on (h, p))."""
+
+    def __init__(self, h, p):
+        self.h, self.p = h, p
+
+    def __call__(self, q, t, params):
+        return self.h(q, params) - self.p(t, params)
+
+    def __hash__(self):
+        return hash((_OutputFn, self.h, self.p))
+
+    def __eq__(self, other):
+        return isinstance(other, _OutputFn) and (self.h, self.p) == (other.h, other.p)
+
+
+class _CoordinateFn:
+    """Marker for sigma = Sc^T q - qc_ref(t); Sc is a pytree leaf of the ServoConstraint."""
+
+    def __init__(self, qc_ref):
+        self.qc_ref = qc_ref
+
+    def __call__(self, q, t, params):
+        raise TypeError("coordinate-form servo-constraints are evaluated as ServoConstraint(q, t)")
+
+    def __hash__(self):
+        return hash((_CoordinateFn, self.qc_ref))
+
+    def __eq__(self, other):
+        return isinstance(other, _CoordinateFn) and self.qc_ref == other.qc_ref
+
+
+def validate_servo(servo: ServoConstraint, q: Array, dims: Dims) -> None:
+    """Check that sigma(q, t) is a vector with one entry per input (l = number of inputs)."""
+    if not isinstance(servo, ServoConstraint):
+        raise TypeError(f"servo must be a jaxctc.ServoConstraint, got {type(servo).__name__}")
+    t = jnp.zeros((), jnp.asarray(q).dtype)
+    if servo.Sc is not None and servo.Sc.shape[0] != dims.n:
+        raise ValueError(
+            f"ServoConstraint: selector 'Sc' must have n = {dims.n} rows, got shape {servo.Sc.shape}"
+        )
+    try:
+        s = _shape_of(lambda q, t: servo(q, t), q, t)
+    except (TypeError, ValueError, IndexError) as e:
+        raise type(e)(f"ServoConstraint: calling 'fn' with q of shape {jnp.shape(q)} failed: {e}") from e
+    if len(s) != 1:
+        raise ValueError(f"ServoConstraint: 'fn' must return a vector (l,), got shape {s}")
+    if s[0] != dims.l:
+        raise ValueError(
+            f"ServoConstraint: the task has {s[0]} servo-constraints but the model has l = {dims.l} "
+            f"inputs; computed torque control needs exactly one servo-constraint per input"
+        )

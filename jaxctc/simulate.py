@@ -1,0 +1,254 @@
+"""Plant simulation: consistent initial conditions and fixed-step integration inside `lax.scan`.
+
+The plant is the Baumgarte-stabilised index-1 form (3.28) of the DAE (3.1)-(3.2), integrated with
+classical RK4 (fixed step, `substeps` stages per grid interval).  Everything is a pure function
+of arrays: `simulate` jits, vmaps over initial states and `model.params`, and differentiates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .dynamics import METHODS, forward_dynamics
+from .kinematics import constraint_levels
+from .model import Model
+from .status import Status, raise_on_failure
+from . import checks
+
+__all__ = [
+    "Trajectory",
+    "ProjectedState",
+    "consistent_initial_conditions",
+    "simulate",
+    "rk4_step",
+    "DEFAULT_ALPHA",
+    "DEFAULT_BETA",
+]
+
+Array = jax.Array
+
+#: Default Baumgarte gains of the plant integrator: s^2 + 2 alpha s + beta^2 with alpha = beta is
+#: critically damped with time constant 1/beta = 0.1 s.
+DEFAULT_ALPHA = 10.0
+DEFAULT_BETA = 10.0
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """A time history on the grid t (N,).
+
+    Fields:
+        t: (N,) times.
+        q, qd: (N, n) coordinates and velocities at t[k].
+        u: (N, l) input acting at t[k] (for zero-order hold: on [t[k], t[k+1])).
+        lam: (N, m) Lagrange multipliers at t[k].
+        status: (N,) int `jaxctc.Status` codes per step (0 = success).
+    """
+
+    t: Array
+    q: Array
+    qd: Array
+    u: Array
+    lam: Array
+    status: Array
+
+    @property
+    def ok(self) -> Array:
+        """True where every step so far succeeded."""
+        return jnp.all(self.status == 0, axis=-1)
+
+
+class ProjectedState(NamedTuple):
+    """Result of `consistent_initial_conditions`: projected (q, qd), residual norms, status."""
+
+    q: Array
+    qd: Array
+    residual: Array  # (2,): max |phi|, max |phi'| after projection
+    status: Array
+
+
+def consistent_initial_conditions(
+    model: Model,
+    q0: Array,
+    qd0: Array,
+    t0=0.0,
+    *,
+    tol: float = 1e-10,
+    max_iter: int = 50,
+    throw: bool = True,
+) -> ProjectedState:
+    """Project (q0, qd0) onto phi(q, t0) = 0 and phi'(q, qd, t0) = 0.
+
+    Position: Gauss-Newton with the minimum-norm step dq = -A^T (A A^T)^-1 phi (A = phi_q), i.e. the
+    nearest consistent configuration to first order; velocity: the orthogonal projection
+    qd = qd0 - A^T (A A^T)^-1 (A qd0 + phi_t), which makes (3.25) hold exactly.
+
+    Arguments:
+        model: the `Model`.
+        q0, qd0: (n,) guesses.
+        t0: the time at which the constraints must hold.
+        tol: tolerance on max |phi| and max |phi'| (absolute, in the model's units).
+        max_iter: Newton iteration bound.
+        throw: raise ValueError (with the residual) when the projection fails.
+
+    Returns:
+        `ProjectedState(q, qd, residual, status)`.
+    """
+    q0, qd0 = checks.state(model, q0, qd0, "consistent_initial_conditions")
+    t0 = jnp.asarray(t0, q0.dtype)
+    if model.constraints is None:
+        return ProjectedState(q0, qd0, jnp.zeros(2, q0.dtype), jnp.asarray(0, jnp.int32))
+
+    def body(carry):
+        q, k, _ = carry
+        phi = model.phi(q, t0)
+        A = jax.jacfwd(model.phi)(q, t0)
+        dq = A.T @ jnp.linalg.solve(A @ A.T, phi)
+        return q - dq, k + 1, jnp.max(jnp.abs(phi))
+
+    def cond(carry):
+        _, k, res = carry
+        return (k < max_iter) & ~(res <= tol)  # NaN stops at max_iter and is caught below
+
+    res0 = jnp.max(jnp.abs(model.phi(q0, t0))) + 2 * tol  # force at least one iteration
+    q, _, _ = jax.lax.while_loop(cond, body, (q0, jnp.asarray(0), res0))
+    lv = constraint_levels(model, q, qd0, t0)
+    A = lv.jac
+    qd = qd0 - A.T @ jnp.linalg.solve(A @ A.T, lv.vel)
+    lv = constraint_levels(model, q, qd, t0)
+    residual = jnp.stack([jnp.max(jnp.abs(lv.value)), jnp.max(jnp.abs(lv.vel))])
+    ok = jnp.all(residual <= 10 * tol) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+    status = jnp.where(ok, Status.SUCCESS, Status.INCONSISTENT).astype(jnp.int32)
+    if throw and not isinstance(status, jax.core.Tracer) and int(status) != 0:
+        raise ValueError(
+            f"consistent_initial_conditions: could not project q0 onto the constraints in "
+            f"{max_iter} Newton iterations: max |phi| = {float(residual[0]):.3e}, max |phi'| = "
+            f"{float(residual[1]):.3e} (tol {tol:.1e}). Is q0 near a configuration the "
+            f"constraints allow (lengths reachable, no singular Jacobian)?"
+        )
+    return ProjectedState(q, qd, residual, status)
+
+
+def rk4_step(
+    model: Model,
+    q: Array,
+    qd: Array,
+    t,
+    dt,
+    u: Union[Array, Callable],
+    *,
+    alpha=DEFAULT_ALPHA,
+    beta=DEFAULT_BETA,
+    method: str = "hypermatrix",
+    force: Callable | None = None,
+) -> tuple[Array, Array]:
+    """One classical RK4 step of the stabilised plant (3.28) over [t, t + dt].
+
+    Arguments:
+        u: (l,) input held constant over the step, or a callable u(t) -> (l,).
+        force: optional extra generalised force f(t) -> (n,) added to the right-hand side
+            (a disturbance), i.e. M q'' + C + phi_q^T lam = H u + f.
+    """
+    u_of = u if callable(u) else (lambda _t: u)
+
+    def deriv(q_, qd_, t_):
+        f = None if force is None else force(t_)
+        qdd, _ = forward_dynamics(model, q_, qd_, t_, u_of(t_), alpha=alpha, beta=beta, method=method, f_ext=f)
+        return qd_, qdd
+
+    k1q, k1v = deriv(q, qd, t)
+    k2q, k2v = deriv(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v, t + 0.5 * dt)
+    k3q, k3v = deriv(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v, t + 0.5 * dt)
+    k4q, k4v = deriv(q + dt * k3q, qd + dt * k3v, t + dt)
+    qn = q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
+    qdn = qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    return qn, qdn
+
+
+def simulate(
+    model: Model,
+    q0: Array,
+    qd0: Array,
+    ts: Array,
+    u: Union[Array, Callable],
+    *,
+    alpha=DEFAULT_ALPHA,
+    beta=DEFAULT_BETA,
+    method: str = "hypermatrix",
+    substeps: int = 1,
+    throw: bool = False,
+) -> Trajectory:
+    """Integrate the plant (3.28) with RK4 inside `lax.scan` for a given input history.
+
+    Arguments:
+        model: the `Model`.
+        q0, qd0: (n,) initial state (make it consistent with `consistent_initial_conditions`).
+        ts: (N,) strictly increasing time grid (need not be uniform).
+        u: inputs: an (N, l) array (u[k] held on [ts[k], ts[k+1]), zero-order hold), an (l,)
+            constant, or a callable u(t) -> (l,) evaluated at every RK stage.
+        alpha, beta: Baumgarte gains (3.27); alpha = beta = 0 integrates the unstabilised
+            index-1 form, whose constraint drift grows with time.
+        method: forward-dynamics formulation, see `forward_dynamics`.
+        substeps: RK4 steps per grid interval.
+        throw: raise `SolverError` if a state became non-finite.
+
+    Returns:
+        `Trajectory` with q, qd, u, lam on the grid and a per-step status (NONFINITE once the state
+        stops being finite).
+    """
+    if method not in METHODS:
+        raise ValueError(f"simulate: method must be one of {METHODS}, got {method!r}")
+    q0, qd0 = checks.state(model, q0, qd0, "simulate")
+    ts = checks.time_grid(ts, "simulate", dtype=q0.dtype)
+    dims = model.dims(q0)
+    N = ts.shape[0]
+    if callable(u):
+        u_of = u
+        us = None
+    else:
+        u = jnp.asarray(u, q0.dtype)
+        if u.shape == (dims.l,):
+            us = jnp.broadcast_to(u, (N, dims.l))
+        elif u.shape == (N, dims.l):
+            us = u
+        else:
+            raise ValueError(
+                f"simulate: argument 'u' must have shape ({N}, {dims.l}) (one input per grid point) "
+                f"or ({dims.l},) (constant), got {u.shape}"
+            )
+    substeps = int(substeps)
+    if substeps < 1:
+        raise ValueError(f"simulate: 'substeps' must be a positive integer, got {substeps}")
+
+    def u_at(k, t):
+        return u_of(t) if us is None else us[k]
+
+    def step(carry, k):
+        q, qd = carry
+        t = ts[k]
+        uk = u_at(k, t)
+        _, lam = forward_dynamics(model, q, qd, t, uk, alpha=alpha, beta=beta, method=method)
+        t_next = ts[jnp.minimum(k + 1, N - 1)]
+        h = (t_next - t) / substeps
+        uin = u_of if us is None else uk
+
+        def sub(c, j):
+            qq, vv = c
+            return rk4_step(model, qq, vv, t + j * h, h, uin, alpha=alpha, beta=beta, method=method), None
+
+        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps))
+        finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+        st = jnp.where(finite, Status.SUCCESS, Status.NONFINITE).astype(jnp.int32)
+        return (qn, qdn), (q, qd, uk, lam, st)
+
+    _, (q, qd, uu, lam, st) = jax.lax.scan(step, (q0, qd0), jnp.arange(N))
+    traj = Trajectory(ts, q, qd, uu, lam, st)
+    if throw:
+        raise_on_failure(st, "simulate")
+    return traj

@@ -1,0 +1,111 @@
+"""Solver status codes shared by every solver, and the `throw=True` machinery.
+
+Inside `jax.jit` no Python `if` may look at a traced value, so every solver returns an integer
+status array alongside its result.  `raise_on_failure` turns a failed status into a Python
+exception: directly when the status is concrete, and through `jax.debug.callback` (which raises
+at run time with the same message) when it is traced.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Status", "SolverError", "raise_on_failure", "worst_status"]
+
+
+class Status(enum.IntEnum):
+    """Per-step / per-trajectory solver outcome.  0 is success; larger is worse.
+
+    The order matters: when several steps are combined (`worst_status`), the largest code wins.
+    """
+
+    SUCCESS = 0
+    NOT_CONVERGED = 1  # Newton hit its iteration bound before the scaled residual tolerance
+    SINGULAR = 2  # a linear system was (numerically) singular: redundant constraints, bad guess
+    TANGENTIAL = 3  # acceleration-level CTC impossible: sigma_q N H singular (DESIGN 4A)
+    INCONSISTENT = 4  # initial conditions could not be projected onto phi = 0, phi' = 0
+    NONFINITE = 5  # NaN or inf appeared in the state, the input or the residual
+
+    @property
+    def explanation(self) -> str:
+        return _EXPLANATIONS[self]
+
+
+_EXPLANATIONS = {
+    Status.SUCCESS: "success",
+    Status.NOT_CONVERGED: (
+        "Newton did not reach its scaled-residual tolerance within max_iter iterations; "
+        "reduce the step, raise max_iter, or check that the task is reachable"
+    ),
+    Status.SINGULAR: (
+        "a linear system was numerically singular (redundant constraints, a degenerate "
+        "configuration, or a first guess that leaves an unknown out of every equation)"
+    ),
+    Status.TANGENTIAL: (
+        "the coupling matrix sigma_q N H is singular (tangential realisation): the "
+        "acceleration-level method cannot produce the input; use method='discretization' "
+        "(or DiscretizationCTC)"
+    ),
+    Status.INCONSISTENT: (
+        "the state could not be projected onto the geometric constraints phi = 0, phi' = 0"
+    ),
+    Status.NONFINITE: "a NaN or inf appeared in the state, input or residual",
+}
+
+
+class SolverError(RuntimeError):
+    """Raised by solvers called with `throw=True` when a step fails."""
+
+    def __init__(self, message: str, status: Status, index: tuple[int, ...] | None = None):
+        super().__init__(message)
+        self.status = status
+        self.index = index
+
+
+def worst_status(status: jax.Array, axis: int | Sequence[int] | None = None) -> jax.Array:
+    """Combine per-step statuses into one (the most severe code wins)."""
+    return jnp.max(jnp.asarray(status), axis=axis)
+
+
+def _message(status: np.ndarray, what: str, axis_names: Sequence[str]) -> tuple[str, Status, tuple]:
+    status = np.asarray(status)
+    bad = np.argwhere(status != 0)
+    first = tuple(int(i) for i in bad[0])
+    code = Status(int(status[first]))
+    where = ", ".join(f"{name} {i}" for name, i in zip(axis_names, first)) or "the solve"
+    counts = {Status(int(c)).name: int(np.sum(status == c)) for c in np.unique(status[status != 0])}
+    msg = (
+        f"{what} failed at {where}: {code.name} ({code.explanation}). "
+        f"Failed entries by status: {counts} of {status.size}. "
+        f"Pass throw=False to get the result with per-step status codes instead."
+    )
+    return msg, code, first
+
+
+def raise_on_failure(status: jax.Array, what: str, axis_names: Sequence[str] = ("step",)) -> None:
+    """Raise `SolverError` if any entry of `status` is not `Status.SUCCESS`.
+
+    Arguments:
+        status: integer status array (any shape; its axes are named by `axis_names`).
+        what: the solver's name, used in the message.
+        axis_names: names of the axes of `status`, e.g. ("task", "step").
+    """
+
+    def check(s):
+        s = np.asarray(s)
+        if np.any(s != 0):
+            names = tuple(axis_names)
+            if s.ndim > len(names):  # extra leading batch axes from vmap
+                names = tuple(f"batch{i}" for i in range(s.ndim - len(names))) + names
+            msg, code, idx = _message(s, what, names)
+            raise SolverError(msg, code, idx)
+
+    if isinstance(status, jax.core.Tracer):
+        jax.debug.callback(check, status)
+    else:
+        check(status)
