@@ -8,11 +8,39 @@ from .status import SolverError, Status  # noqa: E402
 from .model import Dims, Model, ServoConstraint  # noqa: E402
 from .kinematics import Levels, baumgarte_rhs, constraint_levels, levels, servo_levels  # noqa: E402
 from .dynamics import forward_dynamics  # noqa: E402
-from .simulate import ProjectedState, Trajectory, consistent_initial_conditions, simulate  # noqa: E402
+from .simulate import (  # noqa: E402
+    Plant,
+    ProjectedState,
+    Rollout,
+    Trajectory,
+    closed_loop,
+    consistent_initial_conditions,
+    simulate,
+)
+from .newton import NewtonSolution, newton  # noqa: E402
+from .ctc import (  # noqa: E402
+    Coupling,
+    DiscretizationCTC,
+    LagrangeCTC,
+    coupling,
+    ctc_accelerations,
+    inverse_dynamics,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "Coupling",
+    "DiscretizationCTC",
+    "LagrangeCTC",
+    "NewtonSolution",
+    "Plant",
+    "Rollout",
+    "closed_loop",
+    "coupling",
+    "ctc_accelerations",
+    "inverse_dynamics",
+    "newton",
     "Dims",
     "Levels",
     "Model",

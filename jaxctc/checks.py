@@ -72,3 +72,21 @@ def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = 
                 f"{d.min():.6g} to {d.max():.6g}"
             )
     return ts
+
+
+def warn_float32(x, where: str) -> None:
+    """Warn when the direct-discretization method is fed float32 data.
+
+    Its Newton matrix has cond ~ h^-4..h^-5 for relative-degree-4 outputs: in float32 (eps ~ 1e-7)
+    the inputs come out wrong at any practical step size.
+    """
+    import warnings
+
+    if jnp.asarray(x).dtype == jnp.float32:
+        warnings.warn(
+            f"{where}: float32 data. The direct-discretization Newton matrix is badly conditioned "
+            f"(cond ~ h^-5 for relative-degree-4 outputs), and float32 gives wrong inputs; enable "
+            f"float64 (jaxctc does so on import unless JAXCTC_DISABLE_X64 is set) and pass float64 arrays.",
+            RuntimeWarning,
+            stacklevel=3,
+        )

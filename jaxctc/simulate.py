@@ -28,6 +28,9 @@ __all__ = [
     "rk4_step",
     "DEFAULT_ALPHA",
     "DEFAULT_BETA",
+    "Plant",
+    "Rollout",
+    "closed_loop",
 ]
 
 Array = jax.Array
@@ -252,3 +255,154 @@ def simulate(
     if throw:
         raise_on_failure(st, "simulate")
     return traj
+
+
+# ------------------------------------------------------------------------------------------------
+# Closed loop (DESIGN section 5)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """The simulated plant of a closed loop: its own model (parameters may differ from the
+    controller's) and the Baumgarte gains of its integrator (3.27).
+
+    Arguments:
+        model: the plant `Model` (e.g. ``controller_model.replace(params=mismatched)``).
+        alpha, beta: Baumgarte gains of the plant's stabilised index-1 form (3.28).
+        method: forward-dynamics formulation (static).
+    """
+
+    model: Model
+    alpha: Any = DEFAULT_ALPHA
+    beta: Any = DEFAULT_BETA
+    method: str = dataclasses.field(default="hypermatrix", metadata=dict(static=True))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Rollout:
+    """A closed-loop time history on the control grid t (N,).
+
+    Fields:
+        t: (N,); q, qd: (N, n) true plant state at t[k]; u: (N, l) input applied on
+        [t[k], t[k+1]) (zero-order hold); lam: (N, m) plant multipliers at t[k];
+        servo_error: (N, l) sigma(q[k], t[k]) of the controller's task at the true state;
+        constraint_error: (N, m) phi(q[k], t[k]) of the plant; status: (N,) controller or plant
+        `Status` per step.
+    """
+
+    t: Array
+    q: Array
+    qd: Array
+    u: Array
+    lam: Array
+    servo_error: Array
+    constraint_error: Array
+    status: Array
+
+
+def closed_loop(
+    plant: Union[Plant, Model],
+    controller: Any,
+    q0: Array,
+    qd0: Array,
+    ts: Array,
+    *,
+    substeps: int = 1,
+    disturbance: Callable | None = None,
+    disturbance_std=0.0,
+    noise_std=0.0,
+    key: Array | None = None,
+    throw: bool = False,
+) -> Rollout:
+    """Run a controller against a plant as one `lax.scan` (jit-, vmap- and grad-able).
+
+    At each control time t[k] the controller sees the (optionally noisy) plant state and returns
+    u[k], held constant (zero-order hold) while the plant integrates `substeps` RK4 steps to t[k+1].
+
+    Arguments:
+        plant: a `Plant` or a `Model` (then default Baumgarte gains).
+        controller: an object with ``init(q0, qd0, t0) -> state`` and
+            ``step(state, q, qd, t, dt) -> (u, state, status)``: `LagrangeCTC`, `DiscretizationCTC`.
+        q0, qd0: (n,) initial plant state (consistent with the plant's constraints).
+        ts: (N,) increasing control sample times.
+        substeps: plant RK4 steps per control interval.
+        disturbance: optional deterministic generalised force d(t) -> (n,) on the plant.
+        disturbance_std: standard deviation of a random generalised force, drawn per sample and
+            held (seeded by `key`); scalar or (n,).
+        noise_std: standard deviation of measurement noise on q and qd (seeded by `key`).
+        key: `jax.random` key for the random disturbance and noise (required if either is nonzero).
+        throw: raise `SolverError` if any step failed (concrete results only).
+
+    Returns:
+        `Rollout`.
+    """
+    if isinstance(plant, Model):
+        plant = Plant(plant)
+    if not isinstance(plant, Plant):
+        raise TypeError(f"closed_loop: argument 'plant' must be a jaxctc.Plant or Model, got {type(plant).__name__}")
+    if not (hasattr(controller, "init") and hasattr(controller, "step")):
+        raise TypeError(
+            "closed_loop: argument 'controller' must have init(q0, qd0, t0) and step(state, q, qd, t, dt) "
+            f"(e.g. jaxctc.LagrangeCTC), got {type(controller).__name__}"
+        )
+    model = plant.model
+    q0, qd0 = checks.state(model, q0, qd0, "closed_loop")
+    ts = checks.time_grid(ts, "closed_loop", dtype=q0.dtype)
+    substeps = int(substeps)
+    if substeps < 1:
+        raise ValueError(f"closed_loop: 'substeps' must be a positive integer, got {substeps}")
+    random = not (_is_zero(disturbance_std) and _is_zero(noise_std))
+    if random and key is None:
+        raise ValueError("closed_loop: a nonzero 'disturbance_std' or 'noise_std' needs a jax.random 'key'")
+    if hasattr(controller, "check"):
+        controller.check(q0)
+    N, n = ts.shape[0], q0.shape[0]
+    keys = jax.random.split(key, N) if random else jnp.zeros((N, 2), jnp.uint32)
+    servo = controller.servo
+
+    def step(carry, k):
+        q, qd, cstate = carry
+        t = ts[k]
+        t_next = ts[jnp.minimum(k + 1, N - 1)]
+        dt = t_next - t
+        if random:
+            kn, kd = jax.random.split(keys[k])
+            qm = q + noise_std * jax.random.normal(kn, (n,), q.dtype)
+            qdm = qd + noise_std * jax.random.normal(jax.random.fold_in(kn, 1), (n,), q.dtype)
+            f_rand = disturbance_std * jax.random.normal(kd, (n,), q.dtype)
+        else:
+            qm, qdm, f_rand = q, qd, None
+        u, cstate, cstatus = controller.step(cstate, qm, qdm, t, dt)
+
+        def force(tt):
+            f = jnp.zeros((n,), q.dtype) if disturbance is None else disturbance(tt)
+            return f if f_rand is None else f + f_rand
+
+        use_force = disturbance is not None or f_rand is not None
+        _, lam = forward_dynamics(model, q, qd, t, u, alpha=plant.alpha, beta=plant.beta, method=plant.method,
+                                  f_ext=force(t) if use_force else None)
+        h = dt / substeps
+
+        def sub(c, j):
+            qq, vv = c
+            return rk4_step(model, qq, vv, t + j * h, h, u, alpha=plant.alpha, beta=plant.beta,
+                            method=plant.method, force=force if use_force else None), None
+
+        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps))
+        finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd)) & jnp.all(jnp.isfinite(u))
+        st = jnp.where(finite, cstatus, Status.NONFINITE).astype(jnp.int32)
+        out = (q, qd, u, lam, servo(q, t), model.phi(q, t), st)
+        return (qn, qdn, cstate), out
+
+    c0 = controller.init(q0, qd0, ts[0])
+    _, (q, qd, u, lam, se, ce, st) = jax.lax.scan(step, (q0, qd0, c0), jnp.arange(N))
+    roll = Rollout(ts, q, qd, u, lam, se, ce, st)
+    if throw:
+        raise_on_failure(st, "closed_loop")
+    return roll
+
+
+def _is_zero(x) -> bool:
+    return checks.is_concrete(x) and bool(np.all(np.asarray(x) == 0))

@@ -1,0 +1,152 @@
+"""Bounded, scaled, batch-safe Newton for the nonlinear systems of the CTC methods (DESIGN 4B, 4C).
+
+- Jacobian by forward-mode autodiff (`jax.jacfwd`), never by hand or by finite differences.
+- Row and column equilibration of the Jacobian (computed at the first guess and then frozen), so
+  the badly scaled direct-discretization matrix (dynamics rows ~ M/h, servo rows ~ h, inputs that
+  reach the servo-constraints only through h^4) is solved on a well-scaled system.
+- The convergence test is on the *scaled* residual; iterations are bounded; the outcome is an
+  integer `Status` (SUCCESS, NOT_CONVERGED, SINGULAR, NONFINITE), never a Python branch, so the
+  solve jits and vmaps, and one member of a batch cannot change another's result.
+- Differentiable by the implicit function theorem (`jax.lax.custom_root`): reverse mode does one
+  transposed linear solve with the Jacobian at the root instead of unrolling the iterations.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .status import Status
+
+__all__ = ["NewtonSolution", "newton", "equilibrate", "PIVOT_TOL"]
+
+Array = jax.Array
+
+#: A scaled LU pivot smaller than this (relative to the largest) marks the Jacobian singular.
+PIVOT_TOL = 1e-14
+
+
+class NewtonSolution(NamedTuple):
+    """Result of `newton`.
+
+    Fields:
+        z: the solution (or the last iterate when the solve failed).
+        status: int32 `Status` code.
+        iterations: Newton iterations taken.
+        residual: max |R F(z)| (scaled residual) at z.
+        rcond: smallest / largest |pivot| of the scaled Jacobian at the last iterate: a cheap
+            estimate of the reciprocal condition number after scaling (loss-of-accuracy monitor).
+    """
+
+    z: Array
+    status: Array
+    iterations: Array
+    residual: Array
+    rcond: Array
+
+
+def equilibrate(J: Array) -> tuple[Array, Array]:
+    """Row and column scales (r, c) so that diag(r) J diag(c) has entries of order one.
+
+    Columns first (largest entry of each column -> 1), then rows; powers of two so the scaling
+    itself introduces no rounding.
+    """
+
+    def pow2(x):
+        x = jnp.where((x > 0) & jnp.isfinite(x), x, 1.0)
+        return jnp.exp2(-jnp.round(jnp.log2(x)))
+
+    c = pow2(jnp.max(jnp.abs(J), axis=0))
+    r = pow2(jnp.max(jnp.abs(J * c[None, :]), axis=1))
+    return r, c
+
+
+def _lu_solve_scaled(Js: Array, b: Array) -> tuple[Array, Array]:
+    lu, piv = jax.scipy.linalg.lu_factor(Js)
+    d = jnp.abs(jnp.diag(lu))
+    rcond = jnp.min(d) / jnp.maximum(jnp.max(d), jnp.finfo(Js.dtype).tiny)
+    return jax.scipy.linalg.lu_solve((lu, piv), b), rcond
+
+
+def newton(
+    F: Callable[[Array], Array],
+    z0: Array,
+    *,
+    tol: float = 1e-10,
+    xtol: float = 1e-13,
+    max_iter: int = 20,
+    scale: bool = True,
+) -> NewtonSolution:
+    """Solve F(z) = 0 by Newton's method with frozen row/column equilibration.
+
+    Arguments:
+        F: residual function R^k -> R^k (may close over arrays; gradients with respect to them are
+            taken implicitly at the root).
+        z0: initial guess (warm start), (k,).
+        tol: tolerance on max |R F(z)|, R the row scales found at z0.
+        xtol: relative tolerance on the scaled Newton step; iterations also stop once the step
+            stops shrinking (round-off floor) after the residual test passed.
+        max_iter: iteration bound (a batched solve runs as long as its slowest member; converged
+            members are frozen by the loop's masks).
+        scale: equilibrate rows and columns (recommended; False gives the plain Newton matrix).
+
+    Returns:
+        `NewtonSolution`.
+    """
+    z0 = jnp.asarray(z0)
+
+    def solve(f, guess):
+        J0 = jax.jacfwd(f)(guess)
+        if scale:
+            r, c = equilibrate(J0)
+        else:
+            r = jnp.ones(guess.shape[0], guess.dtype)
+            c = r
+
+        def res_norm(Fz):
+            return jnp.max(jnp.abs(r * Fz))
+
+        def cond(state):
+            return (state[2] < max_iter) & ~state[4]
+
+        def body(state):
+            z, Fz, k, _, _, prev_step = state
+            J = jax.jacfwd(f)(z)
+            dz, rc = _lu_solve_scaled(r[:, None] * J * c[None, :], -r * Fz)
+            z_new = z + c * dz
+            F_new = f(z_new)
+            step = jnp.max(jnp.abs(dz))
+            bad = ~jnp.all(jnp.isfinite(z_new)) | ~jnp.all(jnp.isfinite(F_new)) | (rc < PIVOT_TOL)
+            # Converged: residual small AND the step has reached round-off level (tiny, or no
+            # longer shrinking quadratically).  Polishing past the residual test matters here:
+            # inputs that reach sigma only through h^4 are resolved by the step, not the residual.
+            small = res_norm(F_new) <= tol
+            done = bad | (small & ((step <= xtol * (1.0 + jnp.max(jnp.abs(z_new / c)))) | (step > 0.5 * prev_step)))
+            z_new = jnp.where(bad, z, z_new)  # keep the last good iterate
+            F_new = jnp.where(bad, Fz, F_new)
+            return z_new, F_new, k + 1, rc, done, step
+
+        Fz0 = f(guess)
+        one = jnp.ones((), guess.dtype)
+        init = (guess, Fz0, jnp.asarray(0), one, jnp.asarray(False), jnp.asarray(jnp.inf, guess.dtype))
+        z, Fz, k, rc, _, _ = jax.lax.while_loop(cond, body, init)
+        resid = res_norm(Fz)
+        finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz)) & jnp.isfinite(resid)
+        status = jnp.where(
+            resid <= tol,
+            Status.SUCCESS,
+            jnp.where(~finite | ~jnp.isfinite(f(z)).all(), Status.NONFINITE,
+                      jnp.where(rc < PIVOT_TOL, Status.SINGULAR, Status.NOT_CONVERGED)),
+        )
+        # a non-finite first guess or residual
+        status = jnp.where(jnp.all(jnp.isfinite(Fz0)) & jnp.all(jnp.isfinite(guess)), status, Status.NONFINITE)
+        return z, (status.astype(jnp.int32), k, resid, rc)
+
+    def tangent_solve(g, y):
+        Jt = jax.jacfwd(g)(y)
+        return jnp.linalg.solve(Jt, y)
+
+    z, (status, k, resid, rc) = jax.lax.custom_root(F, z0, solve, tangent_solve, has_aux=True)
+    return NewtonSolution(z, status, k, resid, rc)
