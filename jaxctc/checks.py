@@ -45,7 +45,7 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
                 f"{where}: argument '{name}' must have shape ({n},) (n = {n} coordinates of the "
                 f"model), got shape {x.shape}"
             )
-        if is_concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
+        if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
             bad = np.flatnonzero(~np.isfinite(np.asarray(x))).tolist()
             raise ValueError(f"{where}: argument '{name}' has non-finite entries at indices {bad}")
         out.append(x)

@@ -335,7 +335,7 @@ def _multipliers(model, servo, ts, q0, qd0, *, k_alpha, k_beta, alpha, beta, sub
                 vv + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]),
             ), None
 
-        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps))
+        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps, dtype=q0.dtype))
         return (qn, qdn), (q, qd, sol.u, sol.lam, sol.status, sol.rcond)
 
     _, (q, qd, u, lam, st, rc) = jax.lax.scan(step, (q0, qd0), jnp.arange(ts.shape[0]))

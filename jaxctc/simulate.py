@@ -245,7 +245,7 @@ def simulate(
             qq, vv = c
             return rk4_step(model, qq, vv, t + j * h, h, uin, alpha=alpha, beta=beta, method=method), None
 
-        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps))
+        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps, dtype=q0.dtype))
         finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
         st = jnp.where(finite, Status.SUCCESS, Status.NONFINITE).astype(jnp.int32)
         return (qn, qdn), (q, qd, uk, lam, st)
@@ -390,7 +390,7 @@ def closed_loop(
             return rk4_step(model, qq, vv, t + j * h, h, u, alpha=plant.alpha, beta=plant.beta,
                             method=plant.method, force=force if use_force else None), None
 
-        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps))
+        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps, dtype=q0.dtype))
         finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd)) & jnp.all(jnp.isfinite(u))
         st = jnp.where(finite, cstatus, Status.NONFINITE).astype(jnp.int32)
         out = (q, qd, u, lam, servo(q, t), model.phi(q, t), st)
