@@ -1,0 +1,51 @@
+"""Example models in natural coordinates, each returning a ready-to-run `Example`.
+
+    >>> import jaxctc.models
+    >>> jaxctc.models.available()
+    ('cartpole', 'crane', 'fivebar', 'planar_arm', 'trolley_crane')
+    >>> ex = jaxctc.models.get("crane", m_payload=5.0)
+
+Each model lives in a module of the same name (``jaxctc.models.crane``) holding a function of
+the same name (``jaxctc.models.crane.crane(**overrides)``) whose docstring is the model's figure:
+coordinates, constraints, inputs, parameter values and where they come from.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from ._base import Example, circle_intersection, rest_to_rest, smoothstep9
+from . import cartpole, crane, fivebar, planar_arm, trolley_crane
+
+__all__ = ["Example", "available", "get", "rest_to_rest", "smoothstep9", "circle_intersection"]
+
+_REGISTRY: dict[str, Callable[..., Example]] = {
+    "cartpole": cartpole.cartpole,
+    "crane": crane.crane,
+    "fivebar": fivebar.fivebar,
+    "planar_arm": planar_arm.planar_arm,
+    "trolley_crane": trolley_crane.trolley_crane,
+}
+
+
+def available() -> tuple[str, ...]:
+    """Names of the registered example models (sorted)."""
+    return tuple(sorted(_REGISTRY))
+
+
+def get(name: str, **overrides) -> Example:
+    """Build example `name` with keyword overrides of its defaults (see the model's docstring).
+
+    Raises:
+        ValueError: unknown model name, or an override the model does not accept.
+    """
+    if name not in _REGISTRY:
+        raise ValueError(f"jaxctc.models.get: unknown model {name!r}; available: {list(available())}")
+    fn = _REGISTRY[name]
+    import inspect
+
+    accepted = [p for p in inspect.signature(fn).parameters]
+    bad = [k for k in overrides if k not in accepted]
+    if bad:
+        raise ValueError(f"jaxctc.models.get: model {name!r} has no option(s) {bad}; options: {accepted}")
+    return fn(**overrides)

@@ -1,0 +1,86 @@
+"""Cart with a pendulum in natural coordinates: collocated and non-collocated tasks."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..model import ServoConstraint
+from ..natural import Mechanism
+from ._base import Example, rest_to_rest
+
+__all__ = ["cartpole", "sigma_cart", "sigma_tip"]
+
+
+def sigma_cart(q, t, ref):
+    """Collocated task: cart position x_cart follows the reference (the actuated coordinate)."""
+    return q[0:1] - rest_to_rest(t, ref["start"], ref["target"], ref["T"])
+
+
+def sigma_tip(q, t, ref):
+    """Non-collocated task: horizontal position of the pendulum tip follows the reference."""
+    return q[2:3] - rest_to_rest(t, ref["start"], ref["target"], ref["T"])
+
+
+def cartpole(
+    m_cart: float = 1.0,
+    m_bar: float = 0.2,
+    m_tip: float = 0.3,
+    L: float = 0.5,
+    g: float = 9.81,
+    upright: bool = False,
+    start: float = 0.0,
+    target: float = 0.5,
+    T: float = 2.0,
+    t_final: float = 3.0,
+) -> Example:
+    r"""Cart on a horizontal rail with a pendulum, natural coordinates::
+
+        ======[ cart ]========== rail z = 0  --> F (horizontal force on the cart)
+                 |
+                 |  pendulum bar, length L, mass m_bar (uniform, com at L/2)
+                 |
+                 o  tip, point mass m_tip
+
+    Coordinates: q = [x_cart z_cart x_tip z_tip].
+    Constraints: phi = [z_cart (rail, a slider on z = 0),  |r_tip - r_cart|^2 - L^2 (bar)];
+    n = 4, m = 2: DoF 2.  Input: u = [F], horizontal force on the cart; l = 1: underactuated.
+
+    Parameters (a typical laboratory cart-pole): m_cart = 1.0 kg, m_bar = 0.2 kg (J = m L^2/12),
+    m_tip = 0.3 kg, L = 0.5 m, g = 9.81 m/s^2.  Default pendulum hanging down (the zero dynamics
+    of the collocated task are then a stable pendulum); ``upright=True`` starts it upright.
+
+    Tasks (servo params {"start", "target", "T"}, each (1,)):
+        tasks["collocated"] (default): x_cart follows a C^4 rest-to-rest move 0 -> 0.5 m in 2 s;
+        tasks["noncollocated"]: x_tip follows the same reference (passive coordinate; the
+            coupling sigma_q N H is nonzero only through the bar's rotary inertia, it vanishes
+            for m_bar = 0 (relative degree 4, like the trolley crane)).
+    Initial state: at rest, pendulum vertical below (above) the cart at x = start.
+    """
+    mech = Mechanism(g=g, name="cartpole")
+    mech.point("cart")
+    mech.point("tip")
+    mech.point_mass("cart", m_cart)
+    mech.point_mass("tip", m_tip)
+    mech.slider("cart", axis=(1.0, 0.0), origin=(0.0, 0.0), name="rail")
+    mech.bar("cart", "tip", mass=m_bar, length=L, name="pendulum")
+    mech.force("cart", (1.0, 0.0), name="F")
+    model = mech.build()
+    f = jnp.result_type(float)
+    ref = {"start": jnp.asarray([start], f), "target": jnp.asarray([target], f), "T": jnp.asarray(T, f)}
+    tasks = {"collocated": ServoConstraint(sigma_cart, ref), "noncollocated": ServoConstraint(sigma_tip, ref)}
+    zt = L if upright else -L
+    q0 = jnp.asarray([start, 0.0, start, zt], f)
+    return Example(
+        name="cartpole",
+        model=model,
+        servo=tasks["collocated"],
+        q0=q0,
+        qd0=jnp.zeros_like(q0),
+        t_final=float(t_final),
+        tasks=tasks,
+        mechanism=mech,
+        description=(
+            "Cart on a rail (slider z = 0) with a pendulum bar to a tip point mass; one horizontal "
+            "force on the cart; n = 4, m = 2, l = 1.  Default task: cart position (collocated)."
+        ),
+    )
