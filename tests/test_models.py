@@ -219,3 +219,19 @@ def test_trolley_exact_inputs_reproduce_the_reference(examples):
         errors.append(float(jnp.max(jnp.abs(sig))))
     assert errors[0] < 1e-4, errors
     assert errors[1] < errors[0] / 4, errors
+
+
+def test_task_sets_vmap_over_reference_params(examples):
+    """Targets and durations live in servo.params: a batch of tasks is one vmap; at t = 0 every
+    task of the batch starts on the same state (sigma = 0), at t = T it is at its own target."""
+    ex = examples["crane"]
+    targets = jnp.asarray([[0.1, -1.4, 0.5, 0.0], [0.3, -1.3, 0.45, 0.1], [-0.2, -1.6, 0.55, -0.1]])
+
+    def sig(target, t):
+        return ex.servo.replace(params={**ex.servo.params, "target": target})(ex.q0, t)
+
+    np.testing.assert_allclose(jax.vmap(sig, (0, None))(targets, 0.0), 0.0, atol=1e-12)
+    T = float(ex.servo.params["T"])
+    for target in targets:
+        q = crane_mod.configuration(target, ex.servo.params["L34"])
+        np.testing.assert_allclose(ex.servo.replace(params={**ex.servo.params, "target": target})(q, T), 0.0, atol=1e-12)
