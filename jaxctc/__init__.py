@@ -27,10 +27,18 @@ from .ctc import (  # noqa: E402
     inverse_dynamics,
 )
 
+from . import models, natural  # noqa: E402
+from .models import Example  # noqa: E402
+from .natural import Mechanism  # noqa: E402
+
 __version__ = "0.1.0"
 
 __all__ = [
     "Coupling",
+    "Example",
+    "Mechanism",
+    "models",
+    "natural",
     "DiscretizationCTC",
     "LagrangeCTC",
     "NewtonSolution",

@@ -138,13 +138,14 @@ def test_crane_default_task_is_well_conditioned(examples):
 
 def test_coupling_of_non_collocated_tasks(examples):
     """trolley crane: sigma_q N H has rank 1 (F does not reach the load: tangential case);
-    cart-pole tip task: coupling only through the bar's inertia, zero with a massless bar."""
+    cart-pole tip task: coupling only through the bar's inertia, zero with the default massless
+    rod (tangential, relative degree 4)."""
     ex = examples["trolley_crane"]
     K = coupling(ex.model, ex.servo, ex.q0)
     assert np.linalg.matrix_rank(K, tol=1e-9) == 1
-    ex = examples["cartpole"]
+    ex = models.get("cartpole", m_bar=0.2)
     assert abs(float(coupling(ex.model, ex.tasks["noncollocated"], ex.q0)[0, 0])) > 1e-2
-    ex0 = models.get("cartpole", m_bar=0.0)
+    ex0 = examples["cartpole"]
     assert abs(float(coupling(ex0.model, ex0.tasks["noncollocated"], ex0.q0)[0, 0])) < 1e-12
 
 

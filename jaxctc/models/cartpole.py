@@ -23,7 +23,7 @@ def sigma_tip(q, t, ref):
 
 def cartpole(
     m_cart: float = 1.0,
-    m_bar: float = 0.2,
+    m_bar: float = 0.0,
     m_tip: float = 0.3,
     L: float = 0.5,
     g: float = 9.81,
@@ -45,8 +45,14 @@ def cartpole(
     Constraints: phi = [z_cart (rail, a slider on z = 0),  |r_tip - r_cart|^2 - L^2 (bar)];
     n = 4, m = 2: DoF 2.  Input: u = [F], horizontal force on the cart; l = 1: underactuated.
 
-    Parameters (a typical laboratory cart-pole): m_cart = 1.0 kg, m_bar = 0.2 kg (J = m L^2/12),
-    m_tip = 0.3 kg, L = 0.5 m, g = 9.81 m/s^2.  Default pendulum hanging down (the zero dynamics
+    Parameters (a typical laboratory cart-pole): m_cart = 1.0 kg, m_tip = 0.3 kg on a massless
+    rod (m_bar = 0 by default; give m_bar > 0 for a uniform bar, J = m L^2/12), L = 0.5 m,
+    g = 9.81 m/s^2.  Why a massless rod by default: with tip tracking (non-collocated) the zero
+    dynamics are (J_p - S L cos^2 th) th'' + S L sin th cos th th'^2 + S g sin th = 0 with
+    J_p = (m_bar/3 + m_tip) L^2, S = (m_bar/2 + m_tip) L; for m_bar > 0 the leading coefficient is
+    -m_bar L^2/6 < 0 at th = 0, so the zero dynamics are unstable (non-minimum phase) and no
+    computed torque controller can track the tip; for m_bar = 0 the tip is a flat output of
+    relative degree 4 (tangential realisation) and direct discretization tracks it.  Default pendulum hanging down (the zero dynamics
     of the collocated task are then a stable pendulum); ``upright=True`` starts it upright.
 
     Tasks (servo params {"start", "target", "T"}, each (1,)):

@@ -90,8 +90,8 @@ def trolley_crane(
     g: float = 9.81,
     start=(0.0, -1.0),
     target=(1.0, -0.6),
-    T: float = 4.0,
-    t_final: float = 5.0,
+    T: float = 6.0,
+    t_final: float = 7.0,
 ) -> Example:
     r"""Gantry (trolley) crane with a hoisted load::
 
@@ -107,7 +107,7 @@ def trolley_crane(
     Parameters (a laboratory gantry crane): m_trolley = 5.0 kg, m_load = 2.0 kg, g = 9.81 m/s^2.
 
     Task: tasks["load"] (default): the load position follows a C^4 rest-to-rest move from
-    (0, -1.0) to (1.0, -0.6) m in 4 s (servo params {"start", "target", "T"}): non-collocated,
+    (0, -1.0) to (1.0, -0.6) m in 6 s (servo params {"start", "target", "T"}): non-collocated,
     relative degree 4; the coupling sigma_q N H is singular (F does not reach the load's
     acceleration): the "tangential" case, for direct discretization (DESIGN 4B).
 
