@@ -1,0 +1,345 @@
+"""The `jaxctc` command line: batch evaluation of example tasks, result files and plots.
+
+    jaxctc demo [--out DIR] [--tasks N]          crane tasks under LagrangeCTC, summary, plots
+    jaxctc evaluate --model NAME --controller NAME --tasks N --seed S --out DIR [...]
+    jaxctc models                                 the example models, their sizes and tasks
+
+Every subcommand is one entry of `SUBCOMMANDS`: a help line, a function that adds its arguments
+to an `argparse` parser and a function that runs it (returns the exit code).  To add one (e.g.
+`jaxctc tune`) write those two functions and add a line to the table.
+
+Errors in the arguments or the run (unknown model, bad counts, an unwritable folder, a failed
+solve) print one line "jaxctc <cmd>: error: ..." on stderr and exit with a nonzero code.
+
+Several hosts: run the same `jaxctc evaluate ... --distributed` on every host (with
+JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID set, or under SLURM); the task
+axis is sharded over the devices of all hosts and process 0 writes the files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from typing import Callable, NamedTuple, Optional, Sequence
+
+__all__ = ["main", "SUBCOMMANDS", "Subcommand", "build_parser"]
+
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+
+
+class _OneLineError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors are one line on stderr (no usage dump)."""
+
+    def error(self, message):  # noqa: D401
+        sys.stderr.write(f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return v
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (v >= 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    return v
+
+
+# ------------------------------------------------------------------------------------------------
+# shared pieces
+
+
+CONTROLLERS = ("lagrange", "discretization")
+
+
+def _writable_dir(path: str) -> str:
+    """Create `path` if needed and check that files can be written there (before any long run)."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".jaxctc-write-test-{os.getpid()}")
+        with open(probe, "w") as fh:
+            fh.write("")
+        os.unlink(probe)
+    except OSError as e:
+        raise OSError(f"output folder {path!r} is not writable: {e.strerror or e}") from None
+    return path
+
+
+def _add_run_options(p: argparse.ArgumentParser, *, tasks: int, horizon: Optional[float], dt: float, substeps: int,
+                     out: str, keep: int) -> None:
+    p.add_argument("--tasks", type=_positive_int, default=tasks, help=f"number of sampled tasks (default {tasks})")
+    p.add_argument("--seed", type=int, default=0, help="seed of the task sampler (default 0)")
+    p.add_argument("--out", default=out, help=f"output folder (default {out})")
+    p.add_argument("--horizon", type=_positive_float, default=horizon,
+                   help="simulated time in s (default: " + ("the model's t_final" if horizon is None else f"{horizon}") + ")")
+    p.add_argument("--dt", type=_positive_float, default=dt, help=f"control sample time in s (default {dt})")
+    p.add_argument("--substeps", type=_positive_int, default=substeps,
+                   help=f"plant RK4 steps per sample (default {substeps})")
+    p.add_argument("--chunk-size", type=_positive_int, default=None, help="tasks per jitted call (default 64)")
+    p.add_argument("--target-radius", type=_nonneg_float, default=0.1,
+                   help="radius of the random targets around the default target (default 0.1)")
+    p.add_argument("--param-spread", type=_nonneg_float, default=0.1,
+                   help="plant masses/inertias scaled by U[1-s, 1+s] (default 0.1)")
+    p.add_argument("--disturbance", type=_nonneg_float, default=0.2,
+                   help="std of the random generalised disturbance force, held per sample (default 0.2)")
+    p.add_argument("--noise", type=_nonneg_float, default=0.0, help="std of measurement noise on q, qd (default 0)")
+    p.add_argument("--settle-tol", type=_positive_float, default=0.01,
+                   help="settling threshold on |servo error| (default 0.01, task units)")
+    p.add_argument("--keep", type=_nonneg_int, default=keep, help=f"tasks whose trajectories are stored (default {keep})")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT/checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-plots", action="store_true", help="write no PNG plots")
+    p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (several hosts)")
+
+
+def _run_batch(args, *, model_name: str, controller_name: str, task_form: Optional[str] = None) -> int:
+    out = _writable_dir(args.out)
+    if args.param_spread >= 1:
+        raise ValueError(f"--param-spread must be < 1, got {args.param_spread}")
+    import jax
+
+    if args.distributed:
+        jax.distributed.initialize()
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxctc
+    import jaxctc.models
+    from .ctc import DiscretizationCTC, LagrangeCTC
+    from .evaluate import evaluate
+    from .simulate import Plant
+    from .tasks import TaskSet
+
+    ex = jaxctc.models.get(model_name)
+    servo = ex.servo
+    if task_form is not None:
+        if task_form not in ex.tasks:
+            raise ValueError(f"model {model_name!r} has no task {task_form!r}; tasks: {list(ex.tasks)}")
+        servo = ex.tasks[task_form]
+    horizon = ex.t_final if args.horizon is None else args.horizon
+    n_steps = int(round(horizon / args.dt))
+    if n_steps < 2:
+        raise ValueError(f"--horizon {horizon} with --dt {args.dt} gives fewer than 2 samples")
+    ts = jnp.arange(n_steps + 1) * args.dt
+    t0 = time.perf_counter()
+    tasks = TaskSet.sample(ex, args.tasks, args.seed, servo=servo, target_radius=args.target_radius,
+                           param_spread=args.param_spread)
+    if controller_name == "lagrange":
+        controller = LagrangeCTC(ex.model, servo)
+    elif controller_name == "discretization":
+        controller = DiscretizationCTC(ex.model, servo, dt=args.dt)
+    else:
+        raise ValueError(f"unknown controller {controller_name!r}; choose from {list(CONTROLLERS)}")
+    keep = list(range(min(args.keep, args.tasks)))
+    result = evaluate(
+        Plant(ex.model), controller, tasks, ts, substeps=args.substeps, disturbance_std=args.disturbance,
+        noise_std=args.noise, chunk_size=args.chunk_size, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
+        checkpoint=os.path.join(out, "checkpoint"), resume=args.resume,
+        metadata=dict(model=ex.name, task=_task_name(ex, servo), seed=args.seed, command=" ".join(sys.argv[1:]) or None,
+                      input_names=list(ex.model.name_of("u", ex.dims.l))),
+    )
+    wall = time.perf_counter() - t0
+    if jax.process_index() != 0:
+        return 0
+    path = result.save(os.path.join(out, "result.npz"))
+    print(result.summary())
+    print(f"wall time {wall:.1f} s for {len(result)} tasks ({result.meta['devices']} device(s), "
+          f"chunk {result.meta['chunk_size']})")
+    print(f"result: {path}")
+    if not args.no_plots:
+        for p in _plots(result, out):
+            print(f"plot:   {p}")
+    return 0
+
+
+def _task_name(ex, servo) -> str:
+    for k, v in ex.tasks.items():
+        if v is servo:
+            return k
+    return "custom"
+
+
+def _plots(result, out: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    paths = []
+    ok = result.ok
+    fig, ax = plt.subplots(figsize=(6, 4))
+    v = result["servo_rms"][ok]
+    if v.size:
+        ax.hist(v, bins=min(40, max(5, v.size // 5)), color="C0")
+    ax.set_xlabel("RMS servo error |sigma| (task units)")
+    ax.set_ylabel("tasks")
+    ax.set_title(f"{result.meta.get('model')} / {result.meta['controller']['name']}: {int(ok.sum())} of {len(result)} ok")
+    fig.tight_layout()
+    paths.append(os.path.join(out, "servo_rms_hist.png"))
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    if result.kept.size:
+        fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+        for j, task in enumerate(result.kept):
+            r = result.trajectory(int(task))
+            axes[0].semilogy(r.t, np.maximum(np.linalg.norm(r.servo_error, axis=-1), 1e-16), label=f"task {task}")
+            axes[1].plot(r.t, r.u[:, 0], color=f"C{j % 10}")
+        axes[0].axhline(result.meta["settle_tol"], color="k", ls=":", lw=0.8)
+        axes[0].set_ylabel("|servo error|")
+        axes[0].legend(fontsize=7)
+        names = result.meta.get("input_names") or ["u0"]
+        axes[1].set_ylabel(f"input {names[0]}")
+        axes[1].set_xlabel("t (s)")
+        fig.tight_layout()
+        paths.append(os.path.join(out, "servo_error_kept.png"))
+        fig.savefig(paths[-1], dpi=100)
+        plt.close(fig)
+    return paths
+
+
+# ------------------------------------------------------------------------------------------------
+# subcommands
+
+
+def _demo_args(p):
+    _add_run_options(p, tasks=256, horizon=3.5, dt=0.005, substeps=2, out="jaxctc-out", keep=4)
+
+
+def _demo_run(args) -> int:
+    """Crane of the source text (Fig. 3.1) under LagrangeCTC, with a mismatched, disturbed plant."""
+    return _run_batch(args, model_name="crane", controller_name="lagrange")
+
+
+def _evaluate_args(p):
+    p.add_argument("--model", required=True, help="example model (see 'jaxctc models')")
+    p.add_argument("--controller", default="lagrange", choices=CONTROLLERS, help="controller (default lagrange)")
+    p.add_argument("--task", default=None, help="task form of the model (default: its default task)")
+    _add_run_options(p, tasks=64, horizon=None, dt=0.005, substeps=1, out="jaxctc-out", keep=2)
+
+
+def _evaluate_run(args) -> int:
+    import jaxctc.models
+
+    if args.model not in jaxctc.models.available():
+        raise ValueError(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
+    return _run_batch(args, model_name=args.model, controller_name=args.controller, task_form=args.task)
+
+
+def _models_args(p):
+    pass
+
+
+def _models_run(args) -> int:
+    import jaxctc.models
+
+    head = f"{'model':<15}{'n':>3}{'m':>3}{'l':>3}{'DoF':>5}  {'actuation':<15}{'t_final':>8}  default task (other forms)"
+    print(head)
+    print("-" * len(head))
+    for name in jaxctc.models.available():
+        ex = jaxctc.models.get(name)
+        d = ex.dims
+        act = "underactuated" if d.underactuated else ("fully actuated" if d.dof == d.l else "overactuated")
+        default = _task_name(ex, ex.servo)
+        others = [k for k in ex.tasks if k != default]
+        print(f"{name:<15}{d.n:>3}{d.m:>3}{d.l:>3}{d.dof:>5}  {act:<15}{ex.t_final:>8.2f}  {default}"
+              + (f" ({', '.join(others)})" if others else ""))
+    return 0
+
+
+class Subcommand(NamedTuple):
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+#: name -> Subcommand.  Add a subcommand (e.g. "tune") with one line here.
+SUBCOMMANDS: dict[str, Subcommand] = {
+    "demo": Subcommand("evaluate a few hundred crane tasks (Fig. 3.1) under LagrangeCTC; summary, plots",
+                       _demo_args, _demo_run),
+    "evaluate": Subcommand("evaluate sampled tasks of an example model under a controller", _evaluate_args,
+                           _evaluate_run),
+    "models": Subcommand("list the example models with their sizes and tasks", _models_args, _models_run),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser with one subparser per entry of `SUBCOMMANDS`."""
+    parser = _Parser(prog="jaxctc", description="Computed torque control in redundant coordinates: batch tools.")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"jaxctc {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, cmd in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point of the `jaxctc` command (``[project.scripts]``); returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    prog = f"jaxctc {args.command}"
+    try:
+        from .status import SolverError
+
+        errors = (ValueError, TypeError, OSError, KeyError, SolverError)
+    except Exception:  # pragma: no cover
+        errors = (ValueError, TypeError, OSError, KeyError)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        out = getattr(args, "out", None)
+        hint = f"; finished chunks are kept in {os.path.join(out, 'checkpoint')}, rerun with --resume" if out else ""
+        sys.stderr.write(f"{prog}: interrupted{hint}\n")
+        return 130
+    except errors as e:
+        msg = " ".join(str(e).split()) or type(e).__name__
+        sys.stderr.write(f"{prog}: error: {msg}\n")
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

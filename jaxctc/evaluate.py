@@ -1,0 +1,609 @@
+"""Batch evaluation of task sets: jit + vmap of `closed_loop`, chunked, sharded (DESIGN section 5).
+
+`evaluate(plant, controller, tasks, ts)` runs one closed loop (`jaxctc.closed_loop`) per task of
+a `TaskSet` and keeps per-task metrics only (plus, on request, the full trajectories of a few
+tasks), so memory stays bounded at any batch size:
+
+- the tasks are cut into chunks of `chunk_size` (a multiple of the device count); the last chunk
+  is padded with copies of its first task, so the jitted chunk function is traced and compiled
+  once per configuration (the padding rows are dropped);
+- each chunk's task axis is sharded over all devices (`jax.sharding.Mesh` with one axis "tasks",
+  `NamedSharding(mesh, PartitionSpec("tasks"))`); plant and controller are replicated.  Nothing
+  is ever reduced across tasks, so a task that diverges, hits a singular matrix or goes
+  non-finite is flagged in its own `status` and leaves every other task's result bitwise
+  unchanged (vmap semantics);
+- with `checkpoint=DIR` every finished chunk is written to DIR atomically; `resume=True` skips
+  the chunks already there, so an interrupted evaluation continues where it stopped and gives
+  the same result as an uninterrupted one.
+
+Several hosts
+-------------
+Start one process per host with the same command line and the same arguments, and call
+``jax.distributed.initialize()`` before anything else touches JAX (on SLURM / Cloud TPU it finds
+the coordinator by itself; elsewhere pass
+``jax.distributed.initialize(coordinator_address="host0:1234", num_processes=P, process_id=i)``,
+or set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID and use
+``jaxctc evaluate --distributed ...``).  `jax.devices()` then lists the devices of every host;
+`evaluate` shards each chunk over all of them (each process builds only its own shards with
+`jax.make_array_from_callback`, from the same TaskSet, which every process samples from the same
+seed) and gathers the per-task metrics on every process (`process_allgather`).  Only process 0
+writes result and checkpoint files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import json
+import math
+import os
+import tempfile
+from typing import Any, Callable, Mapping, Optional, Sequence, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .model import Model
+from .simulate import Plant, Rollout, closed_loop
+from .status import SolverError, Status
+from .tasks import TaskSet
+
+__all__ = ["evaluate", "BatchResult", "load", "METRICS", "configure", "DEFAULT_SETTLE_TOL"]
+
+Array = jax.Array
+
+#: Default settling threshold on |servo error| (2-norm over the l servo-constraints, in the
+#: task's units, e.g. metres).
+DEFAULT_SETTLE_TOL = 1e-3
+
+FORMAT_VERSION = 1
+
+
+# ------------------------------------------------------------------------------------------------
+# Metrics: functions of one task's Rollout (unbatched), computed inside the jitted chunk.
+
+
+def _servo_norm(r: Rollout) -> Array:
+    return jnp.sqrt(jnp.sum(r.servo_error**2, axis=-1))
+
+
+def _rms(r, tol):
+    return jnp.sqrt(jnp.mean(jnp.sum(r.servo_error**2, axis=-1)))
+
+
+def _rms_components(r, tol):
+    return jnp.sqrt(jnp.mean(r.servo_error**2, axis=0))
+
+
+def _max(r, tol):
+    return jnp.max(_servo_norm(r))
+
+
+def _final(r, tol):
+    return _servo_norm(r)[-1]
+
+
+def _constraint_max(r, tol):
+    ce = r.constraint_error
+    return jnp.max(jnp.abs(ce)) if ce.shape[-1] > 0 else jnp.zeros((), r.q.dtype)
+
+
+def _u_peak(r, tol):
+    return jnp.max(jnp.abs(r.u), axis=0)
+
+
+def _settling(r, tol):
+    """First time after which |servo error| stays below tol (inf if it never does)."""
+    above = ~(_servo_norm(r) < tol)  # NaN counts as above
+    N = above.shape[0]
+    idx = jnp.arange(N)
+    last_above = jnp.max(jnp.where(above, idx, -1))
+    k = last_above + 1
+    return jnp.where(k < N, r.t[jnp.minimum(k, N - 1)], jnp.inf)
+
+
+def _status(r, tol):
+    return jnp.max(r.status).astype(jnp.int32)
+
+
+def _first_failure(r, tol):
+    bad = r.status != 0
+    return jnp.where(jnp.any(bad), jnp.argmax(bad), -1).astype(jnp.int32)
+
+
+#: Built-in per-task metrics: name -> (function of (rollout, settle_tol), description).
+METRICS: dict[str, tuple[Callable, str]] = {
+    "servo_rms": (_rms, "RMS over time of the servo error 2-norm |sigma(q, t)|"),
+    "servo_rms_components": (_rms_components, "RMS over time of each servo-constraint, (l,)"),
+    "servo_max": (_max, "max over time of |sigma(q, t)|"),
+    "servo_final": (_final, "|sigma(q, t)| at the last sample"),
+    "constraint_max": (_constraint_max, "max over time and constraints of |phi(q, t)| of the plant"),
+    "u_peak": (_u_peak, "max over time of |u_i| per input, (l,)"),
+    "settling_time": (_settling, "first time after which |sigma| stays below settle_tol (inf: never)"),
+    "status": (_status, "worst step status (jaxctc.Status code, 0 = success)"),
+    "first_failure": (_first_failure, "index of the first failing step (-1: none)"),
+}
+_ALWAYS = ("status", "first_failure")
+
+_TRACES = {"chunk": 0}  # number of times the chunk function was traced (a test hook)
+
+
+def trace_count() -> int:
+    """How many times the jitted chunk function has been traced in this process."""
+    return _TRACES["chunk"]
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def configure(plant: Plant, controller, servo_params=None, plant_params=None):
+    """The plant and controller of one task: plant params and the controller's servo params set.
+
+    Arguments:
+        plant: `Plant`; controller: a controller with a `servo` field (LagrangeCTC,
+            DiscretizationCTC, ...).
+        servo_params, plant_params: the task's `ServoConstraint.params` and plant `Model.params`
+            (None keeps the existing ones).
+    Returns:
+        (plant, controller).
+    """
+    if plant_params is not None:
+        plant = dataclasses.replace(plant, model=plant.model.replace(params=plant_params))
+    if servo_params is not None:
+        controller = dataclasses.replace(controller, servo=controller.servo.replace(params=servo_params))
+    return plant, controller
+
+
+def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, disturbance, disturbance_std,
+           noise_std, metrics, settle_tol, sharding):
+    """Metrics of every task of a chunk, and the full Rollouts of the rows `slots` (K,)."""
+    _TRACES["chunk"] += 1
+    d_std = np.asarray(disturbance_std, np.float64) if isinstance(disturbance_std, tuple) else disturbance_std
+    n_std = np.asarray(noise_std, np.float64) if isinstance(noise_std, tuple) else noise_std
+
+    def one(q0, qd0, sp, pp, key):
+        pl, ct = configure(plant, controller, sp, pp)
+        roll = closed_loop(pl, ct, q0, qd0, ts, substeps=substeps, disturbance=disturbance,
+                           disturbance_std=d_std, noise_std=n_std, key=key)
+        return {name: fn(roll, settle_tol) for name, fn in metrics}, roll
+
+    out, rolls = jax.vmap(one)(q0, qd0, sp, pp, keys)
+    if sharding is not None:
+        out = jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, sharding), out)
+    kept = jax.tree_util.tree_map(lambda x: jnp.take(x, slots, axis=0), rolls)
+    return out, kept
+
+
+_chunk_jit = jax.jit(
+    _chunk,
+    static_argnames=("substeps", "disturbance", "disturbance_std", "noise_std", "metrics", "settle_tol", "sharding"),
+)
+
+
+def _hashable(x):
+    if x is None:
+        return 0.0
+    a = np.asarray(x, dtype=np.float64)
+    return float(a) if a.ndim == 0 else tuple(a.ravel().tolist())
+
+
+def _to_host(x) -> np.ndarray:
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def _put(x: np.ndarray, sharding):
+    """A global array sharded along its first axis, built from the (identical) host copy."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+@dataclasses.dataclass
+class BatchResult:
+    """Per-task metrics of a batch evaluation (and the trajectories of a few kept tasks).
+
+    Fields:
+        metrics: {name: (B, ...) numpy array}, see `jaxctc.evaluate.METRICS` (always "status"
+            and "first_failure").
+        ts: (N,) control sample times.
+        kept: indices (K,) of the tasks whose full trajectories are stored.
+        trajectories: {Rollout field: (K, N, ...)} for the kept tasks (empty if none).
+        meta: JSON-able metadata (jaxctc version, model, controller and gains, seed, ts, date,
+            chunk size, devices, ...).
+    """
+
+    metrics: dict
+    ts: np.ndarray
+    kept: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0,), np.int64))
+    trajectories: dict = dataclasses.field(default_factory=dict)
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.metrics["status"].shape[0])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.metrics[name]
+
+    @property
+    def status(self) -> np.ndarray:
+        """(B,) worst step status per task (`jaxctc.Status` codes)."""
+        return self.metrics["status"]
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(B,) bool: tasks whose every step succeeded."""
+        return self.metrics["status"] == 0
+
+    def status_counts(self) -> dict[str, int]:
+        """{status name: number of tasks} for the statuses that occur."""
+        s = self.status
+        return {Status(int(c)).name: int(np.sum(s == c)) for c in np.unique(s)}
+
+    def trajectory(self, task: int) -> Rollout:
+        """The stored `Rollout` of a kept task (by its task index)."""
+        where = np.flatnonzero(self.kept == task)
+        if where.size == 0:
+            raise KeyError(f"BatchResult: task {task} was not kept; kept tasks: {self.kept.tolist()} "
+                           "(pass keep=[...] to jaxctc.evaluate)")
+        j = int(where[0])
+        return Rollout(**{f.name: self.trajectories[f.name][j] for f in dataclasses.fields(Rollout)})
+
+    def summary(self) -> str:
+        """A text table: status counts, quantiles of the error metrics, peak inputs."""
+        lines = [f"{len(self)} tasks, {self.meta.get('model', '?')} / {self.meta.get('controller', {}).get('name', '?')}"]
+        lines.append("status: " + ", ".join(f"{k} {v}" for k, v in self.status_counts().items()))
+        ok = self.ok
+        qs = (0.0, 0.5, 0.9, 0.99, 1.0)
+        head = f"{'metric (ok tasks)':<24}" + "".join(f"{'q' + format(q, 'g'):>12}" for q in qs)
+        lines += [head, "-" * len(head)]
+        for name in ("servo_rms", "servo_max", "servo_final", "constraint_max", "settling_time"):
+            if name not in self.metrics:
+                continue
+            v = np.asarray(self.metrics[name], np.float64)[ok]
+            row = "".join(f"{x:>12.3e}" for x in np.quantile(v, qs, method="nearest")) if v.size else "   (no successful task)"
+            lines.append(f"{name:<24}{row}")
+        if "u_peak" in self.metrics and ok.any():
+            up = np.asarray(self.metrics["u_peak"])[ok]
+            names = self.meta.get("input_names") or [f"u{i}" for i in range(up.shape[1])]
+            for i, nm in enumerate(names):
+                row = "".join(f"{x:>12.3e}" for x in np.quantile(up[:, i], qs, method="nearest"))
+                lines.append(f"{'|' + nm + '| peak':<24}{row}")
+        return "\n".join(lines)
+
+    # --- files ------------------------------------------------------------------------------------
+    def _arrays(self) -> dict[str, np.ndarray]:
+        arrays = {f"metric/{k}": np.asarray(v) for k, v in self.metrics.items()}
+        arrays["ts"] = np.asarray(self.ts)
+        arrays["kept"] = np.asarray(self.kept, np.int64)
+        arrays.update({f"trajectory/{k}": np.asarray(v) for k, v in self.trajectories.items()})
+        return arrays
+
+    def save(self, path: Union[str, os.PathLike]) -> str:
+        """Write the result to `path` (an .npz: arrays plus the JSON metadata), atomically.
+
+        The file is written to a temporary file in the same folder and moved into place with
+        `os.replace`, so a reader (or a kill) never sees a half-written file.  Load with
+        `jaxctc.load`.  Returns the path written.
+        """
+        path = os.fspath(path)
+        if not path.endswith(".npz"):
+            path += ".npz"
+        arrays = self._arrays()
+        arrays["meta.json"] = np.asarray(json.dumps(self.meta, sort_keys=True, default=_json_default))
+        _atomic_savez(path, arrays)
+        return path
+
+
+def _json_default(x):
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, tuple):
+        return list(x)
+    return repr(x)
+
+
+def _atomic_savez(path: str, arrays: Mapping[str, np.ndarray]) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load(path: Union[str, os.PathLike]) -> BatchResult:
+    """Read a `BatchResult` written by `BatchResult.save`.
+
+    Raises:
+        OSError: missing or unreadable file; ValueError: not a jaxctc result file.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path) and os.path.exists(path + ".npz"):
+        path += ".npz"
+    with np.load(path, allow_pickle=False) as z:
+        if "meta.json" not in z.files:
+            raise ValueError(f"jaxctc.load: {path} is not a jaxctc result file (no 'meta.json' entry)")
+        meta = json.loads(str(z["meta.json"]))
+        metrics = {k[len("metric/"):]: z[k] for k in z.files if k.startswith("metric/")}
+        traj = {k[len("trajectory/"):]: z[k] for k in z.files if k.startswith("trajectory/")}
+        return BatchResult(metrics=metrics, ts=z["ts"], kept=z["kept"], trajectories=traj, meta=meta)
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def _controller_meta(controller) -> dict:
+    out = {"name": type(controller).__name__}
+    if dataclasses.is_dataclass(controller):
+        for f in dataclasses.fields(controller):
+            v = getattr(controller, f.name)
+            if isinstance(v, (int, float, np.ndarray, jax.Array)) and not isinstance(v, bool):
+                a = np.asarray(v)
+                if a.size <= 64 and np.issubdtype(a.dtype, np.number):
+                    out[f.name] = a.tolist()
+    return out
+
+
+def _fingerprint(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        for leaf in jax.tree_util.tree_leaves(p):
+            a = np.asarray(leaf)
+            h.update(str((a.dtype.str, a.shape)).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def evaluate(
+    plant: Union[Plant, Model],
+    controller: Any,
+    tasks: TaskSet,
+    ts: Array,
+    *,
+    substeps: int = 1,
+    disturbance: Callable | None = None,
+    disturbance_std: float = 0.0,
+    noise_std: float = 0.0,
+    chunk_size: Optional[int] = None,
+    metrics: Optional[Sequence[str]] = None,
+    settle_tol: float = DEFAULT_SETTLE_TOL,
+    keep: Optional[Sequence[int]] = None,
+    progress: bool = True,
+    devices: Optional[Sequence[Any]] = None,
+    checkpoint: Union[str, os.PathLike, None] = None,
+    resume: bool = False,
+    on_chunk: Optional[Callable[[int, int], None]] = None,
+    metadata: Optional[Mapping[str, Any]] = None,
+    throw: bool = False,
+) -> BatchResult:
+    """Run `closed_loop` for every task of `tasks` (jit + vmap, chunked, sharded); keep metrics.
+
+    Task i runs the closed loop of DESIGN section 5 with the plant params `tasks.plant_params[i]`,
+    the controller's servo-constraint (3.3) with params `tasks.servo_params[i]`, the initial state
+    (tasks.q0[i], tasks.qd0[i]) and the disturbance / noise key `tasks.keys[i]`.
+
+    Arguments:
+        plant: the `Plant` (or a `Model`); its params are replaced per task (if the TaskSet has them).
+        controller: `LagrangeCTC`, `DiscretizationCTC` or any controller with a `servo` field.
+        tasks: the `TaskSet` (B tasks).
+        ts: (N,) control sample times.
+        substeps, disturbance, disturbance_std, noise_std: as in `closed_loop` (the random ones
+            need `tasks.keys`).
+        chunk_size: tasks per jitted call (rounded up to a multiple of the device count);
+            default min(B, 64) rounded.  Memory is O(chunk_size * N), independent of B.
+        metrics: names of the `METRICS` to compute (default all; "status" and "first_failure"
+            are always included).
+        settle_tol: threshold on |sigma| of the "settling_time" metric.
+        keep: task indices whose full `Rollout`s are stored (gathered inside the same jitted chunk
+            call that computes the metrics, so they are exactly the runs the metrics describe;
+            the number of kept tasks per chunk is a static shape: changing it retraces).
+        progress: show a tqdm progress bar (tasks done).
+        devices: devices to shard the task axis over (default `jax.devices()`: all devices of
+            all processes).
+        checkpoint: a folder: every finished chunk is written there atomically
+            (chunk_00000.npz, ...) with a manifest fingerprinting the evaluation.
+        resume: with `checkpoint`, reuse the finished chunks found there (they must belong to the
+            same evaluation: same tasks, ts, plant, controller and options, else ValueError).
+        on_chunk: called as on_chunk(chunk_index, n_chunks) after each chunk is finished (and
+            checkpointed); an exception raised there stops the evaluation (the checkpoint stays).
+        metadata: extra JSON-able entries for `BatchResult.meta` (e.g. {"model": "crane"}).
+        throw: raise `SolverError` if any task failed (after the whole batch ran).
+
+    Returns:
+        `BatchResult` (metrics (B, ...) per task, status per task, kept trajectories, metadata).
+    """
+    if isinstance(plant, Model):
+        plant = Plant(plant)
+    if not isinstance(plant, Plant):
+        raise TypeError(f"evaluate: argument 'plant' must be a jaxctc.Plant or Model, got {type(plant).__name__}")
+    if not isinstance(tasks, TaskSet):
+        raise TypeError(f"evaluate: argument 'tasks' must be a jaxctc.TaskSet, got {type(tasks).__name__}")
+    if not hasattr(controller, "servo"):
+        raise TypeError(f"evaluate: the controller needs a 'servo' field (the task), got {type(controller).__name__}")
+    B = len(tasks)
+    if B == 0:
+        raise ValueError("evaluate: the TaskSet is empty")
+    ts_host = np.asarray(ts, dtype=np.float64)
+    if ts_host.ndim != 1 or ts_host.shape[0] < 2 or not np.all(np.diff(ts_host) > 0):
+        raise ValueError(f"evaluate: 'ts' must be a strictly increasing 1-D grid of at least 2 times, got shape {ts_host.shape}")
+    names = list(METRICS) if metrics is None else list(metrics)
+    bad = [m for m in names if m not in METRICS]
+    if bad:
+        raise ValueError(f"evaluate: unknown metric(s) {bad}; available: {list(METRICS)}")
+    for m in _ALWAYS:
+        if m not in names:
+            names.append(m)
+    metric_fns = tuple((m, METRICS[m][0]) for m in names)
+    random = not (np.all(np.asarray(disturbance_std) == 0) and np.all(np.asarray(noise_std) == 0))
+    if random and tasks.keys is None:
+        raise ValueError("evaluate: a nonzero 'disturbance_std' or 'noise_std' needs per-task keys (TaskSet.keys)")
+    if int(substeps) < 1:
+        raise ValueError(f"evaluate: 'substeps' must be a positive integer, got {substeps}")
+    keep_idx = np.zeros((0,), np.int64) if keep is None else np.asarray(sorted(set(int(k) for k in keep)), np.int64)
+    if keep_idx.size and (keep_idx.min() < 0 or keep_idx.max() >= B):
+        raise ValueError(f"evaluate: 'keep' indices must be in [0, {B}), got {keep_idx.tolist()}")
+
+    devices = list(jax.devices() if devices is None else devices)
+    D = len(devices)
+    if chunk_size is None:
+        chunk_size = min(B, 64)
+    if int(chunk_size) < 1:
+        raise ValueError(f"evaluate: 'chunk_size' must be a positive integer, got {chunk_size}")
+    chunk = int(math.ceil(int(chunk_size) / D) * D)
+    n_chunks = int(math.ceil(B / chunk))
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("tasks",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("tasks"))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+    host = tasks.to_numpy()
+    if not random:
+        host = host.replace(keys=None)
+    static = dict(substeps=int(substeps), disturbance=disturbance,
+                  disturbance_std=_hashable(disturbance_std) if random else 0.0,
+                  noise_std=_hashable(noise_std) if random else 0.0,
+                  settle_tol=float(settle_tol))
+    ts_dev = jax.device_put(jnp.asarray(ts_host), replicated)
+    plant_dev = jax.device_put(plant, replicated)
+    ctrl_dev = jax.device_put(controller, replicated)
+    is_main = jax.process_index() == 0
+
+    fingerprint = _fingerprint(host.q0, host.qd0, host.servo_params, host.plant_params, host.keys, ts_host,
+                               plant, controller, np.asarray([chunk]), keep_idx,
+                               np.frombuffer(json.dumps([names, repr(static), type(controller).__name__,
+                                                         B]).encode(), np.uint8))
+
+    done: dict[int, dict[str, np.ndarray]] = {}
+    ckdir = None
+    if checkpoint is not None:
+        ckdir = os.fspath(checkpoint)
+        os.makedirs(ckdir, exist_ok=True)
+        manifest = os.path.join(ckdir, "manifest.json")
+        if resume and os.path.exists(manifest):
+            with open(manifest) as fh:
+                old = json.load(fh)
+            if old.get("fingerprint") != fingerprint:
+                raise ValueError(
+                    f"evaluate: the checkpoint in {ckdir} belongs to a different evaluation (other tasks, "
+                    "grid, plant, controller or options); use another folder or resume=False to start over"
+                )
+            for i in range(n_chunks):
+                f = os.path.join(ckdir, f"chunk_{i:05d}.npz")
+                if os.path.exists(f):
+                    with np.load(f, allow_pickle=False) as z:
+                        done[i] = {k: z[k] for k in z.files}
+        elif is_main:
+            for f in os.listdir(ckdir):
+                if f.startswith("chunk_") and f.endswith(".npz"):
+                    os.unlink(os.path.join(ckdir, f))
+            _atomic_write_text(manifest, json.dumps(dict(fingerprint=fingerprint, tasks=B, chunk_size=chunk,
+                                                         chunks=n_chunks, format=FORMAT_VERSION)))
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=B, unit="task", desc="evaluate", disable=not progress or not is_main, leave=False)
+    bar.update(sum(min(chunk, B - i * chunk) for i in done))
+    chunk_of_kept = keep_idx // chunk
+    n_slots = int(np.bincount(chunk_of_kept).max()) if keep_idx.size else 0
+    kept_rows: dict[int, dict] = {}
+    try:
+        for i in range(n_chunks):
+            if i in done:
+                continue
+            lo, hi = i * chunk, min((i + 1) * chunk, B)
+            idx = np.arange(lo, lo + chunk)
+            idx[idx >= hi] = lo  # pad with the chunk's first task: same shapes, one trace
+            part = host[idx]
+            args = [jax.tree_util.tree_map(lambda x: _put(x, sharding), leaf)
+                    for leaf in (part.q0, part.qd0, part.servo_params, part.plant_params, part.keys)]
+            mine = keep_idx[chunk_of_kept == i] - lo
+            slots = np.zeros((n_slots,), np.int32)
+            slots[: mine.size] = mine
+            out, rolls = _chunk_jit(plant_dev, ctrl_dev, ts_dev, *args, jax.device_put(jnp.asarray(slots), replicated),
+                                    metrics=metric_fns, sharding=sharding, **static)
+            res = {k: _to_host(v)[: hi - lo] for k, v in out.items()}
+            for f in dataclasses.fields(Rollout):
+                res[f"traj/{f.name}"] = _to_host(getattr(rolls, f.name))[: mine.size]
+            res["traj_index"] = (mine + lo).astype(np.int64)
+            done[i] = res
+            if ckdir is not None and is_main:
+                _atomic_savez(os.path.join(ckdir, f"chunk_{i:05d}.npz"), res)
+            bar.update(hi - lo)
+            if on_chunk is not None:
+                on_chunk(i, n_chunks)
+    finally:
+        bar.close()
+
+    result_metrics = {k: np.concatenate([done[i][k] for i in range(n_chunks)], axis=0) for k, _ in metric_fns}
+    trajectories = {}
+    if keep_idx.size:
+        for i in range(n_chunks):
+            if "traj_index" not in done[i]:
+                raise ValueError(f"evaluate: checkpoint chunk {i} holds no trajectories (written by another version)")
+            for j, task in enumerate(done[i]["traj_index"]):
+                kept_rows[int(task)] = {f.name: done[i][f"traj/{f.name}"][j] for f in dataclasses.fields(Rollout)}
+        trajectories = {f.name: np.stack([kept_rows[int(t)][f.name] for t in keep_idx])
+                        for f in dataclasses.fields(Rollout)}
+
+    import jaxctc
+
+    meta = dict(
+        format=FORMAT_VERSION,
+        jaxctc_version=jaxctc.__version__,
+        jax_version=jax.__version__,
+        date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        tasks=B,
+        chunk_size=chunk,
+        chunks=n_chunks,
+        devices=D,
+        processes=jax.process_count(),
+        platform=devices[0].platform,
+        controller=_controller_meta(controller),
+        plant=dict(alpha=_hashable(plant.alpha), beta=_hashable(plant.beta), method=plant.method),
+        ts=dict(t0=float(ts_host[0]), t_final=float(ts_host[-1]), samples=int(ts_host.shape[0]),
+                dt=float(ts_host[1] - ts_host[0])),
+        substeps=int(substeps),
+        disturbance_std=_hashable(disturbance_std),
+        noise_std=_hashable(noise_std),
+        deterministic_disturbance=None if disturbance is None else getattr(disturbance, "__name__", repr(disturbance)),
+        settle_tol=float(settle_tol),
+        metrics=names,
+        fingerprint=fingerprint,
+    )
+    meta.update({k: v for k, v in tasks.meta})
+    if metadata:
+        meta.update(dict(metadata))
+    meta = json.loads(json.dumps(meta, default=_json_default))
+    result = BatchResult(metrics=result_metrics, ts=ts_host, kept=keep_idx, trajectories=trajectories, meta=meta)
+    if throw and not np.all(result.ok):
+        bad = np.flatnonzero(~result.ok)
+        code = Status(int(result.status[bad[0]]))
+        raise SolverError(
+            f"evaluate: {bad.size} of {B} tasks failed; first: task {int(bad[0])} at step "
+            f"{int(result.metrics['first_failure'][bad[0]])}: {code.name} ({code.explanation})", code, (int(bad[0]),))
+    return result
+
+
+def _atomic_write_text(path: str, text: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
