@@ -1,0 +1,251 @@
+"""Issue 4: inverse dynamics (multipliers / discretization / newton), LagrangeCTC, DiscretizationCTC,
+closed loop.  Horizons are kept short and each jitted function is compiled once per module."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxctc
+from jaxctc import models
+from jaxctc.models.trolley_crane import exact_inputs
+
+
+@pytest.fixture(scope="module")
+def crane():
+    return models.get("crane")
+
+
+@pytest.fixture(scope="module")
+def invdyn():
+    """jit-compiled inverse dynamics: one trace per (method, grid length, task structure)."""
+    return {
+        m: jax.jit(lambda model, servo, ts, q0, qd0, m=m: jaxctc.inverse_dynamics(
+            model, servo, ts, q0, qd0, method=m, throw=False, substeps=2))
+        for m in ("multipliers", "discretization", "newton")
+    }
+
+
+@pytest.fixture(scope="module")
+def crane_pair(crane, invdyn):
+    """multipliers vs discretization on the default crane task over [0, 2 s] at two steps."""
+    out = {}
+    for N in (201, 401):
+        ts = jnp.linspace(0.0, 2.0, N)
+        a = invdyn["multipliers"](crane.model, crane.servo, ts, crane.q0, crane.qd0)
+        b = invdyn["discretization"](crane.model, crane.servo, ts, crane.q0, crane.qd0)
+        out[N] = (a, b)
+    return out
+
+
+def test_crane_multipliers_vs_discretization(crane_pair):
+    """The two independent formulations agree to <= 0.5 % of peak |u| at h = 5 ms, and the gap
+    shrinks (first order: backward Euler) when h is halved (measured 3.5e-3 -> 1.8e-3)."""
+    gaps = {}
+    for N, (a, b) in crane_pair.items():
+        assert int(jnp.max(a.status)) == 0 and int(jnp.max(b.status)) == 0
+        gaps[N] = float(jnp.max(jnp.abs(a.u - b.u)) / jnp.max(jnp.abs(a.u)))
+    print("crane multipliers-vs-discretization gap (rel. to peak u):", gaps)
+    assert gaps[201] < 5e-3
+    assert gaps[401] < 0.6 * gaps[201]
+
+
+def test_crane_three_task_forms_same_inputs(crane, crane_pair, invdyn):
+    """(3.16), (3.17)-(3.18) and (3.19)-(3.22) give the same u with both methods."""
+    ts = jnp.linspace(0.0, 2.0, 201)
+    ref = crane_pair[201]
+    for form in ("output", "coordinates"):
+        servo = crane.tasks[form]
+        a = invdyn["multipliers"](crane.model, servo, ts, crane.q0, crane.qd0)
+        b = invdyn["discretization"](crane.model, servo, ts, crane.q0, crane.qd0)
+        np.testing.assert_allclose(a.u, ref[0].u, atol=1e-6 * float(jnp.max(jnp.abs(ref[0].u))))
+        np.testing.assert_allclose(b.u, ref[1].u, atol=1e-6 * float(jnp.max(jnp.abs(ref[1].u))))
+
+
+def test_multipliers_realises_servo_constraint(crane_pair, crane):
+    """Along the multipliers solution the task holds: |sigma| <= 1e-8 (Baumgarte-stabilised)."""
+    a, _ = crane_pair[401]
+    sig = jax.vmap(crane.servo)(a.q, a.t)
+    assert float(jnp.max(jnp.abs(sig))) < 1e-8
+
+
+# --- closed loop on the crane ------------------------------------------------------------------
+
+K_ALPHA, K_BETA = 10.0, 25.0  # sigma'' + 10 sigma' + 25 sigma = 0: double pole at -5
+
+
+@pytest.fixture(scope="module")
+def crane_loop(crane):
+    ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo, k_alpha=K_ALPHA, k_beta=K_BETA)
+    ts = jnp.linspace(0.0, 2.0, 1001)  # 2 ms samples, ZOH
+
+    @jax.jit
+    def run(plant_model, q0, qd0):
+        return jaxctc.closed_loop(plant_model, ctrl, q0, qd0, ts, substeps=2)
+
+    return run
+
+
+def test_crane_lagrange_error_decays_like_gain_dynamics(crane, crane_loop):
+    """From a perturbed consistent start the servo error follows the closed-form solution of
+    sigma'' + K_alpha sigma' + K_beta sigma = 0, e(t) = (e0 + (e0' + 5 e0) t) exp(-5 t), to within
+    5 % of |e0| (measured 3.3 %: the deviation is the zero-order hold of u over the 2 ms sample,
+    first order in the sample time); it stays below 1e-4 after 1.5 s and the constraint error
+    below 1e-9."""
+    p = jaxctc.consistent_initial_conditions(crane.model, crane.q0 + jnp.array([0.02, 0, 0.01, 0.0, 0.01, 0.0]), crane.qd0)
+    r = crane_loop(crane.model, p.q, p.qd)
+    assert int(jnp.max(r.status)) == 0
+    lv = jaxctc.servo_levels(crane.servo, p.q, p.qd, 0.0)
+    e0, ed0 = lv.value, lv.vel
+    t = r.t[:, None]
+    expected = (e0 + (ed0 + 5.0 * e0) * t) * jnp.exp(-5.0 * t)
+    dev = float(jnp.max(jnp.abs(r.servo_error - expected)))
+    print("deviation from the gain dynamics:", dev, "of |e0| =", float(jnp.max(jnp.abs(e0))))
+    assert dev < 0.05 * float(jnp.max(jnp.abs(e0)))
+    assert float(jnp.max(jnp.abs(r.servo_error[r.t >= 1.5]))) < 1e-4
+    assert float(jnp.max(jnp.abs(r.constraint_error))) < 1e-9
+
+
+def test_crane_lagrange_parameter_mismatch(crane, crane_loop):
+    """Plant with every mass +10 %: the loop stays stable; the tracking error is reported."""
+    params = {k: (v * 1.1 if k.startswith("m_") or k.startswith("J_") else v) for k, v in crane.model.params.items()}
+    plant = crane.model.replace(params=params)
+    r = crane_loop(plant, crane.q0, crane.qd0)
+    err = float(jnp.max(jnp.abs(r.servo_error)))
+    print(f"LagrangeCTC crane, +10% masses: max |servo error| = {err:.3e}")
+    assert int(jnp.max(r.status)) == 0
+    assert err < 0.05
+    assert float(jnp.max(jnp.abs(r.servo_error[-50:]))) < 0.05
+
+
+def test_vmap_64_initial_states(crane, crane_loop):
+    """A batch of 64 perturbed initial states equals 64 separate calls (same compiled function)."""
+    key = jax.random.PRNGKey(0)
+    dq = 0.01 * jax.random.normal(key, (64, 6))
+    proj = jax.vmap(lambda d: jaxctc.consistent_initial_conditions(crane.model, crane.q0 + d, crane.qd0, throw=False))(dq)
+    batched = jax.vmap(crane_loop, in_axes=(None, 0, 0))(crane.model, proj.q, proj.qd)
+    for i in range(0, 64, 9):
+        single = crane_loop(crane.model, proj.q[i], proj.qd[i])
+        np.testing.assert_allclose(batched.q[i], single.q, rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(batched.u[i], single.u, rtol=1e-12, atol=1e-10)
+
+
+# --- tangential problem: the trolley crane (relative degree 4, exact inputs by flatness) --------
+
+
+@pytest.fixture(scope="module")
+def trolley():
+    return models.get("trolley_crane")
+
+
+@pytest.fixture(scope="module")
+def trolley_errors(trolley, invdyn):
+    """Relative error of the discretization inputs against the closed-form (flat) inputs, at 1000
+    and 2000 steps over the 6 s manoeuvre."""
+    T = float(trolley.servo.params["T"])
+    out = {}
+    for N in (1001, 2001):
+        ts = jnp.linspace(0.0, T, N)
+        tr = invdyn["discretization"](trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0)
+        assert int(jnp.max(tr.status)) == 0
+        ue = jax.vmap(lambda t: exact_inputs(t, trolley.model.params, trolley.servo.params))(ts)
+        out[N] = np.asarray(jnp.max(jnp.abs(tr.u - ue), axis=0) / jnp.max(jnp.abs(ue), axis=0))
+    return out
+
+
+def test_trolley_is_tangential(trolley, invdyn):
+    """The multipliers method reports TANGENTIAL (never a silent NaN) and throw=True names it."""
+    cp = jaxctc.coupling(trolley.model, trolley.servo, trolley.q0)
+    assert bool(cp.tangential) and int(cp.rank) == 1
+    ts = jnp.linspace(0.0, 0.1, 11)
+    tr = invdyn["multipliers"](trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0)
+    assert np.all(np.asarray(tr.status) == jaxctc.Status.TANGENTIAL)
+    with pytest.raises(jaxctc.SolverError, match="TANGENTIAL.*method='discretization'"):
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="multipliers")
+    with pytest.raises(ValueError, match="sigma_q N H is singular.*DiscretizationCTC"):
+        jaxctc.closed_loop(trolley.model, jaxctc.LagrangeCTC(trolley.model, trolley.servo), trolley.q0, trolley.qd0, ts)
+
+
+def test_trolley_discretization_matches_exact_inputs(trolley_errors):
+    """<= 1 % of peak at 1000 steps (measured: F 0.91 %, T 6e-8), and the error falls when the step
+    is halved: observed order ~1 for F (backward Euler), ~2 for the tension."""
+    e1, e2 = trolley_errors[1001], trolley_errors[2001]
+    print("trolley discretization error (rel. to peak) at 1000 / 2000 steps:", e1, e2)
+    assert np.all(e1 <= 0.01)
+    order = np.log2(e1 / e2)
+    print("observed order:", order)
+    assert order[0] > 0.8  # F, relative degree 4
+    assert order[1] > 1.5  # T, relative degree 2
+
+
+# --- cart-pole: collocated (LagrangeCTC) and non-collocated (DiscretizationCTC) ------------------
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return models.get("cartpole")
+
+
+@pytest.fixture(scope="module")
+def cartpole_runs(cartpole):
+    ts = jnp.linspace(0.0, cartpole.t_final, 1501)
+    col = jaxctc.LagrangeCTC(cartpole.model, cartpole.tasks["collocated"], k_alpha=10.0, k_beta=25.0)
+    nc = jaxctc.DiscretizationCTC(cartpole.model, cartpole.tasks["noncollocated"], dt=2e-3, kp=100.0, kd=20.0)
+
+    def run(ctrl, plant):
+        return jax.jit(lambda: jaxctc.closed_loop(plant, ctrl, cartpole.q0, cartpole.qd0, ts, substeps=2))()
+
+    mism = cartpole.model.replace(params={k: (v * 1.1 if k.startswith("m_") else v) for k, v in cartpole.model.params.items()})
+    return {"col": run(col, cartpole.model), "nc": run(nc, cartpole.model), "col_mism": run(col, mism), "nc_mism": run(nc, mism)}
+
+
+def test_cartpole_noncollocated_is_tangential(cartpole):
+    assert bool(jaxctc.coupling(cartpole.model, cartpole.tasks["noncollocated"], cartpole.q0).tangential)
+
+
+@pytest.mark.parametrize("case", ["col", "nc"])
+def test_cartpole_tracks(cartpole_runs, cartpole, case):
+    """Exact model: max |servo error| < 1e-2 m over the move, < 1e-3 m at the end (tip or cart at
+    the 0.5 m target)."""
+    r = cartpole_runs[case]
+    assert int(jnp.max(r.status)) == 0
+    assert float(jnp.max(jnp.abs(r.servo_error))) < 1e-2
+    assert float(jnp.max(jnp.abs(r.servo_error[-100:]))) < 1e-3
+    x = r.q[-1, 0] if case == "col" else r.q[-1, 2]
+    assert abs(float(x) - 0.5) < 1e-3
+
+
+@pytest.mark.parametrize("case", ["col_mism", "nc_mism"])
+def test_cartpole_mismatch_stable(cartpole_runs, case):
+    """+10 % masses in the plant: stable, bounded error (reported)."""
+    r = cartpole_runs[case]
+    err = float(jnp.max(jnp.abs(r.servo_error)))
+    print(f"cart-pole {case}: max |servo error| = {err:.3e}, final {float(jnp.abs(r.servo_error[-1, 0])):.3e}")
+    assert int(jnp.max(r.status)) == 0
+    assert err < 0.05
+    assert float(jnp.max(jnp.abs(r.q[:, 0]))) < 2.0
+
+
+# --- fully actuated Newton ---------------------------------------------------------------------
+
+
+def test_fully_actuated_newton_matches_multipliers(invdyn):
+    """planar_arm (n = m + l): method='newton' (DESIGN 4C) and the hyper-matrix method agree."""
+    arm = models.get("planar_arm")
+    ts = jnp.linspace(0.0, 1.0, 101)
+    a = invdyn["newton"](arm.model, arm.servo, ts, arm.q0, arm.qd0)
+    b = invdyn["multipliers"](arm.model, arm.servo, ts, arm.q0, arm.qd0)
+    assert int(jnp.max(a.status)) == 0 and int(jnp.max(b.status)) == 0
+    np.testing.assert_allclose(a.u, b.u, atol=1e-6 * float(jnp.max(jnp.abs(a.u))))
+    np.testing.assert_allclose(a.q, b.q, atol=1e-8)
+
+
+def test_newton_rejects_underactuated(crane):
+    with pytest.raises(ValueError, match="method='newton' needs a fully actuated model"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.linspace(0, 0.1, 3), crane.q0, crane.qd0, method="newton")
+
+
+def test_servo_count_must_match_inputs(crane):
+    bad = jaxctc.ServoConstraint(lambda q, t, p: q[:2])
+    with pytest.raises(ValueError, match="2 servo-constraints but the model has l = 4 inputs"):
+        jaxctc.inverse_dynamics(crane.model, bad, jnp.linspace(0, 0.1, 3), crane.q0, crane.qd0)
