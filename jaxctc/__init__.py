@@ -27,6 +27,8 @@ from .ctc import (  # noqa: E402
     inverse_dynamics,
 )
 
+from .tasks import TaskSet  # noqa: E402
+from .evaluate import BatchResult, evaluate, load  # noqa: E402
 from . import models, natural  # noqa: E402
 from .models import Example  # noqa: E402
 from .natural import Mechanism  # noqa: E402
@@ -34,7 +36,11 @@ from .natural import Mechanism  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
+    "BatchResult",
     "Coupling",
+    "TaskSet",
+    "evaluate",
+    "load",
     "Example",
     "Mechanism",
     "models",
