@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import checks
+from . import _small, checks
 from .dynamics import dynamics_terms
 from .kinematics import baumgarte_rhs, constraint_levels, levels, servo_levels, time_derivative
 from .model import Model, ServoConstraint, validate_servo
@@ -171,6 +171,80 @@ def ctc_accelerations(
     terms = dynamics_terms(model, q, qd, t, alpha, beta)
     sl = servo_levels(servo, q, qd, t)
     b_sigma = baumgarte_rhs(sl, k_alpha, k_beta)
+    A, S, H, M = terms.phi.jac, sl.jac, terms.H, terms.M
+    m, l = A.shape[0], H.shape[1]
+    if max(m, l) > _small.UNROLL_MAX:
+        return _ctc_accelerations_lapack(terms, sl, b_sigma)
+    # Performance path (DESIGN 6): M^-1 once (unbatched and loop-invariant for constant M), block
+    # elimination of lam with P = A M^-1 A^T (m x m), so that the l x l system left for u is
+    # exactly -(sigma_q N H) u = ..., the coupling matrix itself; tiny solves and singular values
+    # unrolled (`_small`) so they vectorise across a batch.  Same results as the LAPACK path
+    # (`_ctc_accelerations_lapack`) to round-off.
+    Minv = _m_inverse(M)
+    Minv_At, Minv_H, Minv_C = Minv @ A.T, Minv @ H, Minv @ terms.C
+    r1 = -A @ Minv_C - terms.b
+    r2 = -S @ Minv_C - b_sigma
+    if m > 0:
+        P = A @ Minv_At
+        X = _small.solve(P, jnp.concatenate([A @ Minv_H, r1[:, None]], axis=1))
+        Pinv_AMH, Pinv_r1 = X[:, :l], X[:, l]
+        NH = Minv_H - Minv_At @ Pinv_AMH
+        G = S @ NH
+        u = _small.solve(G, S @ (Minv_At @ Pinv_r1) - r2)
+        lam = Pinv_r1 + Pinv_AMH @ u
+        sP = _small.singular_values(P)
+        singular_P = ~(_min(sP) > 1e-13 * _max(sP))
+    else:
+        G = S @ Minv_H
+        u = _small.solve(G, -r2)
+        lam = jnp.zeros((0,), q.dtype)
+        singular_P = jnp.asarray(False)
+    qdd = Minv_H @ u - Minv_C - Minv_At @ lam
+    rcond, tangential = _coupling_rank(G, S, H, Minv, model.constant_mass)
+    y = jnp.concatenate([lam, u])
+    finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(qdd))
+    status = jnp.where(
+        singular_P, Status.SINGULAR,
+        jnp.where(tangential, Status.TANGENTIAL, jnp.where(finite, Status.SUCCESS, Status.NONFINITE)),
+    ).astype(jnp.int32)
+    return CTCSolution(qdd, lam, u, status, rcond)
+
+
+def _min(xs):
+    out = xs[0]
+    for x in xs[1:]:
+        out = jnp.minimum(out, x)
+    return out
+
+
+def _max(xs):
+    out = xs[0]
+    for x in xs[1:]:
+        out = jnp.maximum(out, x)
+    return out
+
+
+def _m_inverse(M):
+    """M^-1 by Cholesky (for a constant M this is unbatched under vmap and loop-invariant)."""
+    cf = jax.scipy.linalg.cho_factor(M)
+    return jax.scipy.linalg.cho_solve(cf, jnp.eye(M.shape[0], dtype=M.dtype))
+
+
+def _coupling_rank(G, S, H, Minv, constant_mass):
+    """rcond and tangential of `_coupling_from` (same scaling and thresholds), unrolled."""
+    Minv_norm = jnp.linalg.norm(Minv, 2) if constant_mass else _small.norm2(Minv)
+    scale = _small.norm2(S) * Minv_norm * jnp.linalg.norm(H, axis=0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    sv = _small.singular_values(G / scale[None, :])
+    smax = jnp.maximum(_max(sv), jnp.finfo(G.dtype).tiny)
+    rcond = _min(sv) / smax
+    rank = sum(((s > TANGENTIAL_RCOND * smax) & (s > TANGENTIAL_RCOND)).astype(jnp.int32) for s in sv)
+    tangential = ~(rank == G.shape[0]) | ~jnp.isfinite(rcond)
+    return rcond, tangential
+
+
+def _ctc_accelerations_lapack(terms, sl, b_sigma) -> CTCSolution:
+    """The general path (LAPACK solves, as originally written) for large m or l."""
     A, S, H, M = terms.phi.jac, sl.jac, terms.H, terms.M
     m = A.shape[0]
     M_solve = _m_solver(M)

@@ -14,11 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import METHODS, forward_dynamics
+from .dynamics import METHODS, dynamics_terms, forward_dynamics
 from .kinematics import constraint_levels
 from .model import Model
 from .status import Status, raise_on_failure
-from . import checks
+from . import _small, checks
 
 __all__ = [
     "Trajectory",
@@ -159,19 +159,54 @@ def rk4_step(
             (a disturbance), i.e. M q'' + C + phi_q^T lam = H u + f.
     """
     u_of = u if callable(u) else (lambda _t: u)
+    qn, qdn, _ = _rk4(model, _plant_minv(model, q, method), q, qd, t, dt, u_of, alpha, beta, method, force)
+    return qn, qdn
+
+
+def _plant_minv(model: Model, q: Array, method: str):
+    """M^-1 for the Schur-complement plant path (constant M, small m), else None (DESIGN 6)."""
+    if method not in ("hypermatrix", "multipliers") or not model.constant_mass:
+        return None
+    m = jax.eval_shape(lambda q_: model.phi(q_, jnp.zeros((), q_.dtype)), q).shape[0]
+    if m == 0 or m > _small.UNROLL_MAX:
+        return None
+    M = model.M(q)
+    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), jnp.eye(M.shape[0], dtype=M.dtype))
+
+
+def _plant_accel(model, Minv, q, qd, t, u, alpha, beta, method, f_ext):
+    """(q'', lam) of the stabilised plant (3.28).  With Minv (constant M): the Schur complement
+    P = A M^-1 A^T, lam = P^-1 (A M^-1 f - b), q'' = M^-1 (f - A^T lam), unrolled for small m;
+    otherwise `forward_dynamics`."""
+    if Minv is None:
+        return forward_dynamics(model, q, qd, t, u, alpha=alpha, beta=beta, method=method, f_ext=f_ext)
+    u = jnp.asarray(u, q.dtype)
+    terms = dynamics_terms(model, q, qd, t, alpha, beta)
+    f = terms.H @ u - terms.C
+    if f_ext is not None:
+        f = f + f_ext
+    A = terms.phi.jac
+    Minv_f = Minv @ f
+    Minv_At = Minv @ A.T
+    lam = _small.solve(A @ Minv_At, A @ Minv_f - terms.b)
+    return Minv_f - Minv_At @ lam, lam
+
+
+def _rk4(model, Minv, q, qd, t, dt, u_of, alpha, beta, method, force):
+    """RK4 of `rk4_step`; also returns the multipliers of the first stage (at (q, qd, t))."""
 
     def deriv(q_, qd_, t_):
         f = None if force is None else force(t_)
-        qdd, _ = forward_dynamics(model, q_, qd_, t_, u_of(t_), alpha=alpha, beta=beta, method=method, f_ext=f)
-        return qd_, qdd
+        return _plant_accel(model, Minv, q_, qd_, t_, u_of(t_), alpha, beta, method, f)
 
-    k1q, k1v = deriv(q, qd, t)
-    k2q, k2v = deriv(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v, t + 0.5 * dt)
-    k3q, k3v = deriv(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v, t + 0.5 * dt)
-    k4q, k4v = deriv(q + dt * k3q, qd + dt * k3v, t + dt)
+    k1v, lam1 = deriv(q, qd, t)
+    k1q = qd
+    k2q, k2v = qd + 0.5 * dt * k1v, deriv(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v, t + 0.5 * dt)[0]
+    k3q, k3v = qd + 0.5 * dt * k2v, deriv(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v, t + 0.5 * dt)[0]
+    k4q, k4v = qd + dt * k3v, deriv(q + dt * k3q, qd + dt * k3v, t + dt)[0]
     qn = q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
     qdn = qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-    return qn, qdn
+    return qn, qdn, lam1
 
 
 def simulate(
@@ -315,6 +350,7 @@ def closed_loop(
     noise_std=0.0,
     key: Array | None = None,
     throw: bool = False,
+    checkpoint: bool = False,
 ) -> Rollout:
     """Run a controller against a plant as one `lax.scan` (jit-, vmap- and grad-able).
 
@@ -334,6 +370,10 @@ def closed_loop(
         noise_std: standard deviation of measurement noise on q and qd (seeded by `key`).
         key: `jax.random` key for the random disturbance and noise (required if either is nonzero).
         throw: raise `SolverError` if any step failed (concrete results only).
+        checkpoint: wrap the scan body in `jax.checkpoint` (rematerialisation): reverse-mode
+            gradients then store only the carry (q, qd, controller state) per step and recompute
+            each step's internals, so gradient memory grows with the horizon by the carry size
+            only.  Results are identical; forward cost is unchanged, the backward pass recomputes.
 
     Returns:
         `Rollout`.
@@ -361,6 +401,7 @@ def closed_loop(
     N, n = ts.shape[0], q0.shape[0]
     keys = jax.random.split(key, N) if random else jnp.zeros((N, 2), jnp.uint32)
     servo = controller.servo
+    Minv = _plant_minv(model, q0, plant.method)  # constant M: factored once per rollout
 
     def step(carry, k):
         q, qd, cstate = carry
@@ -381,23 +422,27 @@ def closed_loop(
             return f if f_rand is None else f + f_rand
 
         use_force = disturbance is not None or f_rand is not None
-        _, lam = forward_dynamics(model, q, qd, t, u, alpha=plant.alpha, beta=plant.beta, method=plant.method,
-                                  f_ext=force(t) if use_force else None)
         h = dt / substeps
+        fc = force if use_force else None
+        u_of = lambda _t: u  # noqa: E731  zero-order hold
+        # the first substep's first RK4 stage is at (q, qd, t, u): its multipliers are the output
+        qn, qdn, lam = _rk4(model, Minv, q, qd, t, h, u_of, plant.alpha, plant.beta, plant.method, fc)
+        if substeps > 1:
 
-        def sub(c, j):
-            qq, vv = c
-            return rk4_step(model, qq, vv, t + j * h, h, u, alpha=plant.alpha, beta=plant.beta,
-                            method=plant.method, force=force if use_force else None), None
+            def sub(c, j):
+                qq, vv = c
+                qq, vv, _ = _rk4(model, Minv, qq, vv, t + j * h, h, u_of, plant.alpha, plant.beta, plant.method, fc)
+                return (qq, vv), None
 
-        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps, dtype=q0.dtype))
+            (qn, qdn), _ = jax.lax.scan(sub, (qn, qdn), jnp.arange(1, substeps, dtype=q0.dtype))
         finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd)) & jnp.all(jnp.isfinite(u))
         st = jnp.where(finite, cstatus, Status.NONFINITE).astype(jnp.int32)
         out = (q, qd, u, lam, servo(q, t), model.phi(q, t), st)
         return (qn, qdn, cstate), out
 
     c0 = controller.init(q0, qd0, ts[0])
-    _, (q, qd, u, lam, se, ce, st) = jax.lax.scan(step, (q0, qd0, c0), jnp.arange(N))
+    body = jax.checkpoint(step, prevent_cse=False) if checkpoint else step
+    _, (q, qd, u, lam, se, ce, st) = jax.lax.scan(body, (q0, qd0, c0), jnp.arange(N))
     roll = Rollout(ts, q, qd, u, lam, se, ce, st)
     if throw:
         raise_on_failure(st, "closed_loop")

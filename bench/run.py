@@ -1,0 +1,369 @@
+"""`python -m bench [--smoke] [--out DIR]`: W1 closed loop, W2 direct discretization, W3 gradient,
+compile times, horizon scaling; jaxctc vs CasADi generated C vs batched NumPy, side by side."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+
+import jaxctc
+from jaxctc.ctc import static_inputs
+
+from .common import DT, batch_states, crane, crane_numbers
+from .numpy_impl import CraneNumpy
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _best(fn, reps):
+    ts = []
+    out = None
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return min(ts), out
+
+
+def peak_flops():
+    n = 2000
+    a = np.random.default_rng(0).standard_normal((n, n))
+    a @ a
+    t, _ = _best(lambda: a @ a, 3)
+    return 2.0 * n**3 / t
+
+
+def jax_w1(ex, N):
+    ctl = jaxctc.LagrangeCTC(ex.model, ex.servo)
+    plant = jaxctc.Plant(ex.model)
+    ts = jnp.asarray(np.arange(N + 1) * DT)  # N steps: state after N steps is q[-1]
+
+    def roll(q0, qd0):
+        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts)
+        return r.q[-1], r.qd[-1], jnp.max(r.status)
+
+    return jax.jit(jax.vmap(roll))
+
+
+def run_jax(f, q0, qd0, reps):
+    q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
+    t0 = time.perf_counter()
+    comp = f.lower(q0, qd0).compile()
+    t_compile = time.perf_counter() - t0
+    jax.block_until_ready(comp(q0, qd0))
+    t, out = _best(lambda: jax.block_until_ready(comp(q0, qd0)), reps)
+    return t, t_compile, [np.asarray(o) for o in out], comp
+
+
+def rel(a, b):
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m bench")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes (B in {1, 4}, 20 steps)")
+    ap.add_argument("--out", default=HERE, help="where results/, RESULTS.md and the PNG go")
+    ap.add_argument("--no-casadi", action="store_true")
+    args = ap.parse_args(argv)
+    smoke = args.smoke
+    Bs = [1, 4] if smoke else [1, 64, 1024, 4096]
+    N = 20 if smoke else 2000
+    reps = 1 if smoke else 3
+    n_cores = os.cpu_count() or 1
+    try:
+        if args.no_casadi:
+            raise ImportError
+        import casadi as ca
+
+        from .casadi_impl import CraneCasadi, compile_external, rollout_function
+    except ImportError:
+        ca = None
+
+    ex = crane()
+    p, r, M = crane_numbers(ex)
+    res = dict(
+        machine=dict(platform=platform.platform(), processor=platform.processor(), cpus=n_cores,
+                     python=sys.version.split()[0]),
+        versions=dict(jax=jax.__version__, numpy=np.__version__, jaxctc=jaxctc.__version__,
+                      casadi=None if ca is None else ca.__version__),
+        settings=dict(dt=DT, steps=N, batches=Bs, smoke=smoke, xla_flags=os.environ.get("XLA_FLAGS", "")),
+    )
+    peak = peak_flops()
+    res["peak_flops_np_dot"] = peak
+    failures = []
+    nb = CraneNumpy(p, r, M)
+
+    # ---------------- W1 closed loop
+    w1 = {"jaxctc": {}, "casadi": {}, "numpy": {}}
+    fj = jax_w1(ex, N)
+    if ca is not None:
+        cc = CraneCasadi(p, r, M)
+        step = cc.step_function()
+        ext, cinfo = compile_external(step, "crane_step")
+        res["casadi_build"] = {k: v for k, v in cinfo.items() if k != "so"}
+        res["casadi_step_instructions"] = int(step.n_instructions())
+    for B in Bs:
+        q0, qd0 = batch_states(ex, B)
+        t, tc, (qj, qdj, st), _ = run_jax(fj, q0, qd0, reps)
+        w1["jaxctc"][B] = dict(s=t, steps_per_s=B * N / t, compile_s=tc, status_max=int(st.max()))
+        finals = {"jaxctc": np.hstack([qj, qdj])}
+        nN = N if B <= 64 or not smoke else N
+        tn, (qn, qdn) = _best(lambda: nb.rollout(q0, qd0, nN), 1 if B >= 1024 else reps)
+        w1["numpy"][B] = dict(s=tn, steps_per_s=B * nN / tn)
+        finals["numpy"] = np.hstack([qn, qdn])
+        if ca is not None:
+            roll = rollout_function(ext, N, B, n_cores)
+            x0 = np.vstack([q0.T, qd0.T])
+            tsr = (np.arange(N) * DT)[None, :]
+            tcas, xf = _best(lambda: np.asarray(roll(x0, tsr)), reps)
+            w1["casadi"][B] = dict(s=tcas, steps_per_s=B * N / tcas)
+            finals["casadi"] = xf.T
+        for a in finals:
+            for b in finals:
+                if a < b:
+                    d = rel(finals[a], finals[b])
+                    w1.setdefault("agreement", {})[f"{B}:{a}-{b}"] = d
+                    if not d <= 1e-8:
+                        failures.append(f"W1 B={B}: {a} and {b} final states differ, rel {d:.2e}")
+        print(f"W1 B={B:5d}: " + "  ".join(f"{k} {w1[k][B]['steps_per_s']:.3g}" for k in ("jaxctc", "casadi", "numpy") if B in w1[k]) + " steps/s", flush=True)
+    res["W1"] = w1
+
+    # flops per step: XLA's count of one unbatched jaxctc step, CasADi's instruction count
+    ctl = jaxctc.LagrangeCTC(ex.model, ex.servo)
+    plant = jaxctc.Plant(ex.model)
+    one = jax.jit(lambda q, qd: jaxctc.closed_loop(plant, ctl, q, qd, jnp.asarray([0.0, DT])).q[-1])
+    try:
+        ca_ = one.lower(ex.q0, ex.qd0).compile().cost_analysis()
+        ca_ = ca_[0] if isinstance(ca_, list) else ca_
+        xla_flops = float(ca_.get("flops", float("nan"))) / 2.0  # 2 scan iterations
+    except Exception:  # noqa: BLE001
+        xla_flops = float("nan")
+    res["flops_per_step"] = dict(xla_jaxctc=xla_flops, casadi_instructions=res.get("casadi_step_instructions"))
+    fl = res.get("casadi_step_instructions") or xla_flops
+    res["flop_bound_fraction"] = {k: {B: v[B]["steps_per_s"] * fl / peak for B in v} for k, v in w1.items() if k != "agreement"}
+
+    # ---------------- horizon scaling at B = 1024 (jaxctc, CasADi)
+    hz = {"jaxctc": {}, "casadi": {}}
+    Bh = 4 if smoke else 1024
+    for Nh in ([10, 20] if smoke else [500, 1000, 2000, 4000]):
+        q0, qd0 = batch_states(ex, Bh)
+        t, tc, _, _ = run_jax(jax_w1(ex, Nh), q0, qd0, reps)
+        hz["jaxctc"][Nh] = dict(steps_per_s=Bh * Nh / t, compile_s=tc)
+        if ca is not None:
+            roll = rollout_function(ext, Nh, Bh, n_cores)
+            tcas, _ = _best(lambda: roll(np.vstack([q0.T, qd0.T]), (np.arange(Nh) * DT)[None, :]), reps)
+            hz["casadi"][Nh] = dict(steps_per_s=Bh * Nh / tcas)
+        print(f"horizon N={Nh}: jaxctc {hz['jaxctc'][Nh]['steps_per_s']:.3g} steps/s", flush=True)
+    res["horizon"] = hz
+
+    # ---------------- W3 gradient of a tuning loss w.r.t. (k_alpha, k_beta)
+    Bg = 4 if smoke else 256
+    mis = ex.model.replace(params={**ex.model.params, "m_payload": jnp.asarray(4.4)})
+    tsg = jnp.asarray(np.arange(N) * DT)
+    q0, qd0 = (jnp.asarray(a) for a in batch_states(ex, Bg))
+
+    def loss(logk):
+        c = jaxctc.LagrangeCTC(ex.model, ex.servo, k_alpha=jnp.exp(logk[0]), k_beta=jnp.exp(logk[1]))
+        rr = jax.vmap(lambda a, b: jaxctc.closed_loop(jaxctc.Plant(mis), c, a, b, tsg).servo_error)(q0, qd0)
+        return jnp.mean(rr**2)
+
+    k0 = jnp.log(jnp.asarray([20.0, 100.0]))
+    w3 = {}
+    for name, fn in (("forward", jax.jit(loss)), ("gradient", jax.jit(jax.value_and_grad(loss)))):
+        t0 = time.perf_counter()
+        comp = fn.lower(k0).compile()
+        tc = time.perf_counter() - t0
+        jax.block_until_ready(comp(k0))
+        t, out = _best(lambda: jax.block_until_ready(comp(k0)), reps)
+        try:
+            ma = comp.memory_analysis()
+            mem = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
+        except Exception:  # noqa: BLE001
+            mem = None
+        w3[name] = dict(s=t, compile_s=tc, peak_bytes=mem)
+        if name == "gradient":
+            g = np.asarray(out[1])
+            w3["grad"] = g.tolist()
+            if not np.all(np.isfinite(g)):
+                failures.append(f"W3: non-finite gradient {g}")
+    w3["ratio"] = w3["gradient"]["s"] / w3["forward"]["s"]
+    res["W3"] = w3
+    print(f"W3: forward {w3['forward']['s']:.3f}s gradient {w3['gradient']['s']:.3f}s ratio {w3['ratio']:.2f}", flush=True)
+
+    # ---------------- W2 direct discretization
+    res["W2"] = w2 = {}
+    Bd = 4 if smoke else 64
+    Nd = 20 if smoke else 1000
+    for name, task in (("crane", None), ("cartpole", "noncollocated")):
+        exm = jaxctc.models.get(name)
+        servo = exm.servo if task is None else exm.tasks[task]
+        ts = jnp.asarray(np.arange(Nd + 1) * DT)
+        tg0 = np.asarray(servo.params["target"])
+        targets = tg0[None, :] * (1.0 + 0.02 * (np.arange(Bd)[:, None] % 5) / 4.0)
+
+        def one_id(tg, servo=servo, exm=exm, ts=ts):
+            sv = servo.replace(params={**servo.params, "target": tg})
+            tr, info = jaxctc.inverse_dynamics(exm.model, sv, ts, exm.q0, exm.qd0, method="discretization",
+                                               throw=False, return_info=True, align=False)
+            return tr.q[-1], tr.qd[-1], jnp.max(tr.status), jnp.mean(info["iterations"][1:])
+
+        f = jax.jit(jax.vmap(one_id))
+        tgj = jnp.asarray(targets)
+        t0 = time.perf_counter()
+        comp = f.lower(tgj).compile()
+        tc = time.perf_counter() - t0
+        jax.block_until_ready(comp(tgj))
+        t, (qf, vf, st, its) = _best(lambda: jax.block_until_ready(comp(tgj)), reps)
+        entry = dict(jaxctc=dict(s=t, steps_per_s=Bd * Nd / t, compile_s=tc, newton_iters_per_step=float(np.mean(its)),
+                                 status_max=int(np.max(st))))
+        if ca is not None:
+            tcas, qc = _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps)
+            entry["casadi"] = dict(s=tcas, steps_per_s=Bd * Nd / tcas)
+            d = rel(np.asarray(qf), qc)
+            entry["agreement"] = d
+            if not d <= 1e-8:
+                failures.append(f"W2 {name}: jaxctc and CasADi final q differ, rel {d:.2e}")
+        w2[name] = entry
+        print(f"W2 {name}: jaxctc {entry['jaxctc']['steps_per_s']:.3g} steps/s, "
+              f"{entry['jaxctc']['newton_iters_per_step']:.2f} it/step"
+              + (f"; casadi {entry['casadi']['steps_per_s']:.3g}" if "casadi" in entry else ""), flush=True)
+
+    res["failures"] = failures
+    _write(res, args.out, smoke)
+    if failures:
+        print("BENCH FAILED:\n  " + "\n  ".join(failures), file=sys.stderr)
+        return 1
+    return 0
+
+
+def _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps):
+    """The same backward-Euler residual as jaxctc.ctc._be_residual in CasADi SX, solved by
+    CasADi's rootfinder('newton'), mapaccum over time, map over the batch (threads)."""
+    import casadi as ca
+
+    from .casadi_sx import model_sx
+
+    n, m, l, fns = model_sx(exm, servo)
+    nz = n + m + l
+    z = ca.SX.sym("z", nz)
+    qk, vk = ca.SX.sym("q", n), ca.SX.sym("v", n)
+    t1 = ca.SX.sym("t1")
+    tg = ca.SX.sym("tg", l if servo.params["target"].shape[0] == l else servo.params["target"].shape[0])
+    h = DT
+    v1, lam, u = z[:n], z[n:n + m], z[n + m:]
+    q1 = qk + h * v1
+    Mx = ca.DM(np.asarray(exm.model.M(exm.q0)))
+    A = fns["A"](q1)
+    dyn = ca.mtimes(Mx, v1 - vk) + h * (fns["C"](q1) + ca.mtimes(A.T, lam) - ca.mtimes(fns["H"](q1), u))
+    F = ca.vertcat(dyn, fns["phi"](q1), fns["sigma"](q1, t1, tg))
+    par = ca.vertcat(qk, vk, t1, tg)
+    G = ca.Function("G", [z, par], [F])
+    rf = ca.rootfinder("rf", "newton", G, {"abstol": 1e-13, "max_iter": 20, "error_on_fail": False})
+    # one step: carry x = (q, v, z) -> next carry
+    x = ca.MX.sym("x", 2 * n + nz)
+    tt = ca.MX.sym("tt")
+    tgm = ca.MX.sym("tg", tg.shape[0])
+    zn = rf(x[2 * n:], ca.vertcat(x[:n], x[n:2 * n], tt, tgm))
+    qn = x[:n] + h * zn[:n]
+    stepf = ca.Function("be_step", [x, tt, tgm], [ca.vertcat(qn, zn[:n], zn)])
+    acc = stepf.mapaccum("acc", Nd)
+    x0 = ca.MX.sym("x0", 2 * n + nz)
+    tsm = ca.MX.sym("ts", 1, Nd)
+    tgs = ca.MX.sym("tgs", tg.shape[0])
+    X = acc(x0, tsm, ca.repmat(tgs, 1, Nd))
+    roll = ca.Function("roll", [x0, tsm, tgs], [X[:n, Nd - 1]])
+    B = targets.shape[0]
+    rollB = roll.map(B, "thread", n_cores)
+    X0 = []
+    for b in range(B):
+        sv = servo.replace(params={**servo.params, "target": jnp.asarray(targets[b])})
+        lam0, u0 = static_inputs(exm.model, exm.q0, exm.qd0, 0.0)
+        del sv
+        X0.append(np.concatenate([np.asarray(exm.q0), np.asarray(exm.qd0), np.asarray(exm.qd0), np.asarray(lam0), np.asarray(u0)]))
+    X0 = np.stack(X0, axis=1)
+    ts = (np.arange(1, Nd + 1) * DT)[None, :]
+    t, out = _best(lambda: np.asarray(rollB(X0, ts, targets.T)), reps)
+    return t, out.T
+
+
+def _fmt(x, d=3):
+    return "-" if x is None else f"{x:.{d}g}"
+
+
+def _write(res, out, smoke):
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    os.makedirs(os.path.join(out, "results"), exist_ok=True)
+    path = os.path.join(out, "results", f"{stamp}{'-smoke' if smoke else ''}.json")
+    with open(path, "w") as fh:
+        json.dump(res, fh, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    w1 = res["W1"]
+    Bs = res["settings"]["batches"]
+    L = [f"# Benchmark results ({'smoke' if smoke else 'full'} run, {stamp})", "",
+         f"Machine: {res['machine']['processor'] or res['machine']['platform']}, {res['machine']['cpus']} CPUs; "
+         f"jax {res['versions']['jax']}, numpy {res['versions']['numpy']}, casadi {res['versions']['casadi']}.  "
+         f"Peak (np.dot 2000^2, float64): {res['peak_flops_np_dot'] / 1e9:.1f} GFlop/s.", "",
+         f"## W1 closed-loop crane, LagrangeCTC + RK4 plant, dt = 1 ms, {res['settings']['steps']} steps (trajectory-steps/s)", "",
+         "| B | jaxctc | CasADi C (map thread) | NumPy batched | jaxctc/CasADi | jaxctc/NumPy | jaxctc compile s |",
+         "|---|---|---|---|---|---|---|"]
+    for B in Bs:
+        j = w1["jaxctc"][B]["steps_per_s"]
+        c = w1["casadi"].get(B, {}).get("steps_per_s")
+        n = w1["numpy"][B]["steps_per_s"]
+        L.append(f"| {B} | {_fmt(j)} | {_fmt(c)} | {_fmt(n)} | {_fmt(None if c is None else j / c)} | {_fmt(j / n)} | {w1['jaxctc'][B]['compile_s']:.1f} |")
+    fps = res["flops_per_step"]
+    L += ["", f"Flops per step: XLA cost analysis of the jaxctc step {_fmt(fps['xla_jaxctc'])}; CasADi SX instructions "
+          f"of the same step (no status check) {fps['casadi_instructions']}.  Fraction of the np.dot peak at the largest B "
+          "(CasADi instruction count as the flop count): "
+          + ", ".join(f"{k} {100 * v[Bs[-1]]:.2f}%" for k, v in res["flop_bound_fraction"].items() if Bs[-1] in v), ""]
+    L += ["## Horizon (B = %s)" % ("4" if smoke else "1024"), "", "| steps | jaxctc steps/s | jaxctc compile s | CasADi steps/s |", "|---|---|---|---|"]
+    for Nh, v in res["horizon"]["jaxctc"].items():
+        L.append(f"| {Nh} | {_fmt(v['steps_per_s'])} | {v['compile_s']:.1f} | {_fmt(res['horizon']['casadi'].get(Nh, {}).get('steps_per_s'))} |")
+    w3 = res["W3"]
+    L += ["", "## W3 gradient of mean squared servo error w.r.t. (log k_alpha, log k_beta)", "",
+          f"forward {w3['forward']['s']:.3f} s, value_and_grad {w3['gradient']['s']:.3f} s: ratio **{w3['ratio']:.2f}**; "
+          f"memory (XLA memory_analysis, args+outputs+temps) forward {_fmt(w3['forward']['peak_bytes'])} B, "
+          f"gradient {_fmt(w3['gradient']['peak_bytes'])} B; compile forward {w3['forward']['compile_s']:.1f} s, gradient {w3['gradient']['compile_s']:.1f} s.", "",
+          "## W2 direct discretization (backward Euler + Newton per step)", "",
+          "| model | jaxctc steps/s | Newton it/step | CasADi rootfinder steps/s | jaxctc/CasADi | agreement | compile s |", "|---|---|---|---|---|---|---|"]
+    for name, e in res["W2"].items():
+        j = e["jaxctc"]["steps_per_s"]
+        c = e.get("casadi", {}).get("steps_per_s")
+        L.append(f"| {name} | {_fmt(j)} | {e['jaxctc']['newton_iters_per_step']:.2f} | {_fmt(c)} | {_fmt(None if c is None else j / c)} | {_fmt(e.get('agreement'))} | {e['jaxctc']['compile_s']:.1f} |")
+    L += ["", "Agreement of final states (max relative difference), W1: "
+          + ", ".join(f"{k} {v:.1e}" for k, v in w1.get("agreement", {}).items()), "",
+          f"JSON: `{os.path.relpath(path, out)}`.  Failures: {res['failures'] or 'none'}.", ""]
+    md = os.path.join(out, "RESULTS.md" if not smoke else "RESULTS-smoke.md")
+    with open(md, "w") as fh:
+        fh.write("\n".join(L))
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for k in ("jaxctc", "casadi", "numpy"):
+            if w1[k]:
+                xs = sorted(w1[k])
+                ax.loglog(xs, [w1[k][b]["steps_per_s"] for b in xs], "o-", label=k)
+        ax.set_xlabel("batch size B")
+        ax.set_ylabel("trajectory-steps / s")
+        ax.set_title("W1 closed-loop crane, RK4, dt = 1 ms")
+        ax.legend()
+        ax.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, "throughput.png" if not smoke else "throughput-smoke.png"), dpi=100)
+        plt.close(fig)
+    except Exception as e:  # noqa: BLE001
+        print("plot failed:", e)
+    print(f"wrote {path} and {md}")

@@ -1,0 +1,106 @@
+"""Unrolled linear algebra for tiny fixed-size matrices (DESIGN 6, private).
+
+On CPU a batch (under `jax.vmap`) of tiny LAPACK calls (getrf/gesdd on 4 x 4) costs microseconds
+per member; written entry by entry with jnp ops the same arithmetic becomes a few elementwise
+loops over the batch that XLA fuses and vectorises.  Sizes are static (Python loops unroll).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["solve", "singular_values", "norm2", "UNROLL_MAX"]
+
+#: Largest size for which the unrolled routines are used (code size grows like k^3).
+UNROLL_MAX = 8
+
+
+def solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """x = A^-1 b by Gaussian elimination with partial pivoting (first largest |pivot|, as LAPACK).
+
+    A: (k, k); b: (k,) or (k, r).
+    """
+    k = A.shape[0]
+    vec = b.ndim == 1
+    bb = b[:, None] if vec else b
+    r = bb.shape[1]
+    rows = [[A[i, j] for j in range(k)] + [bb[i, c] for c in range(r)] for i in range(k)]
+    w = k + r
+    for j in range(k):
+        # pivot search among rows j..k-1 (first maximum, like idamax)
+        best = jnp.abs(rows[j][j])
+        p = jnp.zeros((), jnp.int32)
+        for i in range(j + 1, k):
+            a = jnp.abs(rows[i][j])
+            take = a > best
+            best = jnp.where(take, a, best)
+            p = jnp.where(take, i - j, p)
+        if j + 1 < k:
+            piv = list(rows[j])
+            for i in range(j + 1, k):
+                sel = p == (i - j)
+                piv = [jnp.where(sel, rows[i][c], piv[c]) for c in range(w)]
+            for i in range(j + 1, k):
+                sel = p == (i - j)
+                rows[i] = [jnp.where(sel, rows[j][c], rows[i][c]) for c in range(w)]
+            rows[j] = piv
+        inv = 1.0 / rows[j][j]
+        for i in range(j + 1, k):
+            f = rows[i][j] * inv
+            rows[i] = [rows[i][c] if c <= j else rows[i][c] - f * rows[j][c] for c in range(w)]
+        # materialise each elimination stage: without the barrier XLA fuses every later entry's
+        # whole dependency chain into its consumers and recomputes it (measured 2.5x slower)
+        rows = jax.lax.optimization_barrier(rows)
+    # back substitution
+    x = [[None] * r for _ in range(k)]
+    for i in reversed(range(k)):
+        for c in range(r):
+            s = rows[i][k + c]
+            for jj in range(i + 1, k):
+                s = s - rows[i][jj] * x[jj][c]
+            x[i][c] = s / rows[i][i]
+    X = jnp.stack([jnp.stack(xi) for xi in x])
+    return X[:, 0] if vec else X
+
+
+def singular_values(G: jax.Array, sweeps: int = 6) -> list:
+    """Singular values of G (p, l) by one-sided (Hestenes) Jacobi with a fixed number of cyclic
+    sweeps (quadratic convergence: 6 sweeps reach round-off for l <= 8 in practice), as a list of
+    l scalars in no particular order.  High relative accuracy, also for tiny singular values."""
+    p, l = G.shape
+    cols = [[G[i, j] for i in range(p)] for j in range(l)]
+    dt = G.dtype
+    eps = jnp.finfo(dt).eps
+    for _ in range(sweeps if l > 1 else 0):
+        for a in range(l - 1):
+            for b in range(a + 1, l):
+                ca, cb = cols[a], cols[b]
+                alpha = sum(x * x for x in ca)
+                beta = sum(x * x for x in cb)
+                gamma = sum(x * y for x, y in zip(ca, cb))
+                skip = ~(jnp.abs(gamma) > eps * jnp.sqrt(alpha * beta))
+                g_safe = jnp.where(skip, 1.0, gamma)
+                zeta = (beta - alpha) / (2.0 * g_safe)
+                t = jnp.sign(zeta) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta))
+                t = jnp.where(zeta == 0, 1.0, t)
+                c = 1.0 / jnp.sqrt(1.0 + t * t)
+                s = c * t
+                c = jnp.where(skip, 1.0, c)
+                s = jnp.where(skip, 0.0, s)
+                cols[a] = [c * x - s * y for x, y in zip(ca, cb)]
+                cols[b] = [s * x + c * y for x, y in zip(ca, cb)]
+                cols = jax.lax.optimization_barrier(cols)
+    return [jnp.sqrt(sum(x * x for x in col)) for col in cols]
+
+
+def norm2(A: jax.Array) -> jax.Array:
+    """Spectral norm (largest singular value) of a small matrix."""
+    Mt = A.T if A.shape[0] > A.shape[1] else A
+    # columns of Mt.T... use the orientation with fewer columns for fewer rotations
+    G = Mt.T  # (max(p,q), min(p,q))
+    sv = singular_values(G)
+    out = sv[0]
+    for s in sv[1:]:
+        out = jnp.maximum(out, s)
+    return out
