@@ -12,7 +12,7 @@ import numpy as np
 
 from .model import Model
 
-__all__ = ["state", "time_grid", "is_concrete"]
+__all__ = ["state", "time_grid", "is_concrete", "consistent", "warn_float32"]
 
 
 def is_concrete(x) -> bool:
@@ -50,7 +50,38 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
             raise ValueError(f"{where}: argument '{name}' has non-finite entries at indices {bad}")
         out.append(x)
     model.dims(out[0])  # validates every callable's output shape
+    if callable(model.mass):
+        M0 = model.M(out[0])
+        if is_concrete(M0):  # not under jit/vmap tracing
+            from .model import _check_spd
+
+            _check_spd(np.asarray(M0), f"{where}: the mass matrix mass(q0, params)")
     return tuple(out)
+
+
+def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = 1e-6, servo=None) -> None:
+    """Raise ValueError when a concrete initial state violates phi = 0, phi' = 0 (and, if `servo`
+    is given, sigma = 0, sigma' = 0) by more than `tol` (max abs), naming the residual."""
+    from .kinematics import constraint_levels, servo_levels
+
+    lv = constraint_levels(model, q0, qd0, t0)
+    if not (is_concrete(lv.value) and is_concrete(lv.vel)):  # traced (jit/vmap): skip
+        return
+    res = [("phi", lv.value), ("phi'", lv.vel)]
+    if servo is not None:
+        sl = servo_levels(servo, q0, qd0, t0)
+        if is_concrete(sl.value) and is_concrete(sl.vel):
+            res += [("sigma", sl.value), ("sigma'", sl.vel)]
+    for name, r in res:
+        r = np.asarray(r)
+        if r.size and np.max(np.abs(r)) > tol:
+            k = int(np.argmax(np.abs(r)))
+            raise ValueError(
+                f"{where}: inconsistent initial conditions: max |{name}(q0, qd0, t0)| = "
+                f"{float(np.abs(r[k])):.3e} (entry {k}) exceeds tol {tol:.0e}; project the state with "
+                f"jaxctc.consistent_initial_conditions(model, q0, qd0)"
+                + ("" if name.startswith("phi") else " and start on the task's reference")
+            )
 
 
 def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = "ts"):
@@ -74,19 +105,26 @@ def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = 
     return ts
 
 
-def warn_float32(x, where: str) -> None:
-    """Warn when the direct-discretization method is fed float32 data.
+def warn_float32(arrays, where: str):
+    """Warn when the direct-discretization method is fed float32 data, and return the arrays in
+    float64 when x64 is enabled (so the solve itself runs in float64).
 
     Its Newton matrix has cond ~ h^-4..h^-5 for relative-degree-4 outputs: in float32 (eps ~ 1e-7)
     the inputs come out wrong at any practical step size.
     """
     import warnings
 
-    if jnp.asarray(x).dtype == jnp.float32:
+    arrays = tuple(jnp.asarray(a) for a in arrays)
+    if any(a.dtype == jnp.float32 for a in arrays):
+        x64 = bool(jax.config.jax_enable_x64)
         warnings.warn(
             f"{where}: float32 data. The direct-discretization Newton matrix is badly conditioned "
-            f"(cond ~ h^-5 for relative-degree-4 outputs), and float32 gives wrong inputs; enable "
-            f"float64 (jaxctc does so on import unless JAXCTC_DISABLE_X64 is set) and pass float64 arrays.",
+            f"(cond ~ h^-5 for relative-degree-4 outputs), and float32 gives wrong inputs; "
+            + ("the data are converted to float64." if x64 else
+               "float64 is disabled (JAXCTC_DISABLE_X64): expect wrong inputs."),
             RuntimeWarning,
             stacklevel=3,
         )
+        if x64:
+            arrays = tuple(a.astype(jnp.float64) if a.dtype == jnp.float32 else a for a in arrays)
+    return arrays

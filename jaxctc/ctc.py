@@ -466,16 +466,21 @@ def inverse_dynamics(
     """
     if method not in _METHODS:
         raise ValueError(f"inverse_dynamics: method must be one of {_METHODS}, got {method!r}")
+    if method == "discretization":
+        q0, qd0 = checks.warn_float32((q0, qd0), "inverse_dynamics(method='discretization')")
     q0, qd0 = checks.state(model, q0, qd0, "inverse_dynamics")
-    ts = checks.time_grid(ts, "inverse_dynamics", dtype=q0.dtype)
+    # the alignment of the discretization inputs shifts by whole samples: it needs a uniform grid
+    uniform = method == "discretization" and align
+    ts = checks.time_grid(ts, "inverse_dynamics", dtype=q0.dtype, uniform=uniform)
     dims = model.dims(q0)
     validate_servo(servo, q0, dims)
+    if method != "newton":  # for "newton", q0 is only the first guess of the position solve
+        checks.consistent(model, q0, qd0, ts[0], "inverse_dynamics", servo=servo)
     if method == "multipliers":
         traj, info = _multipliers(
             model, servo, ts, q0, qd0, k_alpha=k_alpha, k_beta=k_beta, alpha=alpha, beta=beta, substeps=int(substeps)
         )
     elif method == "discretization":
-        checks.warn_float32(q0, "inverse_dynamics(method='discretization')")
         traj, info = _discretization(model, servo, ts, q0, qd0, dims, tol=tol, max_iter=max_iter, align=align)
     else:
         if dims.n != dims.m + dims.l:
@@ -600,4 +605,5 @@ class DiscretizationCTC:
         return ControlOutput(u, sol.z, sol.status)
 
     def check(self, q0) -> None:
-        checks.warn_float32(q0, "DiscretizationCTC")
+        """Warn on float32 data (see `checks.warn_float32`)."""
+        checks.warn_float32((q0,), "DiscretizationCTC")

@@ -42,8 +42,16 @@ def _is_array_like(x) -> bool:
     return isinstance(x, (jax.Array, np.ndarray, list, tuple, float, int)) or hasattr(x, "__jax_array__")
 
 
-def _shape_of(fn: Callable, *args) -> tuple[int, ...]:
-    return tuple(jax.eval_shape(fn, *args).shape)
+def _shape_of(fn: Callable, *args, name: str | None = None) -> tuple[int, ...]:
+    out = jax.eval_shape(fn, *args)
+    if not hasattr(out, "shape"):
+        raise TypeError(f"'{name}' must return an array, got {type(out).__name__}")
+    if name is not None and not jnp.issubdtype(out.dtype, jnp.floating):
+        raise TypeError(
+            f"'{name}' must return a floating-point array, got dtype {out.dtype} (shape {out.shape}); "
+            f"write float literals (1.0, not 1) or cast with .astype(float)"
+        )
+    return tuple(out.shape)
 
 
 @jax.tree_util.register_pytree_node_class
@@ -100,6 +108,8 @@ class Model:
                 raise ValueError(f"Model: argument 'mass' must be an (n, n) array, got shape {shape}")
             if name == "inputs" and len(shape) != 2:
                 raise ValueError(f"Model: argument 'inputs' must be an (n, l) array, got shape {shape}")
+            if name == "mass" and not isinstance(value, jax.core.Tracer):
+                _check_spd(np.asarray(value), "Model: argument 'mass'")
         if (
             hasattr(self.mass, "shape")
             and hasattr(self.inputs, "shape")
@@ -204,6 +214,25 @@ class _Names:
         return f"names({self.mapping})"
 
 
+def _check_spd(M: np.ndarray, what: str) -> None:
+    """Raise ValueError unless M (concrete) is symmetric positive definite."""
+    if not np.all(np.isfinite(M)):
+        raise ValueError(f"{what} has non-finite entries")
+    asym = float(np.max(np.abs(M - M.T))) if M.size else 0.0
+    scale = float(np.max(np.abs(M))) if M.size else 1.0
+    if asym > 1e-12 * max(scale, 1e-300):
+        i, j = np.unravel_index(np.argmax(np.abs(M - M.T)), M.shape)
+        raise ValueError(
+            f"{what} must be symmetric; M[{i}, {j}] = {M[i, j]:.6g} but M[{j}, {i}] = {M[j, i]:.6g}"
+        )
+    w = np.linalg.eigvalsh(0.5 * (M + M.T))
+    if not w[0] > 0:
+        raise ValueError(
+            f"{what} must be positive definite; its smallest eigenvalue is {w[0]:.3e} "
+            f"(a free coordinate without mass?)"
+        )
+
+
 def validate_model(model: Model, q: Array) -> Dims:
     """Check every callable of `model` at q by shape evaluation (no compilation) and return Dims."""
     q = jnp.asarray(q)
@@ -215,9 +244,9 @@ def validate_model(model: Model, q: Array) -> Dims:
 
     def call(name, fn, *args):
         try:
-            return _shape_of(fn, *args)
+            return _shape_of(fn, *args, name=name)
         except (TypeError, ValueError, IndexError) as e:
-            raise type(e)(f"Model: calling '{name}' with q of shape {q.shape} failed: {e}") from e
+            raise type(e)(f"Model: '{name}' (called with q of shape {q.shape}): {e}") from e
 
     ms = call("mass", lambda q: model.M(q), q) if callable(model.mass) else tuple(model.mass.shape)
     if ms != (n, n):
@@ -355,9 +384,9 @@ def validate_servo(servo: ServoConstraint, q: Array, dims: Dims) -> None:
             f"ServoConstraint: selector 'Sc' must have n = {dims.n} rows, got shape {servo.Sc.shape}"
         )
     try:
-        s = _shape_of(lambda q, t: servo(q, t), q, t)
+        s = _shape_of(lambda q, t: servo(q, t), q, t, name="fn")
     except (TypeError, ValueError, IndexError) as e:
-        raise type(e)(f"ServoConstraint: calling 'fn' with q of shape {jnp.shape(q)} failed: {e}") from e
+        raise type(e)(f"ServoConstraint: 'fn' (called with q of shape {jnp.shape(q)}): {e}") from e
     if len(s) != 1:
         raise ValueError(f"ServoConstraint: 'fn' must return a vector (l,), got shape {s}")
     if s[0] != dims.l:

@@ -134,19 +134,24 @@ def newton(
         z, Fz, k, rc, _, _ = jax.lax.while_loop(cond, body, init)
         resid = res_norm(Fz)
         finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz)) & jnp.isfinite(resid)
+        # A singular Jacobian is reported even when the residual is small: the root is then not
+        # isolated (e.g. redundant constraints leave the multipliers undetermined).
         status = jnp.where(
-            resid <= tol,
-            Status.SUCCESS,
-            jnp.where(~finite | ~jnp.isfinite(f(z)).all(), Status.NONFINITE,
-                      jnp.where(rc < PIVOT_TOL, Status.SINGULAR, Status.NOT_CONVERGED)),
+            ~finite | ~jnp.isfinite(f(z)).all(),
+            Status.NONFINITE,
+            jnp.where(rc < PIVOT_TOL, Status.SINGULAR, jnp.where(resid <= tol, Status.SUCCESS, Status.NOT_CONVERGED)),
         )
         # a non-finite first guess or residual
         status = jnp.where(jnp.all(jnp.isfinite(Fz0)) & jnp.all(jnp.isfinite(guess)), status, Status.NONFINITE)
-        return z, (status.astype(jnp.int32), k, resid, rc)
+        # aux leaves of custom_root must be floating point: its JVP rule builds aux tangents with
+        # zeros_like, which for integer leaves is not the float0 JAX expects (grad would fail).
+        return z, (status.astype(z.dtype), k.astype(z.dtype), resid, rc)
 
     def tangent_solve(g, y):
         Jt = jax.jacfwd(g)(y)
         return jnp.linalg.solve(Jt, y)
 
     z, (status, k, resid, rc) = jax.lax.custom_root(F, z0, solve, tangent_solve, has_aux=True)
+    status = jax.lax.stop_gradient(status).astype(jnp.int32)
+    k = jax.lax.stop_gradient(k).astype(jnp.asarray(0).dtype)
     return NewtonSolution(z, status, k, resid, rc)

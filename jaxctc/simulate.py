@@ -390,6 +390,7 @@ def closed_loop(
     model = plant.model
     q0, qd0 = checks.state(model, q0, qd0, "closed_loop")
     ts = checks.time_grid(ts, "closed_loop", dtype=q0.dtype)
+    checks.consistent(model, q0, qd0, ts[0], "closed_loop")
     substeps = int(substeps)
     if substeps < 1:
         raise ValueError(f"closed_loop: 'substeps' must be a positive integer, got {substeps}")

@@ -1,0 +1,297 @@
+"""Issue 8: bad input, ill-posed problems, long horizons, property-based tests, reproducibility."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import jaxctc
+from jaxctc import models
+from jaxctc.dynamics import METHODS
+from jaxctc.models.planar_arm import inverse_kinematics
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return models.get("planar_arm")
+
+
+@pytest.fixture(scope="module")
+def crane():
+    return models.get("crane")
+
+
+# --- bad input ---------------------------------------------------------------------------------
+
+
+def test_callable_output_dtype_named():
+    m = jaxctc.Model(jnp.eye(2), lambda q, qd, t, p: jnp.zeros(2, jnp.int32), jnp.eye(2))
+    with pytest.raises(TypeError, match=r"'forces'.*floating-point array, got dtype int32 \(shape \(2,\)\)"):
+        m.dims(jnp.zeros(2))
+
+
+def test_inputs_callable_wrong_rows():
+    m = jaxctc.Model(jnp.eye(2), lambda q, qd, t, p: jnp.zeros(2), lambda q, p: jnp.ones((3, 1)))
+    with pytest.raises(ValueError, match=r"'inputs' must be \(2, l\).*got shape \(3, 1\)"):
+        m.dims(jnp.zeros(2))
+
+
+def test_servo_output_not_vector(arm):
+    bad = jaxctc.ServoConstraint(lambda q, t, p: jnp.zeros((2, 2)))
+    with pytest.raises(ValueError, match=r"ServoConstraint: 'fn' must return a vector \(l,\), got shape \(2, 2\)"):
+        jaxctc.inverse_dynamics(arm.model, bad, jnp.linspace(0, 0.1, 3), arm.q0, arm.qd0)
+
+
+def test_non_symmetric_and_singular_mass():
+    f = lambda q, qd, t, p: jnp.zeros(2)  # noqa: E731
+    with pytest.raises(ValueError, match=r"'mass' must be symmetric; M\[0, 1\] = 0.5 but M\[1, 0\] = 0"):
+        jaxctc.Model(jnp.array([[1.0, 0.5], [0.0, 1.0]]), f, jnp.eye(2))
+    with pytest.raises(ValueError, match="'mass' must be positive definite; its smallest eigenvalue"):
+        jaxctc.Model(jnp.diag(jnp.array([1.0, 0.0])), f, jnp.eye(2))
+    cm = jaxctc.Model(lambda q, p: jnp.array([[1.0, 2.0], [0.0, 1.0]]), f, jnp.eye(2))
+    with pytest.raises(ValueError, match=r"simulate: the mass matrix mass\(q0, params\) must be symmetric"):
+        jaxctc.simulate(cm, jnp.zeros(2), jnp.zeros(2), jnp.linspace(0, 1, 3), jnp.zeros(2))
+
+
+def test_inconsistent_initial_conditions(crane):
+    q_bad = crane.q0 + jnp.array([0.0, 0.0, 0.05, 0.0, 0.0, 0.0])  # stretches the payload bar
+    ts = jnp.linspace(0, 0.1, 11)
+    with pytest.raises(ValueError, match=r"inconsistent initial conditions: max \|phi\(q0, qd0, t0\)\| = 5\.\d+e-02"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, q_bad, crane.qd0)
+    with pytest.raises(ValueError, match=r"closed_loop: inconsistent initial conditions.*consistent_initial_conditions"):
+        jaxctc.closed_loop(crane.model, jaxctc.LagrangeCTC(crane.model, crane.servo), q_bad, crane.qd0, ts)
+    p = jaxctc.consistent_initial_conditions(crane.model, q_bad, crane.qd0)  # consistent, off the task
+    with pytest.raises(ValueError, match=r"max \|sigma\(q0, qd0, t0\)\|.*start on the task's reference"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, p.q, p.qd)
+
+
+def test_time_grid_errors(crane):
+    with pytest.raises(ValueError, match=r"'ts' must be strictly increasing; ts\[1\] = 0.2 >= ts\[2\] = 0.1"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.array([0.0, 0.2, 0.1]), crane.q0, crane.qd0)
+    with pytest.raises(ValueError, match="'ts' must be uniform"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.array([0.0, 0.01, 0.03]), crane.q0, crane.qd0)
+
+
+def test_float32_warning(crane):
+    ts = jnp.linspace(0, 0.02, 3)
+    with pytest.warns(RuntimeWarning, match="float32 data.*float32 gives wrong inputs.*converted to float64"):
+        tr = jaxctc.inverse_dynamics(
+            crane.model, crane.servo, ts, crane.q0.astype(jnp.float32), crane.qd0.astype(jnp.float32)
+        )
+    assert tr.u.dtype == jnp.float64
+
+
+# --- ill-posed problems ------------------------------------------------------------------------
+
+
+def _redundant_pendulum():
+    """A point mass on a rod whose length constraint is stated twice: phi_q has rank 1 < m = 2."""
+    return jaxctc.Model(
+        2.0 * jnp.eye(2),
+        lambda q, qd, t, p: jnp.array([0.0, 2.0 * 9.81]),
+        jnp.array([[1.0], [0.0]]),
+        lambda q, t, p: jnp.array([q @ q - 1.0, 2.0 * (q @ q - 1.0)]),
+    )
+
+
+def test_redundant_constraints_singular():
+    """Singular hyper-matrix: SINGULAR with throw=False, SolverError naming the step with throw."""
+    model = _redundant_pendulum()
+    servo = jaxctc.ServoConstraint(lambda q, t, p: q[:1] - 0.6)
+    q0, qd0 = jnp.array([0.6, -0.8]), jnp.zeros(2)
+    ts = jnp.linspace(0, 0.05, 6)
+    for method in ("multipliers", "discretization"):
+        tr = jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method, throw=False)
+        assert int(tr.status[1]) == jaxctc.Status.SINGULAR, method
+        with pytest.raises(jaxctc.SolverError, match=r"failed at step \d+: SINGULAR"):
+            jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method)
+
+
+def test_unreachable_target_flagged(arm):
+    """A tip target beyond the arm's reach (0.9 m > L1 + L2): Newton fails from the step where the
+    reference leaves the workspace; throw names it; no NaN appears without a status."""
+    servo = arm.servo.replace(params=dict(arm.servo.params, target=jnp.array([1.2, 0.5])))
+    ts = jnp.linspace(0, 2.0, 101)
+    tr = jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method="newton", throw=False)
+    bad = np.asarray(tr.status) != 0
+    assert bad.any() and not bad[:10].any()
+    assert np.all(np.asarray(tr.status)[bad] == jaxctc.Status.NOT_CONVERGED)
+    nonfinite = ~np.all(np.isfinite(np.asarray(tr.u)), axis=1)
+    assert np.all(bad[nonfinite])  # every NaN carries a status
+    first = int(np.flatnonzero(bad)[0])
+    with pytest.raises(jaxctc.SolverError, match=rf"failed at step {first}: NOT_CONVERGED"):
+        jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method="newton")
+
+
+def test_newton_not_converging_reported(crane):
+    ts = jnp.linspace(0, 0.05, 6)
+    tr = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, max_iter=1, tol=1e-15, throw=False)
+    assert np.all(np.asarray(tr.status[1:]) == jaxctc.Status.NOT_CONVERGED)
+    with pytest.raises(jaxctc.SolverError, match=r"failed at step 1: NOT_CONVERGED.*max_iter"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, max_iter=1, tol=1e-15)
+
+
+def test_batch_failure_names_task_index(arm):
+    """In a vmapped batch, throw reports the task index and the step."""
+    targets = jnp.array([[0.3, 0.5], [1.2, 0.5], [0.35, 0.45]])
+    ts = jnp.linspace(0, 2.0, 51)
+
+    def one(target):
+        servo = arm.servo.replace(params=dict(arm.servo.params, target=target))
+        return jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method="newton", throw=False).status
+
+    status = jax.jit(jax.vmap(one))(targets)
+    assert not np.any(np.asarray(status[0])) and not np.any(np.asarray(status[2])) and np.any(np.asarray(status[1]))
+    with pytest.raises(jaxctc.SolverError, match=r"failed at task 1, step \d+: NOT_CONVERGED"):
+        jaxctc.status.raise_on_failure(status, "batch", axis_names=("task", "step"))
+
+
+# --- long horizon ------------------------------------------------------------------------------
+
+
+def test_long_horizon_crane(crane):
+    """10^5 closed-loop steps (dt = 1 ms, 100 s) of the crane with LagrangeCTC at its default gains
+    and the plant's default Baumgarte gains: max |phi| < 1e-9 m and, after the 3 s move,
+    max |sigma| < 1e-4 over the remaining 96.5 s (measured 6.6e-14 and 1.4e-5)."""
+    ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo)
+    ts = jnp.arange(100_001.0) * 1e-3
+    q0 = jaxctc.consistent_initial_conditions(crane.model, crane.q0 + jnp.array([0.01, 0, 0, 0, 0, 0]), crane.qd0)
+    r = jax.jit(lambda: jaxctc.closed_loop(crane.model, ctrl, q0.q, q0.qd, ts))()
+    drift = float(jnp.max(jnp.abs(r.constraint_error)))
+    late = float(jnp.max(jnp.abs(r.servo_error[ts >= 3.5])))
+    print(f"10^5 steps: max |phi| = {drift:.2e}, max |sigma| after 3.5 s = {late:.2e}")
+    assert int(jnp.max(r.status)) == 0
+    assert drift < 1e-9
+    assert late < 1e-4
+
+
+# --- property-based tests over random natural-coordinate models ---------------------------------
+
+
+@pytest.fixture(scope="module")
+def arm_fns(arm):
+    """Compiled once: model params are pytree leaves, so random models reuse the traces."""
+
+    @jax.jit
+    def four(model, q, qd, u):
+        return [jaxctc.forward_dynamics(model, q, qd, 0.2, u, alpha=5.0, beta=5.0, method=m) for m in METHODS]
+
+    @jax.jit
+    def ctc_residual(model, q, qd, ka, kb):
+        ctrl = jaxctc.LagrangeCTC(model, arm.servo, k_alpha=ka, k_beta=kb, alpha=5.0, beta=5.0)
+        u = ctrl.step((), q, qd, 0.3, 1e-3).u
+        qdd, _ = jaxctc.forward_dynamics(model, q, qd, 0.3, u, alpha=5.0, beta=5.0)  # independent solve
+        sl = jaxctc.servo_levels(arm.servo, q, qd, 0.3)
+        return sl.jac @ qdd + sl.gamma + ka * sl.vel + kb * sl.value, u
+
+    @jax.jit
+    def energy_error(model, q, qd, h):
+        ts = jnp.arange(201.0) * h
+        tr = jaxctc.simulate(model, q, qd, ts, jnp.zeros(2))
+        C0 = model.C(q, jnp.zeros_like(q), 0.0)  # gravity only: V(q) = C . q (constant C)
+        E = jax.vmap(lambda q_, v_: 0.5 * v_ @ model.M(q_) @ v_ + C0 @ q_)(tr.q, tr.qd)
+        return jnp.max(jnp.abs(E - E[0])), tr.status
+
+    return four, ctc_residual, energy_error
+
+
+def random_arm(arm, m1, m2, mt, L1, L2, j1, j2):
+    p = dict(arm.model.params)
+    p.update(m_link1=m1, m_link2=m2, m_tip=mt, L_link1=L1, L_link2=L2, J_link1=j1 * m1 * L1**2, J_link2=j2 * m2 * L2**2)
+    return arm.model.replace(params={k: jnp.asarray(v, jnp.float64) for k, v in p.items()})
+
+
+def random_state(model, rng, radius, angle, speed):
+    p = model.params
+    L1, L2 = float(p["L_link1"]), float(p["L_link2"])
+    r = abs(L1 - L2) + 0.05 + radius * (L1 + L2 - abs(L1 - L2) - 0.1)
+    tip = jnp.array([r * np.cos(angle), r * np.sin(angle)])
+    q = inverse_kinematics(tip, L1, L2)
+    qd = speed * jnp.asarray(rng.standard_normal(4))
+    s = jaxctc.consistent_initial_conditions(model, q, qd)
+    return s.q, s.qd
+
+
+arm_params = dict(
+    m1=st.floats(0.2, 5.0), m2=st.floats(0.2, 5.0), mt=st.floats(0.05, 2.0), L1=st.floats(0.2, 1.0),
+    L2=st.floats(0.2, 1.0), j1=st.floats(0.02, 0.3), j2=st.floats(0.02, 0.3),
+    radius=st.floats(0.0, 1.0), angle=st.floats(-3.0, 3.0), speed=st.floats(0.0, 2.0), seed=st.integers(0, 2**16),
+)
+PROP = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@PROP
+@given(**arm_params)
+def test_property_four_methods_agree(arm, arm_fns, m1, m2, mt, L1, L2, j1, j2, radius, angle, speed, seed):
+    model = random_arm(arm, m1, m2, mt, L1, L2, j1, j2)
+    rng = np.random.default_rng(seed)
+    q, qd = random_state(model, rng, radius, angle, speed)
+    res = arm_fns[0](model, q, qd, jnp.asarray(rng.standard_normal(2)))
+    scale = float(jnp.max(jnp.abs(res[0][0])))
+    for qdd, lam in res[1:]:
+        np.testing.assert_allclose(qdd, res[0][0], rtol=1e-9, atol=1e-9 * scale)
+        np.testing.assert_allclose(lam, res[0][1], rtol=1e-8, atol=1e-8 * float(jnp.max(jnp.abs(res[0][1]))))
+
+
+@PROP
+@given(**arm_params, ka=st.floats(1.0, 40.0), kb=st.floats(1.0, 400.0))
+def test_property_lagrange_step_imposes_gain_dynamics(arm, arm_fns, m1, m2, mt, L1, L2, j1, j2, radius, angle, speed, seed, ka, kb):
+    """After one LagrangeCTC step, sigma'' + K_alpha sigma' + K_beta sigma = 0 (3.31), with sigma''
+    evaluated from an independent forward-dynamics solve under the computed u."""
+    model = random_arm(arm, m1, m2, mt, L1, L2, j1, j2)
+    rng = np.random.default_rng(seed)
+    q, qd = random_state(model, rng, radius, angle, speed)
+    res, u = arm_fns[1](model, q, qd, ka, kb)
+    assert np.all(np.isfinite(np.asarray(u)))
+    sl = jaxctc.servo_levels(arm.servo, q, qd, 0.3)
+    scale = 1.0 + float(jnp.max(jnp.abs(sl.gamma))) + ka * float(jnp.max(jnp.abs(sl.vel))) + kb * float(jnp.max(jnp.abs(sl.value)))
+    assert float(jnp.max(jnp.abs(res))) < 1e-8 * scale
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(**arm_params)
+def test_property_energy_balance(arm, arm_fns, m1, m2, mt, L1, L2, j1, j2, radius, angle, speed, seed):
+    """Unforced, undamped arm (gravity only): the energy drift of RK4 falls with the step at the
+    integrator's order: halving h (same 200-step count over half the time would change the test;
+    here both runs cover 200 steps) must cut the drift per unit time by >= 8 (order >= 3; RK4 gives
+    ~16 when the drift is truncation-dominated)."""
+    model = random_arm(arm, m1, m2, mt, L1, L2, j1, j2)
+    rng = np.random.default_rng(seed)
+    q, qd = random_state(model, rng, radius, angle, speed)
+    e1, s1 = arm_fns[2](model, q, qd, 4e-3)
+    e2, s2 = arm_fns[2](model, q, qd, 2e-3)
+    assert int(jnp.max(s1)) == 0 and int(jnp.max(s2)) == 0
+    E_scale = float(0.5 * qd @ model.M(q) @ qd) + float(jnp.sum(jnp.abs(model.C(q, 0 * q, 0.0)))) + 1e-3
+    if float(e1) < 1e-12 * E_scale:  # already at round-off: nothing to compare
+        return
+    # run 2 covers half the time: its drift per unit time is 2 e2 / T; per unit time, order p gives 2^p
+    assert float(e1) / (2.0 * float(e2)) >= 8.0 or float(e2) < 1e-12 * E_scale
+
+
+# --- reproducibility ---------------------------------------------------------------------------
+
+
+def test_same_seed_bitwise_identical(arm, tmp_path):
+    """The same seed gives bitwise the same BatchResult (sampling, noise and metrics), and the
+    result carries the version and configuration."""
+    from jaxctc.evaluate import evaluate, load
+    from jaxctc.tasks import TaskSet
+
+    ctrl = jaxctc.LagrangeCTC(arm.model, arm.servo)
+    ts = np.arange(11) * 0.01
+
+    def once():
+        tasks = TaskSet.sample(arm, 12, seed=7, target_radius=0.05, param_spread=0.1)
+        return evaluate(jaxctc.Plant(arm.model), ctrl, tasks, ts, chunk_size=6, noise_std=1e-4, progress=False)
+
+    a, b = once(), once()
+    for name in a.metrics:
+        assert np.array_equal(a[name], b[name], equal_nan=True), name
+    a.save(tmp_path / "r.npz")
+    meta = load(tmp_path / "r.npz").meta
+    assert meta["jaxctc_version"] == jaxctc.__version__
+    assert "controller" in meta and "ts" in meta
