@@ -297,7 +297,15 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "evaluate": Subcommand("evaluate sampled tasks of an example model under a controller", _evaluate_args,
                            _evaluate_run),
     "models": Subcommand("list the example models with their sizes and tasks", _models_args, _models_run),
+    "tune": Subcommand("gradient tuning of CTC servo gains or plant Baumgarte gains (optax)",
+                       lambda p: _tune().tune_arguments(p), lambda a: _tune().tune_main(a)),
 }
+
+
+def _tune():
+    from . import tune
+
+    return tune
 
 
 def build_parser() -> argparse.ArgumentParser:
