@@ -29,6 +29,15 @@ from .ctc import (  # noqa: E402
 
 from .tasks import TaskSet  # noqa: E402
 from .evaluate import BatchResult, evaluate, load  # noqa: E402
+from .tune import (  # noqa: E402
+    TuneResult,
+    constraint_drift_loss,
+    effort_loss,
+    input_rate_loss,
+    tracking_loss,
+    tune,
+    weighted,
+)
 from . import models, natural  # noqa: E402
 from .models import Example  # noqa: E402
 from .natural import Mechanism  # noqa: E402
@@ -39,6 +48,13 @@ __all__ = [
     "BatchResult",
     "Coupling",
     "TaskSet",
+    "TuneResult",
+    "constraint_drift_loss",
+    "effort_loss",
+    "input_rate_loss",
+    "tracking_loss",
+    "tune",
+    "weighted",
     "evaluate",
     "load",
     "Example",

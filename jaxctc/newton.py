@@ -148,8 +148,13 @@ def newton(
         return z, (status.astype(z.dtype), k.astype(z.dtype), resid, rc)
 
     def tangent_solve(g, y):
-        Jt = jax.jacfwd(g)(y)
-        return jnp.linalg.solve(Jt, y)
+        # implicit function theorem: one linear solve with the Jacobian at the root, on the same
+        # equilibrated system as the forward iterations (the raw matrix can be ill-conditioned)
+        J = jax.jacfwd(g)(y)
+        if scale:
+            r, c = equilibrate(J)
+            return c * jnp.linalg.solve(r[:, None] * J * c[None, :], r * y)
+        return jnp.linalg.solve(J, y)
 
     z, (status, k, resid, rc) = jax.lax.custom_root(F, z0, solve, tangent_solve, has_aux=True)
     status = jax.lax.stop_gradient(status).astype(jnp.int32)
