@@ -197,7 +197,7 @@ SHARDED = textwrap.dedent(
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("tasks",))
     sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("tasks"))
     x = _put(np.asarray(tasks.q0[:8]), sh)
-    import jaxctc.evaluate as E
+    E = sys.modules["jaxctc.evaluate"]
     rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     t8 = tasks[:8].to_numpy()
     args = [jax.tree_util.tree_map(lambda a: _put(a, sh), l) for l in (t8.q0, t8.qd0, t8.servo_params, t8.plant_params, t8.keys)]

@@ -141,11 +141,12 @@ def test_simulate_vmap_and_grad():
         return jaxctc.simulate(model, p0.q, p0.qd, ts, jnp.array([0.5, 0.0])).q[-1, 2]
 
     ks = jnp.array([1.0, 3.0, 5.0])
-    batched = jax.vmap(final_x)(ks)
-    np.testing.assert_allclose(batched, [final_x(k) for k in ks], rtol=1e-13)
-    g = jax.grad(final_x)(3.0)
+    batched = jax.jit(jax.vmap(final_x))(ks)
+    single = jax.jit(final_x)  # one trace for the separate calls and the FD evaluations
+    np.testing.assert_allclose(batched, [single(k) for k in ks], rtol=1e-13)
+    g = jax.jit(jax.grad(final_x))(3.0)
     h = 1e-4
-    fd = (final_x(3.0 + h) - final_x(3.0 - h)) / (2 * h)
+    fd = (single(3.0 + h) - single(3.0 - h)) / (2 * h)
     np.testing.assert_allclose(g, fd, rtol=1e-6)
 
 
