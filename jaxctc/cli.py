@@ -303,9 +303,10 @@ SUBCOMMANDS: dict[str, Subcommand] = {
 
 
 def _tune():
-    from . import tune
+    # the module, not the function: jaxctc.tune (the attribute) is the re-exported function
+    import importlib
 
-    return tune
+    return importlib.import_module("jaxctc.tune")
 
 
 def build_parser() -> argparse.ArgumentParser:

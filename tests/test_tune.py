@@ -12,7 +12,9 @@ import pytest
 
 import jaxctc
 from jaxctc import models
-from jaxctc import tune as T
+import importlib
+
+T = importlib.import_module("jaxctc.tune")  # the module (jaxctc.tune is the function)
 
 
 @pytest.fixture(scope="module")
