@@ -1,0 +1,618 @@
+"""Cell sources of the notebooks (see build_notebooks.py).  ("md", text) or ("code", source)."""
+
+COMMON = r'''
+%matplotlib inline
+import os, time, tempfile, warnings
+warnings.filterwarnings("ignore", message="IProgress not found")   # tqdm without ipywidgets
+SMALL = os.environ.get("JAXCTC_SMALL") == "1"      # CI sets JAXCTC_SMALL=1: shorter horizons, fewer tasks
+OUT = os.environ.get("JAXCTC_NOTEBOOK_OUT") or tempfile.mkdtemp(prefix="jaxctc-nb-")   # files written here, not committed
+import numpy as np
+import jax, jax.numpy as jnp
+import jaxctc
+from jaxctc import models, plot
+np.set_printoptions(precision=4, suppress=False, linewidth=110)
+print("jaxctc", jaxctc.__version__, "| jax", jax.__version__, "| float64:", jaxctc.X64, "| SMALL:", SMALL, "| out:", OUT)
+'''
+
+# ------------------------------------------------------------------------------------------------
+NB1 = [
+("md", r'''
+# 1. The crane of Fig. 3.1, step by step
+
+This notebook follows the source text (the thesis chapter *Computed torque control of systems with
+redundant coordinates*, `seed/000_1b8a829e4ac58b6d.txt`) through its worked example: the crane-like
+robot of Fig. 3.1 (a planar Acroboter). We build the model, write its task in the three forms of the text,
+count degrees of freedom and inputs, check that acceleration-level computed torque control (CTC) is
+possible, compute the inverse dynamics, close the loop with a mismatched plant, and watch the mechanism move.
+
+Equation numbers like (3.14) are the text's.
+'''),
+("code", COMMON),
+("md", r'''
+## Coordinates (3.13)
+
+The model is written in **natural coordinates**: every body is described by the global positions of some
+of its points. The free points are the cable connector $P_2$ and the two ends $P_3$, $P_4$ of the payload
+bar; the ceiling anchor $P_1$ is fixed. So
+
+$$ q = [x_2\; z_2\; x_3\; z_3\; x_4\; z_4]^T \qquad (3.13) $$
+
+($z$ up, gravity along $-z$). The mass matrix of the equation of motion (3.1)
+$M\ddot q + C(q,\dot q) + \phi_q^T\lambda = H(q)u$ is then **constant**, which is what makes natural
+coordinates attractive for CTC.
+'''),
+("code", r'''
+crane = models.get("crane")
+model, servo = crane.model, crane.servo
+print(crane.description, "\n")
+print("coordinates q :", model.names["q"])
+print("inputs u      :", model.names["u"])
+print("constraints   :", model.names["phi"])
+print("q0 =", np.asarray(crane.q0))
+print("M (constant) =\n", np.asarray(model.M(crane.q0)))
+'''),
+("md", r'''
+## The geometric constraint (3.14)
+
+The only rigid body with two free points is the payload bar, whose length $L_{34}$ must not change:
+
+$$ \phi(q) = (x_3 - x_4)^2 + (z_3 - z_4)^2 - L_{34}^2 = 0. \qquad (3.14)$$
+
+The cables are not constraints: they are **inputs** (3.15), $u = [F_{12}\; F_{23}\; F_{24}\; F_T]$,
+three cable tensions and the fan thrust $F_T$ along the bar. jaxctc derives the Jacobian $\phi_q$ (and the
+velocity and acceleration levels (3.25)-(3.26)) by automatic differentiation; we never write them by hand.
+'''),
+("code", r'''
+q0 = crane.q0
+print("phi(q0)   =", np.asarray(model.phi(q0, 0.0)))
+print("phi_q(q0) =", np.asarray(jax.jacfwd(model.phi)(q0, 0.0)))
+H = model.H(q0)
+print("H(q0) (columns F12, F23, F24, FT) =\n", np.asarray(H))
+'''),
+("md", r'''
+## Degrees of freedom and underactuation
+
+$n = 6$ coordinates minus $m = 1$ constraint leaves $n - m = 5$ degrees of freedom (the payload has 3, the
+connector 2), but there are only $l = 4$ inputs: the crane is **underactuated by one**. A task can therefore
+prescribe at most $l = 4$ quantities; the fifth motion (the swing of the connector, roughly) follows from the
+dynamics.
+'''),
+("code", r'''
+dims = crane.dims
+print(dims, "| DoF =", dims.dof, "| underactuated:", dims.underactuated)
+'''),
+("md", r'''
+## The task in three forms (3.16)-(3.22)
+
+The text prescribes the payload's centre of mass $P_C = (x_C, z_C)$, the height $h_{cc}$ of the connector
+above it, and the tilt $\alpha$ of the payload, all following a smooth rest-to-rest reference
+(here a $C^4$ polynomial from `start` to `target` in $T$ seconds):
+
+- **general** servo-constraint $\sigma(q, t) = 0$ (3.16);
+- **output form** $\sigma = h(q) - p(t)$ with the system outputs $h(q)$ (3.17) and their desired values $p(t)$ (3.18);
+- **coordinate form** with selector matrices: controlled coordinates $q_c = S_c^T q = [z_2\; x_3\; z_3\; z_4]$
+  (3.19)-(3.20), uncontrolled $q_u = S_u^T q = [x_2\; x_4]$ (3.21), with $q_c^d(t)$ (3.22) obtained from (3.16)
+  on $\phi = 0$.
+
+All three describe the same motion: on the constraint manifold and along the reference they vanish together.
+'''),
+("code", r'''
+t_mid = 1.5
+# a configuration on the reference at t_mid (connector straight above P_C)
+q_mid = crane.extras["configuration"](crane.extras["reference"](t_mid, servo.params), servo.params["L34"])
+for name, task in crane.tasks.items():
+    print(f"{name:12s} kind={task.kind:12s} sigma(q0, 0) = {np.asarray(task(q0, 0.0))}   "
+          f"sigma(q_mid, {t_mid}) = {np.asarray(task(q_mid, t_mid))}")
+print("\nS_c^T =\n", crane.extras["Sc"].T, "\nS_u^T =\n", crane.extras["Su"].T)
+'''),
+("md", r'''
+## Can acceleration-level CTC realise the task? The coupling check
+
+Stacking the equation of motion (3.1), the stabilised geometric constraint (3.27) and the stabilised
+servo-constraint (3.31) gives one linear system for $(\ddot q, \lambda, u)$ at the measured state. Eliminating
+$\ddot q$ and $\lambda$ leaves an $l\times l$ system whose matrix is the **coupling matrix**
+$\sigma_q N H$, with $N = M^{-1} - M^{-1}\phi_q^T(\phi_q M^{-1}\phi_q^T)^{-1}\phi_q M^{-1}$. It must be
+nonsingular: every input must reach the servo-constraints at acceleration level ("orthogonal realisation",
+strong inertial coupling). `jaxctc.coupling` computes it, with scaled singular values and rank.
+'''),
+("code", r'''
+for name, task in crane.tasks.items():
+    cp = jaxctc.coupling(model, task, q0)
+    print(f"{name:12s} realisation={cp.realisation:11s} rank={int(cp.rank)}  scaled singular values={np.asarray(cp.singular_values)}")
+print("\ncoupling matrix (general task):\n", np.asarray(jaxctc.coupling(model, servo, q0).matrix))
+'''),
+("md", r'''
+All three forms are of full rank 4: the task is realisable at acceleration level.
+
+## Inverse dynamics along the task
+
+Before closing the loop, the feed-forward inputs: `inverse_dynamics` solves the DAE (3.1)-(3.3) for $q(t)$,
+$\lambda(t)$ and $u(t)$. Here with direct discretization (backward Euler, one Newton solve per step, DESIGN 4B);
+`method="multipliers"` (the hyper-matrix of DESIGN 4A) gives the same inputs to first order in the step.
+The plot is labelled with the model's names: $F_{12}$ carries the weight of the whole crane,
+$F_{23} \approx F_{24}$ hold the payload, the thrust $F_T$ accelerates it sideways.
+'''),
+("code", r'''
+N_id = 201 if SMALL else 801
+ts = jnp.linspace(0.0, crane.t_final, N_id)
+t0 = time.perf_counter()
+traj = jaxctc.inverse_dynamics(model, servo, ts, q0, crane.qd0, method="discretization")
+print(f"inverse dynamics, {N_id} steps: {time.perf_counter() - t0:.1f} s (compilation included); status max = {int(traj.status.max())}")
+print("max |sigma| along the solution:", float(jnp.max(jnp.abs(jax.vmap(servo)(traj.q, traj.t)))))
+plot.plot_trajectory(traj, model, which=("q", "u", "lam"), title="crane: inverse dynamics (direct discretization)")
+'''),
+("md", r'''
+## Closed loop with `LagrangeCTC`: perturbed start and model mismatch
+
+`LagrangeCTC` solves the extended hyper-matrix at every sample (zero-order hold on $u$) with the
+controller's own model, so that the servo error obeys $\ddot\sigma + K_\alpha\dot\sigma + K_\beta\sigma = 0$
+(3.31) when the model is exact. To make it interesting the **plant** differs from the controller's model
+(payload 10 % heavier, connector 5 % lighter) and the crane **starts off the reference**: the payload is displaced
+by 3 cm and the connector by 5 cm, projected back onto $\phi = 0$, $\dot\phi = 0$ (3.2), (3.25).
+The plant is integrated with RK4 on the Baumgarte-stabilised hyper-matrix form (3.27)-(3.28).
+'''),
+("code", r'''
+p = dict(model.params)
+plant = model.replace(params={**p, "m_payload": 1.10 * p["m_payload"], "m_P2": 0.95 * p["m_P2"]})
+dq = jnp.array([0.05, 0.0, 0.03, 0.0, 0.03, 0.0])
+start = jaxctc.consistent_initial_conditions(plant, q0 + dq, crane.qd0)
+print("perturbed start, max |phi| after projection:", float(start.residual[0]))
+
+ctrl = jaxctc.LagrangeCTC(model, servo, k_alpha=20.0, k_beta=100.0)
+dt = 0.01
+t_end = 2.0 if SMALL else crane.t_final
+ts_cl = jnp.arange(0.0, t_end + dt / 2, dt)
+t0 = time.perf_counter()
+roll = jaxctc.closed_loop(plant, ctrl, start.q, start.qd, ts_cl, substeps=2)
+print(f"closed loop, {ts_cl.size} samples: {time.perf_counter() - t0:.1f} s (compilation included)")
+se = np.abs(np.asarray(roll.servo_error))
+print(f"max |sigma| at t = 0: {se[0].max():.3f}, after 1 s: {se[ts_cl >= 1.0].max():.2e}, over the last 0.5 s: {se[ts_cl >= t_end - 0.5].max():.2e}")
+print("max |phi| (plant):", float(jnp.max(jnp.abs(roll.constraint_error))), "| status max:", int(roll.status.max()))
+plot.plot_errors(roll, model, title="crane closed loop: LagrangeCTC, 10 % payload mismatch, perturbed start")
+'''),
+("md", r'''
+The initial error decays with the poles of $s^2 + K_\alpha s + K_\beta$ ($K_\alpha = 20$, $K_\beta = 100$: a double
+pole at $-10$), then a residual error remains: the controller computes its inputs with the wrong masses, so
+(3.31) is only approximately what the plant obeys, and a PD-like law without integral action keeps a steady error of
+order $\Delta m\, g / (m K_\beta)$ (notebook 4 tunes these gains). The constraint error stays at the level set by the plant's Baumgarte
+stabilisation (3.27).
+'''),
+("code", r'''
+plot.plot_trajectory(roll, model, which=("u", "servo_error"), title="closed loop: inputs and servo error")
+'''),
+("md", r'''
+## The mechanism moving
+
+`crane.mechanism.drawing()` describes the geometry (points with their indices in $q$, the bar, the cables, the
+thruster); `plot.plot_snapshots` draws it along the closed-loop rollout (cable line widths and the thrust
+arrow scale with the inputs; the grey curves are the paths of the free points), and `plot.animate` writes a GIF
+(to a temporary folder: it is not part of the repository).
+'''),
+("code", r'''
+drawing = crane.mechanism.drawing()
+plot.plot_snapshots(drawing, roll, plant.params, n=6, title="crane closed loop (P1 fixed; P2 connector; P3-P4 payload)")
+'''),
+("code", r'''
+gif = os.path.join(OUT, "crane_closed_loop.gif")
+t0 = time.perf_counter()
+plot.animate(drawing, roll, plant.params, gif, fps=10 if SMALL else 20, max_frames=20 if SMALL else 80)
+print(f"wrote {gif} ({os.path.getsize(gif) / 1e3:.0f} kB) in {time.perf_counter() - t0:.1f} s")
+'''),
+("md", r'''
+**Summary.** The crane has 5 degrees of freedom and 4 inputs; its task (3.16) in any of its three forms
+(3.16)-(3.22) has a nonsingular coupling matrix, so acceleration-level CTC applies, and in closed loop it recovers
+from a perturbed start and tolerates a 10 % mass mismatch with a small residual error. Notebook 2 shows what
+happens when the coupling matrix is singular.
+'''),
+]
+
+# ------------------------------------------------------------------------------------------------
+NB2 = [
+("md", r'''
+# 2. Underactuated systems: when acceleration-level CTC fails, and direct discretization
+
+The acceleration-level method of the source text stacks (3.1), (3.27) and (3.31) into one linear system for
+$(\ddot q, \lambda, u)$. That works only when the inputs reach the servo-constraints at acceleration level:
+the $l\times l$ coupling matrix $\sigma_q N H$ must be nonsingular. For a **collocated** task (the controlled
+coordinates are actuated) it is; for a **non-collocated** one (controlled coordinates passive) it can be
+exactly singular, the "tangential" case. Direct discretization (section 3.2.1 of the text; DESIGN 4B) solves
+the discretised DAE (3.1)-(3.3) for the next state, $\lambda$ and $u$ by Newton instead, and works in both cases.
+
+This notebook: cart-pole, collocated vs non-collocated; then the accuracy of direct discretization against
+the exact inputs of a gantry crane, and why float64 is needed.
+'''),
+("code", COMMON),
+("md", r'''
+## The cart-pole: two tasks
+
+$q = [x_{cart}\; z_{cart}\; x_{tip}\; z_{tip}]$ with a rail constraint $z_{cart} = 0$ and a rod of constant
+length (3.2): $n = 4$, $m = 2$, two degrees of freedom, one input (a horizontal force $F$ on the cart):
+underactuated. The rod is massless (a point mass at the tip). Two tasks (3.3), each a smooth 0.5 m move:
+
+- `collocated`: the **cart** position follows the reference (the actuated coordinate, (3.23));
+- `noncollocated`: the **tip** position follows the reference (a passive coordinate, (3.24)).
+'''),
+("code", r'''
+cp = models.get("cartpole")
+print(cp.description)
+print("dims:", cp.dims, "| names:", cp.model.names["q"], cp.model.names["u"], cp.model.names["phi"])
+for name, task in cp.tasks.items():
+    c = jaxctc.coupling(cp.model, task, cp.q0)
+    print(f"{name:14s} coupling sigma_q N H = {np.asarray(c.matrix).ravel()}  rank {int(c.rank)}  -> {c.realisation}")
+'''),
+("md", r'''
+For the tip, $\sigma_q N H = 0$: a horizontal force on the cart does not accelerate the tip *instantly*; it
+first has to tilt the rod. The tip position has relative degree 4 with respect to $F$, and the hyper-matrix
+of the acceleration-level method is singular. jaxctc says so instead of returning NaN silently: with
+`throw=False` the status of the first step is `TANGENTIAL` (later steps, whose state is no longer defined,
+report `SINGULAR`); with `throw=True` a `SolverError` points to direct discretization.
+'''),
+("code", r'''
+ts = jnp.linspace(0.0, cp.t_final, 151 if SMALL else 301)
+tr_bad = jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], ts, cp.q0, cp.qd0, method="multipliers", throw=False)
+st = np.asarray(tr_bad.status)
+print("status of the first steps:", [jaxctc.Status(int(s)).name for s in st[:3]])
+try:
+    jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], ts[:5], cp.q0, cp.qd0, method="multipliers")
+except jaxctc.SolverError as e:
+    print("\nSolverError:", str(e)[:400])
+'''),
+("md", r'''
+## Direct discretization solves both
+
+Backward Euler on (3.1) with $\phi = 0$ (3.2) and $\sigma = 0$ (3.3) imposed at the new time: at each step one
+Newton solve for $(\dot q_{k+1}, \lambda_{k+1}, u_{k+1})$, Jacobian by autodiff, warm-started from the previous step
+and, at the first step, from a least-squares static solve. For the tip task the input has to tilt the rod
+*before* the tip may move, so it acts earlier and is shaped differently from the collocated one (dashed).
+'''),
+("code", r'''
+trs = {}
+for name, task in cp.tasks.items():
+    t0 = time.perf_counter()
+    trs[name] = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="discretization")
+    print(f"{name:14s} {time.perf_counter() - t0:4.1f} s | max |F| = {float(jnp.max(jnp.abs(trs[name].u))):.3f} N | "
+          f"max |sigma| = {float(jnp.max(jnp.abs(jax.vmap(task)(trs[name].q, ts)))):.1e}")
+import matplotlib.figure
+fig = plot.plot_trajectory(trs["noncollocated"], cp.model, which=("q", "u"), title="cart-pole, tip task (non-collocated): direct discretization")
+ax = fig.axes[1]
+ax.plot(np.asarray(ts), np.asarray(trs["collocated"].u[:, 0]), "--", color="0.4", label="F (collocated task)")
+ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
+fig
+'''),
+("md", r'''
+### In closed loop: `DiscretizationCTC`
+
+As a feedback controller, direct discretization computes at every sample one backward-Euler step from the
+*measured* state, with the servo-constraint replaced by the PD law
+$\ddot e + K_D\dot e + K_P e = 0$ on the servo error (DESIGN 4B). Plant: tip mass 10 % heavier than the
+controller's model.
+'''),
+("code", r'''
+dt = 0.01
+ctrl = jaxctc.DiscretizationCTC(cp.model, cp.tasks["noncollocated"], dt=dt, kp=100.0, kd=20.0)
+plant = cp.model.replace(params={**cp.model.params, "m_tip": 1.1 * cp.model.params["m_tip"]})
+ts_cl = jnp.arange(0.0, cp.t_final + dt / 2, dt)
+t0 = time.perf_counter()
+roll = jaxctc.closed_loop(plant, ctrl, cp.q0, cp.qd0, ts_cl, substeps=2)
+print(f"closed loop {time.perf_counter() - t0:.1f} s | max |tip error| = {float(jnp.max(jnp.abs(roll.servo_error))):.2e} m | "
+      f"status {jaxctc.Status(int(roll.status.max())).name}")
+plot.plot_errors(roll, cp.model, title="cart-pole tip task, DiscretizationCTC, 10 % tip-mass mismatch")
+'''),
+("code", r'''
+plot.plot_snapshots(cp.mechanism.drawing(), roll, plant.params, n=5, title="cart-pole: the tip follows 0 -> 0.5 m")
+'''),
+("md", r'''
+## Accuracy against the step size: the gantry crane
+
+The trolley crane (trolley on a rail driven by $F$, load on a hoisted cable with tension $T$; the load position
+is the task) is differentially flat, so its exact inputs are known in closed form
+(`jaxctc.models.trolley_crane.exact_inputs`). Its task is non-collocated with relative degree 4 (coupling
+rank 1 of 2: tangential), the hard case for direct discretization.
+
+Backward Euler lags: forces found at step $k+1$ act at $t_k$ (lag $h$), and an input of relative degree 4 lags
+$2h$; jaxctc reports each input at the time it acts. The remaining error is **first order** in $h$, until
+the Newton matrix becomes so ill-conditioned that round-off wins (below about 1 ms here).
+'''),
+("code", r'''
+from jaxctc.models.trolley_crane import exact_inputs
+tc = models.get("trolley_crane")
+print(tc.description)
+c = jaxctc.coupling(tc.model, tc.servo, tc.q0)
+print("coupling rank", int(c.rank), "of", c.matrix.shape[0], "->", c.realisation)
+exact = jax.jit(jax.vmap(exact_inputs, in_axes=(0, None, None)))
+t_end = 2.0 if SMALL else tc.t_final
+steps = [0.02, 0.01] if SMALL else [0.05, 0.02, 0.01, 0.005, 0.002, 0.001, 0.0005]
+rows = []
+for h in steps:
+    ts_h = jnp.asarray(np.arange(0, int(round(t_end / h)) + 1) * h)
+    t0 = time.perf_counter()
+    tr, info = jaxctc.inverse_dynamics(tc.model, tc.servo, ts_h, tc.q0, tc.qd0, method="discretization", throw=False, return_info=True)
+    err = np.max(np.abs(np.asarray(tr.u - exact(ts_h, tc.model.params, tc.servo.params))), axis=0)
+    rows.append((h, *err, float(np.min(info["rcond"][1:])), time.perf_counter() - t0))
+print(f"{'h [s]':>8} {'max|F err| [N]':>15} {'max|T err| [N]':>15} {'min pivot rcond':>16} {'time [s]':>9}")
+for r in rows:
+    print(f"{r[0]:8.4f} {r[1]:15.3e} {r[2]:15.3e} {r[3]:16.2e} {r[4]:9.1f}")
+'''),
+("code", r'''
+fig = plot._figure((6.0, 3.8))
+ax = fig.subplots()
+H_ = np.array([r[0] for r in rows])
+ax.loglog(H_, [r[1] for r in rows], "o-", label="F (relative degree 4)")
+ax.loglog(H_, [r[2] for r in rows], "s-", label="T (cable tension)")
+ax.loglog(H_, rows[0][1] * H_ / H_[0], "k:", label="slope 1 (first order)")
+ax.set_xlabel("step h [s]"); ax.set_ylabel("max |u - u_exact| [N]"); ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=8)
+ax.set_title("trolley crane: direct discretization vs exact inputs", fontsize=10)
+fig
+'''),
+("md", r'''
+## Why float64: the conditioning of the Newton matrix
+
+The Newton matrix of one backward-Euler step is the Jacobian of the residual
+$[\,M(\dot q_{k+1} - \dot q_k) + h(C + \phi_q^T\lambda - H u);\ \phi(q_{k+1});\ \sigma(q_{k+1}, t_{k+1})\,]$
+with $q_{k+1} = q_k + h\dot q_{k+1}$, in the unknowns $(\dot q_{k+1}, \lambda, u)$. The force $F$ enters $\sigma$ only through
+four integrations, so the matrix degenerates like a power of $h$. We build it here in a few lines and print its
+condition number: already at a few milliseconds it exceeds $1/\varepsilon_{32} \approx 10^7$, so in single
+precision the computed input is meaningless.
+'''),
+("code", r'''
+n, m, l = 4, 1, 2
+model_tc, servo_tc = tc.model, tc.servo
+lam0, u0 = jnp.zeros(m), exact_inputs(0.0, model_tc.params, servo_tc.params)
+
+@jax.jit
+def newton_matrix(h, q=tc.q0, v=tc.qd0, t=0.0):
+    def F(z):
+        v1, lam, u = z[:n], z[n:n + m], z[n + m:]
+        q1 = q + h * v1
+        A = jax.jacfwd(model_tc.phi)(q1, t + h)
+        dyn = model_tc.M(q1) @ (v1 - v) + h * (model_tc.C(q1, v1, t + h) + A.T @ lam - model_tc.H(q1) @ u)
+        return jnp.concatenate([dyn, model_tc.phi(q1, t + h), servo_tc(q1, t + h)])
+    return jax.jacfwd(F)(jnp.concatenate([v, lam0, u0]))
+
+print(f"{'h [s]':>8} {'cond(J)':>10}")
+for h in (0.05, 0.02, 0.01, 0.005, 0.002, 0.001):
+    print(f"{h:8.3f} {np.linalg.cond(np.asarray(newton_matrix(jnp.asarray(h)))):10.2e}")
+print("1/eps float32 = %.1e, 1/eps float64 = %.1e" % (1 / np.finfo(np.float32).eps, 1 / np.finfo(np.float64).eps))
+'''),
+("md", r'''
+(jaxctc scales rows and unknowns before it factors, which helps by some orders of magnitude but does not remove the
+power of $h$.) To see it, run the same inverse dynamics with JAX's float32 default: in a fresh process with
+`JAXCTC_DISABLE_X64=1` (x64 can only be chosen before JAX computes anything). The grid step is a power of two,
+so that the float32 time grid is exactly uniform.
+'''),
+("code", r'''
+import subprocess, sys, json, textwrap
+h32 = 2.0 ** -7          # 7.8 ms, exact in float32
+t32 = 1.0 if SMALL else 4.0
+script = textwrap.dedent(f"""
+    import json, warnings, numpy as np, jax.numpy as jnp, jaxctc
+    from jaxctc import models
+    tc = models.get("trolley_crane")
+    ts = jnp.asarray(np.arange(0, {int(t32 / h32)} + 1) * {h32}, jnp.float32)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        tr = jaxctc.inverse_dynamics(tc.model, tc.servo, ts, tc.q0, tc.qd0, method="discretization", throw=False)
+    print(json.dumps(dict(x64=jaxctc.X64, dtype=str(tr.u.dtype), u=np.asarray(tr.u, np.float64).tolist(),
+                          status=np.asarray(tr.status).tolist(), warnings=[str(x.message)[:160] for x in w])))
+""")
+res = subprocess.run([sys.executable, "-c", script], env={**os.environ, "JAXCTC_DISABLE_X64": "1"},
+                     capture_output=True, text=True, check=True)
+r32 = json.loads(res.stdout.strip().splitlines()[-1])
+print("float32 run: x64 =", r32["x64"], "| dtype", r32["dtype"], "| warnings:", r32["warnings"])
+ts32 = np.arange(0, int(t32 / h32) + 1) * h32
+u32 = np.asarray(r32["u"])
+tr64 = jaxctc.inverse_dynamics(tc.model, tc.servo, jnp.asarray(ts32), tc.q0, tc.qd0, method="discretization")
+ue = np.asarray(exact(jnp.asarray(ts32), tc.model.params, tc.servo.params))
+print(f"max |F - F_exact|: float64 {np.abs(np.asarray(tr64.u)[:, 0] - ue[:, 0]).max():.3e} N, "
+      f"float32 {np.abs(u32[:, 0] - ue[:, 0]).max():.3e} N")
+fig = plot._figure((7.0, 3.5)); ax = fig.subplots()
+ax.plot(ts32, u32[:, 0], lw=0.8, color="tab:red", label="F, float32")
+ax.plot(ts32, np.asarray(tr64.u)[:, 0], lw=1.5, label="F, float64")
+ax.plot(ts32, ue[:, 0], "k--", lw=1, label="F exact")
+ax.set_ylim(-5 * np.abs(ue[:, 0]).max(), 5 * np.abs(ue[:, 0]).max())
+ax.set_xlabel("time t [s]"); ax.set_ylabel("F [N]"); ax.legend(fontsize=8); ax.grid(True, alpha=0.3)
+ax.set_title(f"trolley crane, h = {h32 * 1e3:.1f} ms: float32 gives a wrong input", fontsize=10)
+fig
+'''),
+("md", r'''
+**Summary.** A non-collocated output of relative degree 4 makes the coupling matrix $\sigma_q N H$ singular:
+acceleration-level CTC reports `TANGENTIAL`. Direct discretization realises it, open loop and in closed loop,
+with an input error that falls like $h$ down to about a millisecond; below that, and at any step in float32, the
+ill-conditioned Newton matrix lets round-off dominate. Keep float64 (jaxctc's default).
+'''),
+]
+
+# ------------------------------------------------------------------------------------------------
+NB3 = [
+("md", r'''
+# 3. Many crane tasks at once: where does the controller fail?
+
+One closed loop tells little about a controller. `jaxctc.TaskSet.sample` draws many tasks around the crane's
+default one (reference targets, plant masses and inertias), and `jaxctc.evaluate` runs all their closed loops
+as one `jax.vmap`-ed, `jax.jit`-ed computation (in chunks, sharded over the devices), keeping per-task metrics,
+a per-task status, and the full trajectories of a few tasks. Everything here is the crane of Fig. 3.1 with the
+task (3.16) and `LagrangeCTC` (3.31).
+'''),
+("code", COMMON),
+("md", r'''
+## Sample the tasks
+
+Targets of the rest-to-rest reference $(x_C, z_C, h_{cc}, \alpha)$ uniformly in a ball of radius 0.4 (metres and
+radians) around the default target; plant masses and inertias each scaled by a factor in $[0.7, 1.3]$ (the
+controller keeps the nominal model: mismatch). Every task starts on its reference ($\phi = 0$, $\sigma = 0$);
+unreachable targets are redrawn.
+'''),
+("code", r'''
+crane = models.get("crane")
+B = 24 if SMALL else 512
+t0 = time.perf_counter()
+tasks = jaxctc.TaskSet.sample(crane, B, seed=0, target_radius=0.4, param_spread=0.3)
+print(f"{len(tasks)} tasks sampled in {time.perf_counter() - t0:.1f} s;", tasks.info)
+target = np.asarray(tasks.servo_params["target"])
+mass_ratio = np.asarray(tasks.plant_params["m_payload"]) / float(crane.model.params["m_payload"])
+'''),
+("md", r'''
+## Evaluate them in closed loop
+
+Sample time 20 ms, one RK4 substep, servo gains $K_\alpha = 20$, $K_\beta = 100$ (3.31). The coarse step is deliberate:
+it makes the differences between tasks visible.
+'''),
+("code", r'''
+ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo, k_alpha=20.0, k_beta=100.0)
+dt = 0.02
+ts = jnp.arange(0.0, (2.0 if SMALL else crane.t_final) + dt / 2, dt)
+t0 = time.perf_counter()
+result = jaxctc.evaluate(crane.model, ctrl, tasks, ts, keep=[0, 1], progress=False, metadata={"notebook": "03"})
+print(f"evaluated {len(result)} closed loops of {ts.size} samples in {time.perf_counter() - t0:.1f} s (compilation included)\n")
+print(result.summary())
+'''),
+("md", r'''
+## Status and error distribution
+
+Every task has its own status (`jaxctc.Status`): a failing task (singular matrix, Newton not converged,
+non-finite state) never changes the results of the others.
+'''),
+("code", r'''
+print(result.status_counts())
+plot.plot_status_counts(result)
+'''),
+("code", r'''
+plot.plot_error_distribution(result)
+'''),
+("md", r'''
+## Error against task parameters
+
+Which tasks are hard? The RMS servo error against the payload-mass mismatch (the controller computes its inputs
+with the nominal payload mass) and, as a heat map, against the target's horizontal position and tilt.
+'''),
+("code", r'''
+plot.plot_error_vs_parameter(result, mass_ratio, "plant payload mass / model payload mass",
+                             values2=target[:, 3], name2="target tilt alpha [rad]", bins=4 if SMALL else 10)
+'''),
+("code", r'''
+plot.plot_error_vs_parameter(result, target[:, 0], "target x_C [m]", metric="servo_max",
+                             values2=target[:, 1], name2="target z_C [m]", bins=4 if SMALL else 10)
+'''),
+("md", r'''
+Without mismatch the error would be the discretisation error of the 20 ms zero-order hold; with it, the
+controller's feed-forward of gravity is wrong by about $\Delta m\, g$, and a law without integral action keeps a
+steady error of order $\Delta m g / (m K_\beta)$, mostly in the vertical direction. A controller "fails" here in the sense of a missed tolerance rather than a solver failure (all
+statuses above are `SUCCESS`); count the tasks beyond 1 cm and compare the two explanations:
+'''),
+("code", r'''
+tol = 0.01
+bad = np.asarray(result["servo_max"]) > tol
+dev = np.abs(mass_ratio - 1.0)
+print(f"{bad.sum()} of {len(result)} tasks exceed |sigma| = {tol * 100:.0f} cm at some time")
+print(f"correlation of servo_rms with |payload mass ratio - 1|: {np.corrcoef(dev, result['servo_rms'])[0, 1]:.2f}, "
+      f"with the target distance: {np.corrcoef(np.linalg.norm(target - np.asarray(crane.servo.params['target']), axis=1), result['servo_rms'])[0, 1]:.2f}")
+for label, sel in (("above", bad), ("below", ~bad)):
+    if sel.any():
+        print(f"  tasks {label} tolerance: |mass ratio - 1| in [{dev[sel].min():.2f}, {dev[sel].max():.2f}]")
+worst = int(np.argmax(result["servo_rms"]))
+print("worst task:", worst, "| RMS error", float(result["servo_rms"][worst]), "| payload mass ratio", float(mass_ratio[worst]))
+'''),
+("md", r'''
+## Save, reload, look at a kept trajectory
+
+`BatchResult.save` writes one `.npz` (metrics, the kept trajectories and JSON metadata: versions, controller
+gains, grid, seed, ...) atomically; `jaxctc.load` reads it back.
+'''),
+("code", r'''
+path = result.save(os.path.join(OUT, "crane_batch.npz"))
+back = jaxctc.load(path)
+print(path, f"{os.path.getsize(path) / 1e3:.0f} kB")
+print("same metrics:", all(np.array_equal(back[k], result[k]) for k in result.metrics))
+print("meta:", {k: back.meta[k] for k in ("model", "tasks", "controller", "seed", "notebook")})
+plot.plot_errors(back.trajectory(0), crane.model, title="task 0 (reloaded)")
+'''),
+]
+
+# ------------------------------------------------------------------------------------------------
+NB4 = [
+("md", r'''
+# 4. Tuning Baumgarte and servo gains by gradient descent
+
+The text leaves the choice of the Baumgarte parameters $\alpha, \beta$ of (3.27) to rules of thumb, and the servo
+gains $K_\alpha, K_\beta$ of (3.31) to the designer. Since a jaxctc closed loop is one differentiable
+`lax.scan`, a loss of the rollout has a gradient with respect to every gain, and `jaxctc.tune` runs optax on
+the batch-mean loss over a set of training tasks, watching a held-out validation set. Gains stay positive by a
+log parametrisation.
+
+Two tuning problems ship with `jaxctc.tune`:
+1. `baumgarte_problem()`: the plant integrator's $\alpha, \beta$ (3.27) at a coarse step (20 ms, one RK4 step),
+   minimising the drift of the bar-length constraint (3.14);
+2. `crane_servo_problem()`: `LagrangeCTC`'s $K_\alpha, K_\beta$ (3.31) under a ±20 % mass mismatch, a push and a
+   random disturbance, minimising tracking error plus a small input-rate penalty.
+'''),
+("code", COMMON),
+("code", r'''
+# jaxctc.tune is the function `tune`; the shipped problems live in the module jaxctc.tune
+from jaxctc.tune import baumgarte_problem, crane_servo_problem
+size = dict(n_train=2, n_val=2, t_final=0.5) if SMALL else {}
+steps_b, steps_s = (6, 4) if SMALL else (30, 30)
+'''),
+("md", r'''
+## 1. Baumgarte gains of the plant integrator (3.27)
+'''),
+("code", r'''
+prob_b = baumgarte_problem(**size)
+print(prob_b.description, "| train tasks:", np.shape(prob_b.train_tasks["q0"])[0], "| samples:", prob_b.ts.size)
+res_b = prob_b.run(steps=steps_b)
+print(f"tuned in {res_b.wall_time:.1f} s: {res_b.initial_gains} -> { {k: float(v) for k, v in res_b.gains.items()} }")
+print(f"validation loss {res_b.val_initial:.3e} -> {res_b.val_final:.3e} (x{res_b.val_factor:.1f} lower)")
+plot.plot_tuning(res_b, title="Baumgarte alpha, beta: constraint-drift loss")
+'''),
+("md", r'''
+## 2. Servo gains of `LagrangeCTC` (3.31) under mismatch and disturbance
+'''),
+("code", r'''
+prob_s = crane_servo_problem(**size)
+print(prob_s.description, "| train tasks:", len(prob_s.train_tasks), "| samples:", prob_s.ts.size)
+res_s = prob_s.run(steps=steps_s)
+print(f"tuned in {res_s.wall_time:.1f} s: {res_s.initial_gains} -> { {k: float(v) for k, v in res_s.gains.items()} }")
+print(f"validation loss {res_s.val_initial:.3e} -> {res_s.val_final:.3e} (x{res_s.val_factor:.1f} lower)")
+plot.plot_tuning(res_s, title="servo gains K_alpha, K_beta: tracking loss")
+'''),
+("md", r'''
+## Before and after on a held-out task
+
+The same closed loop with the initial and the tuned servo gains on the first validation task (plant masses of
+that task, the push and the disturbance of the tuning problem). The controller is a pytree whose gains are array
+leaves, so one jitted function serves both gain sets (one compilation).
+'''),
+("code", r'''
+val = prob_s.val_tasks
+task = val.task(0)
+plant0 = prob_s.plant.model.replace(params=task["plant_params"])
+
+@jax.jit
+def rollout(ctrl):
+    return jaxctc.closed_loop(plant0, ctrl, task["q0"], task["qd0"], prob_s.ts, disturbance=prob_s.disturbance,
+                              disturbance_std=prob_s.disturbance_std, key=task["key"])
+
+import dataclasses
+before = rollout(dataclasses.replace(prob_s.controller, servo=prob_s.controller.servo.replace(params=task["servo_params"])))
+after = rollout(dataclasses.replace(res_s.controller, servo=res_s.controller.servo.replace(params=task["servo_params"])))
+fig = plot._figure((7.0, 3.6)); ax = fig.subplots()
+for r, lab in ((before, "initial gains"), (after, "tuned gains")):
+    e = np.sqrt(np.sum(np.asarray(r.servo_error) ** 2, axis=1))
+    ax.semilogy(np.asarray(r.t), np.maximum(e, 1e-16), label=f"{lab}: RMS {np.sqrt(np.mean(e**2)):.2e}")
+ax.axvline(0.3, color="0.5", ls=":", lw=1); ax.text(0.31, ax.get_ylim()[0] * 3, "push", fontsize=8)
+ax.set_xlabel("time t [s]"); ax.set_ylabel("|σ| servo error"); ax.legend(fontsize=8); ax.grid(True, which="both", alpha=0.3)
+ax.set_title("held-out task: servo error before and after tuning", fontsize=10)
+fig
+'''),
+("md", r'''
+**Summary.** Gradient tuning through the whole closed loop (RK4 plant, the controller's hyper-matrix solves) lowers
+the validation loss of both problems; positive gains are guaranteed by the parametrisation, and failing tasks
+would be masked out of the batch mean instead of poisoning it (`TuneResult.masked`).
+'''),
+]
+
+NOTEBOOKS = {
+    "01_crane_ctc": NB1,
+    "02_underactuated_discretization": NB2,
+    "03_batch_task_sets": NB3,
+    "04_gain_tuning": NB4,
+}
