@@ -38,7 +38,7 @@ from .tune import (  # noqa: E402
     tune,
     weighted,
 )
-from . import models, natural  # noqa: E402
+from . import models, natural, plot  # noqa: E402
 from .models import Example  # noqa: E402
 from .natural import Mechanism  # noqa: E402
 
@@ -61,6 +61,7 @@ __all__ = [
     "Mechanism",
     "models",
     "natural",
+    "plot",
     "DiscretizationCTC",
     "LagrangeCTC",
     "NewtonSolution",

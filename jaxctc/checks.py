@@ -97,7 +97,9 @@ def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = 
                 f"{where}: argument '{name}' must be strictly increasing; {name}[{k}] = {float(ts[k])} "
                 f">= {name}[{k + 1}] = {float(ts[k + 1])}"
             )
-        if uniform and not np.allclose(d, d[0], rtol=1e-9, atol=0):
+        # uniform up to the rounding of the grid points themselves (a few ulps of max |t|)
+        tol = 16 * np.finfo(np.asarray(ts).dtype).eps * float(np.max(np.abs(np.asarray(ts)))) + 1e-9 * abs(d[0])
+        if uniform and not np.all(np.abs(d - d[0]) <= tol):
             raise ValueError(
                 f"{where}: argument '{name}' must be uniform (constant step); steps range from "
                 f"{d.min():.6g} to {d.max():.6g}"

@@ -410,7 +410,10 @@ def _multipliers(model, servo, ts, q0, qd0, *, k_alpha, k_beta, alpha, beta, sub
             ), None
 
         (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps, dtype=q0.dtype))
-        return (qn, qdn), (q, qd, sol.u, sol.lam, sol.status, sol.rcond)
+        # once a failed step has made the state non-finite, say so (not SINGULAR of a NaN matrix)
+        finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+        st = jnp.where(finite, sol.status, Status.NONFINITE).astype(jnp.int32)
+        return (qn, qdn), (q, qd, sol.u, sol.lam, st, sol.rcond)
 
     _, (q, qd, u, lam, st, rc) = jax.lax.scan(step, (q0, qd0), jnp.arange(ts.shape[0]))
     return Trajectory(ts, q, qd, u, lam, st), dict(coupling_rcond=rc)
