@@ -255,10 +255,10 @@ def test_property_lagrange_step_imposes_gain_dynamics(arm, arm_fns, m1, m2, mt, 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(**arm_params)
 def test_property_energy_balance(arm, arm_fns, m1, m2, mt, L1, L2, j1, j2, radius, angle, speed, seed):
-    """Unforced, undamped arm (gravity only): the energy drift of RK4 falls with the step at the
-    integrator's order: halving h (same 200-step count over half the time would change the test;
-    here both runs cover 200 steps) must cut the drift per unit time by >= 8 (order >= 3; RK4 gives
-    ~16 when the drift is truncation-dominated)."""
+    """Unforced, undamped arm (gravity only): the energy drift falls with the step at the
+    integrator's order.  Both runs take 200 steps (h = 4 ms and 2 ms); a method of order p has
+    local error ~ h^(p+1), so the drift ratio is 2^(p+1).  We require e1 / e2 >= 16 (order >= 3;
+    RK4 gives ~32 when the drift is truncation-dominated; seen 21-880)."""
     model = random_arm(arm, m1, m2, mt, L1, L2, j1, j2)
     rng = np.random.default_rng(seed)
     q, qd = random_state(model, rng, radius, angle, speed)
