@@ -2,6 +2,8 @@
 
 from ._config import enable_x64 as _enable_x64
 
+__version__ = "0.1.0"
+
 X64 = _enable_x64()
 
 from .status import SolverError, Status  # noqa: E402
@@ -26,7 +28,6 @@ from .ctc import (  # noqa: E402
     ctc_accelerations,
     inverse_dynamics,
 )
-
 from .tasks import TaskSet  # noqa: E402
 from .evaluate import BatchResult, evaluate, load  # noqa: E402
 from .tune import (  # noqa: E402
@@ -42,49 +43,47 @@ from . import models, natural, plot  # noqa: E402
 from .models import Example  # noqa: E402
 from .natural import Mechanism  # noqa: E402
 
-__version__ = "0.1.0"
-
 __all__ = [
     "BatchResult",
     "Coupling",
-    "TaskSet",
-    "TuneResult",
-    "constraint_drift_loss",
-    "effort_loss",
-    "input_rate_loss",
-    "tracking_loss",
-    "tune",
-    "weighted",
-    "evaluate",
-    "load",
-    "Example",
-    "Mechanism",
-    "models",
-    "natural",
-    "plot",
+    "Dims",
     "DiscretizationCTC",
+    "Example",
     "LagrangeCTC",
+    "Levels",
+    "Mechanism",
+    "Model",
     "NewtonSolution",
     "Plant",
-    "Rollout",
-    "closed_loop",
-    "coupling",
-    "ctc_accelerations",
-    "inverse_dynamics",
-    "newton",
-    "Dims",
-    "Levels",
-    "Model",
     "ProjectedState",
+    "Rollout",
     "ServoConstraint",
     "SolverError",
     "Status",
+    "TaskSet",
     "Trajectory",
+    "TuneResult",
     "baumgarte_rhs",
+    "closed_loop",
     "consistent_initial_conditions",
+    "constraint_drift_loss",
     "constraint_levels",
+    "coupling",
+    "ctc_accelerations",
+    "effort_loss",
+    "evaluate",
     "forward_dynamics",
+    "input_rate_loss",
+    "inverse_dynamics",
     "levels",
+    "load",
+    "models",
+    "natural",
+    "newton",
+    "plot",
     "servo_levels",
     "simulate",
+    "tracking_loss",
+    "tune",
+    "weighted",
 ]
