@@ -55,6 +55,18 @@ def jax_w1(ex, N):
     return jax.jit(jax.vmap(roll))
 
 
+def jax_w1_sharded(ex, N):
+    """`jax_w1` with the batch sharded over the host devices (one per core, see __main__), or
+    None with a single device."""
+    devs = jax.devices()
+    if len(devs) < 2:
+        return None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sh = NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
+    return jax.jit(jax_w1(ex, N), in_shardings=(sh, sh), out_shardings=(sh, sh, None))
+
+
 def run_jax(f, q0, qd0, reps):
     q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
     t0 = time.perf_counter()
@@ -104,8 +116,9 @@ def main(argv=None):
     nb = CraneNumpy(p, r, M)
 
     # ---------------- W1 closed loop
-    w1 = {"jaxctc": {}, "casadi": {}, "numpy": {}}
+    w1 = {"jaxctc": {}, "jaxctc_sharded": {}, "casadi": {}, "numpy": {}}
     fj = jax_w1(ex, N)
+    fs = jax_w1_sharded(ex, N)
     if ca is not None:
         cc = CraneCasadi(p, r, M)
         step = cc.step_function()
@@ -117,6 +130,11 @@ def main(argv=None):
         t, tc, (qj, qdj, st), _ = run_jax(fj, q0, qd0, reps)
         w1["jaxctc"][B] = dict(s=t, steps_per_s=B * N / t, compile_s=tc, status_max=int(st.max()))
         finals = {"jaxctc": np.hstack([qj, qdj])}
+        if fs is not None and B % len(jax.devices()) == 0:
+            t, tc, (qs, qds, sts), _ = run_jax(fs, q0, qd0, reps)
+            w1["jaxctc_sharded"][B] = dict(s=t, steps_per_s=B * N / t, compile_s=tc, status_max=int(sts.max()),
+                                           devices=len(jax.devices()))
+            finals["jaxctc_sharded"] = np.hstack([qs, qds])
         nN = N if B <= 64 or not smoke else N
         tn, (qn, qdn) = _best(lambda: nb.rollout(q0, qd0, nN), 1 if B >= 1024 else reps)
         w1["numpy"][B] = dict(s=tn, steps_per_s=B * nN / tn)
@@ -135,7 +153,7 @@ def main(argv=None):
                     w1.setdefault("agreement", {})[f"{B}:{a}-{b}"] = d
                     if not d <= 1e-8:
                         failures.append(f"W1 B={B}: {a} and {b} final states differ, rel {d:.2e}")
-        print(f"W1 B={B:5d}: " + "  ".join(f"{k} {w1[k][B]['steps_per_s']:.3g}" for k in ("jaxctc", "casadi", "numpy") if B in w1[k]) + " steps/s", flush=True)
+        print(f"W1 B={B:5d}: " + "  ".join(f"{k} {w1[k][B]['steps_per_s']:.3g}" for k in ("jaxctc", "jaxctc_sharded", "casadi", "numpy") if B in w1[k]) + " steps/s", flush=True)
     res["W1"] = w1
 
     # flops per step: XLA's count of one unbatched jaxctc step, CasADi's instruction count
@@ -313,13 +331,17 @@ def _write(res, out, smoke):
          f"jax {res['versions']['jax']}, numpy {res['versions']['numpy']}, casadi {res['versions']['casadi']}.  "
          f"Peak (np.dot 2000^2, float64): {res['peak_flops_np_dot'] / 1e9:.1f} GFlop/s.", "",
          f"## W1 closed-loop crane, LagrangeCTC + RK4 plant, dt = 1 ms, {res['settings']['steps']} steps (trajectory-steps/s)", "",
-         "| B | jaxctc | CasADi C (map thread) | NumPy batched | jaxctc/CasADi | jaxctc/NumPy | jaxctc compile s |",
-         "|---|---|---|---|---|---|---|"]
+         "| B | jaxctc (1 device) | jaxctc sharded (1 device per core) | CasADi C (map thread) | NumPy batched | "
+         "jaxctc/CasADi | sharded/CasADi | jaxctc/NumPy | sharded/NumPy | jaxctc compile s |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
     for B in Bs:
         j = w1["jaxctc"][B]["steps_per_s"]
+        js = w1.get("jaxctc_sharded", {}).get(B, {}).get("steps_per_s")
         c = w1["casadi"].get(B, {}).get("steps_per_s")
         n = w1["numpy"][B]["steps_per_s"]
-        L.append(f"| {B} | {_fmt(j)} | {_fmt(c)} | {_fmt(n)} | {_fmt(None if c is None else j / c)} | {_fmt(j / n)} | {w1['jaxctc'][B]['compile_s']:.1f} |")
+        L.append(f"| {B} | {_fmt(j)} | {_fmt(js)} | {_fmt(c)} | {_fmt(n)} | {_fmt(None if c is None else j / c)} | "
+                 f"{_fmt(None if c is None or js is None else js / c)} | {_fmt(j / n)} | {_fmt(None if js is None else js / n)} | "
+                 f"{w1['jaxctc'][B]['compile_s']:.1f} |")
     fps = res["flops_per_step"]
     L += ["", f"Flops per step: XLA cost analysis of the jaxctc step {_fmt(fps['xla_jaxctc'])}; CasADi SX instructions "
           f"of the same step (no status check) {fps['casadi_instructions']}.  Fraction of the np.dot peak at the largest B "
@@ -352,8 +374,8 @@ def _write(res, out, smoke):
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(6, 4))
-        for k in ("jaxctc", "casadi", "numpy"):
-            if w1[k]:
+        for k in ("jaxctc", "jaxctc_sharded", "casadi", "numpy"):
+            if w1.get(k):
                 xs = sorted(w1[k])
                 ax.loglog(xs, [w1[k][b]["steps_per_s"] for b in xs], "o-", label=k)
         ax.set_xlabel("batch size B")

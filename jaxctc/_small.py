@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["solve", "singular_values", "norm2", "UNROLL_MAX"]
+__all__ = ["solve", "solve_pivots", "pivots_singular", "singular_values", "norm2", "UNROLL_MAX"]
 
 #: Largest size for which the unrolled routines are used (code size grows like k^3).
 UNROLL_MAX = 8
@@ -21,6 +21,14 @@ def solve(A: jax.Array, b: jax.Array) -> jax.Array:
 
     A: (k, k); b: (k,) or (k, r).
     """
+    return solve_pivots(A, b)[0]
+
+
+def solve_pivots(A: jax.Array, b: jax.Array) -> tuple[jax.Array, list]:
+    """`solve`, also returning the pivots: the list of the k diagonal entries U_jj of the LU
+    factors (P A = L U).  Row pivoting compares entries within one column, so scaling column j
+    of A by 1/d_j scales U_jj by 1/d_j and changes nothing else: the pivots of a column-scaled
+    matrix are U_jj / d_j (used for the cheap singularity tests of `pivots_singular`)."""
     k = A.shape[0]
     vec = b.ndim == 1
     bb = b[:, None] if vec else b
@@ -61,7 +69,24 @@ def solve(A: jax.Array, b: jax.Array) -> jax.Array:
                 s = s - rows[i][jj] * x[jj][c]
             x[i][c] = s / rows[i][i]
     X = jnp.stack([jnp.stack(xi) for xi in x])
-    return X[:, 0] if vec else X
+    return (X[:, 0] if vec else X), [rows[i][i] for i in range(k)]
+
+
+def pivots_singular(pivots: list, rtol, atol=0.0) -> jax.Array:
+    """Numerical singularity from LU pivots: min |U_jj| <= rtol * max |U_jj|, or <= atol, or any
+    pivot not finite.  The pivot ratio estimates the reciprocal condition number (exactly
+    singular -> a zero pivot; for tiny matrices usually within a small factor, though partial
+    pivoting can overestimate it in contrived cases), so this decides like a singular-value test
+    away from the threshold, at the cost of a few comparisons."""
+    a = [jnp.abs(p) for p in pivots]
+    lo, hi = a[0], a[0]
+    for x in a[1:]:
+        lo, hi = jnp.minimum(lo, x), jnp.maximum(hi, x)
+    finite = jnp.isfinite(a[0])  # per pivot: min/max and compares need not propagate NaN
+    for x in a[1:]:
+        finite = finite & jnp.isfinite(x)
+    ok = finite & (lo > rtol * hi) & (lo > atol)
+    return ~ok
 
 
 def singular_values(G: jax.Array, sweeps: int = 6) -> list:

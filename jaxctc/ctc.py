@@ -166,7 +166,9 @@ def ctc_accelerations(
 
     Returns:
         `CTCSolution`; status TANGENTIAL when sigma_q N H is singular (then u is not meaningful),
-        SINGULAR when A M^-1 A^T is, NONFINITE on NaN/inf.
+        SINGULAR when A M^-1 A^T is, NONFINITE on NaN/inf.  For m, l <= 8 the status is decided
+        from the scaled pivots of the eliminations (cheap), rcond is always the scaled
+        singular-value ratio of `coupling`.
     """
     terms = dynamics_terms(model, q, qd, t, alpha, beta)
     sl = servo_levels(servo, q, qd, t)
@@ -186,21 +188,24 @@ def ctc_accelerations(
     r2 = -S @ Minv_C - b_sigma
     if m > 0:
         P = A @ Minv_At
-        X = _small.solve(P, jnp.concatenate([A @ Minv_H, r1[:, None]], axis=1))
+        X, piv_P = _small.solve_pivots(P, jnp.concatenate([A @ Minv_H, r1[:, None]], axis=1))
         Pinv_AMH, Pinv_r1 = X[:, :l], X[:, l]
         NH = Minv_H - Minv_At @ Pinv_AMH
         G = S @ NH
-        u = _small.solve(G, S @ (Minv_At @ Pinv_r1) - r2)
+        u, piv_G = _small.solve_pivots(G, S @ (Minv_At @ Pinv_r1) - r2)
         lam = Pinv_r1 + Pinv_AMH @ u
-        sP = _small.singular_values(P)
-        singular_P = ~(_min(sP) > 1e-13 * _max(sP))
+        singular_P = _small.pivots_singular(piv_P, 1e-13)
     else:
         G = S @ Minv_H
-        u = _small.solve(G, -r2)
+        u, piv_G = _small.solve_pivots(G, -r2)
         lam = jnp.zeros((0,), q.dtype)
         singular_P = jnp.asarray(False)
     qdd = Minv_H @ u - Minv_C - Minv_At @ lam
-    rcond, tangential = _coupling_rank(G, S, H, Minv, model.constant_mass)
+    # status from the pivots of the eliminations just done (a few comparisons); the returned
+    # rcond keeps its singular-value definition and is dead code (removed by XLA) where, as in
+    # `LagrangeCTC.step`, only u and the status are used.
+    tangential = _pivot_tangential(piv_G, S, H, Minv, model.constant_mass)
+    rcond, _ = _coupling_rank(G, S, H, Minv, model.constant_mass)
     y = jnp.concatenate([lam, u])
     finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(qdd))
     status = jnp.where(
@@ -228,6 +233,20 @@ def _m_inverse(M):
     """M^-1 by Cholesky (for a constant M this is unbatched under vmap and loop-invariant)."""
     cf = jax.scipy.linalg.cho_factor(M)
     return jax.scipy.linalg.cho_solve(cf, jnp.eye(M.shape[0], dtype=M.dtype))
+
+
+def _pivot_tangential(piv_G, S, H, Minv, constant_mass):
+    """Tangential decision of the performance path from the pivots U_jj of the LU of the coupling
+    matrix G = sigma_q N H (`_small.solve_pivots`), with the column scaling of `_coupling_from`:
+    the scaled pivots U_jj / (|sigma_q| |M^-1| |H_j|), singular when the smallest is below
+    TANGENTIAL_RCOND times the largest or absolutely.  |sigma_q| is the Frobenius norm here
+    (within sqrt(l) of the 2-norm; it only moves the absolute threshold), which avoids a Jacobi
+    SVD of sigma_q per call.  Agrees with the singular-value rank of `coupling` away from the
+    threshold (exactly singular or well conditioned coupling); the diagnostic keeps the SVD."""
+    Minv_norm = jnp.linalg.norm(Minv, 2) if constant_mass else jnp.sqrt(jnp.sum(Minv * Minv))
+    scale = jnp.sqrt(jnp.sum(S * S)) * Minv_norm * jnp.linalg.norm(H, axis=0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    return _small.pivots_singular([p / scale[j] for j, p in enumerate(piv_G)], TANGENTIAL_RCOND, TANGENTIAL_RCOND)
 
 
 def _coupling_rank(G, S, H, Minv, constant_mass):
