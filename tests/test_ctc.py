@@ -158,7 +158,9 @@ def test_trolley_is_tangential(trolley, invdyn):
     assert bool(cp.tangential) and int(cp.rank) == 1
     ts = jnp.linspace(0.0, 0.1, 11)
     tr = invdyn["multipliers"](trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0)
-    assert np.all(np.asarray(tr.status) == jaxctc.Status.TANGENTIAL)
+    st = np.asarray(tr.status)
+    assert st[0] == jaxctc.Status.TANGENTIAL  # the cause, at the first step
+    assert np.all(st[1:] == jaxctc.Status.NONFINITE)  # then the state it could not compute
     with pytest.raises(jaxctc.SolverError, match="TANGENTIAL.*method='discretization'"):
         jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="multipliers")
     with pytest.raises(ValueError, match="sigma_q N H is singular.*DiscretizationCTC"):

@@ -106,7 +106,11 @@ def test_redundant_constraints_singular():
     ts = jnp.linspace(0, 0.05, 6)
     for method in ("multipliers", "discretization"):
         tr = jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method, throw=False)
-        assert int(tr.status[1]) == jaxctc.Status.SINGULAR, method
+        # the first failing step says why (multipliers: at t0 already; discretization: at the
+        # first Newton solve), later steps may be NONFINITE after a failed step
+        first = int(np.flatnonzero(np.asarray(tr.status))[0])
+        assert int(tr.status[first]) == jaxctc.Status.SINGULAR, method
+        assert first <= 1
         with pytest.raises(jaxctc.SolverError, match=r"failed at step \d+: SINGULAR"):
             jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method)
 
