@@ -32,7 +32,7 @@ from .dynamics import dynamics_terms
 from .kinematics import baumgarte_rhs, constraint_levels, levels, servo_levels, time_derivative
 from .model import Model, ServoConstraint, validate_servo
 from .newton import newton
-from .simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory, rk4_step
+from .simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory, rk4
 from .status import Status, raise_on_failure
 
 __all__ = [
@@ -403,32 +403,20 @@ def _fully_actuated(model, servo, ts, q0, dims, *, tol, max_iter):
 
 def _multipliers(model, servo, ts, q0, qd0, *, k_alpha, k_beta, alpha, beta, substeps):
     def accel(q, qd, t):
-        return ctc_accelerations(model, servo, q, qd, t, k_alpha=k_alpha, k_beta=k_beta, alpha=alpha, beta=beta)
+        sol = ctc_accelerations(model, servo, q, qd, t, k_alpha=k_alpha, k_beta=k_beta, alpha=alpha, beta=beta)
+        return sol.qdd, sol
 
     def step(carry, k):
         q, qd = carry
         t = ts[k]
-        sol = accel(q, qd, t)
-        t_next = ts[jnp.minimum(k + 1, ts.shape[0] - 1)]
-        h = (t_next - t) / substeps
+        h = (ts[jnp.minimum(k + 1, ts.shape[0] - 1)] - t) / substeps
 
         def sub(c, j):
-            qq, vv = c
-            tt = t + j * h
+            qn, qdn, sol = rk4(accel, c[0], c[1], t + j * h, h)
+            return (qn, qdn), sol
 
-            def f(q_, v_, t_):
-                return v_, accel(q_, v_, t_).qdd
-
-            k1 = f(qq, vv, tt)
-            k2 = f(qq + 0.5 * h * k1[0], vv + 0.5 * h * k1[1], tt + 0.5 * h)
-            k3 = f(qq + 0.5 * h * k2[0], vv + 0.5 * h * k2[1], tt + 0.5 * h)
-            k4 = f(qq + h * k3[0], vv + h * k3[1], tt + h)
-            return (
-                qq + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
-                vv + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]),
-            ), None
-
-        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps, dtype=q0.dtype))
+        (qn, qdn), sols = jax.lax.scan(sub, (q, qd), jnp.arange(substeps, dtype=q0.dtype))
+        sol = jax.tree_util.tree_map(lambda x: x[0], sols)  # the solve at (q, qd, t)
         # once a failed step has made the state non-finite, say so (not SINGULAR of a NaN matrix)
         finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
         st = jnp.where(finite, sol.status, Status.NONFINITE).astype(jnp.int32)

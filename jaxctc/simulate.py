@@ -25,6 +25,7 @@ __all__ = [
     "ProjectedState",
     "consistent_initial_conditions",
     "simulate",
+    "rk4",
     "rk4_step",
     "DEFAULT_ALPHA",
     "DEFAULT_BETA",
@@ -192,6 +193,25 @@ def _plant_accel(model, Minv, q, qd, t, u, alpha, beta, method, f_ext):
     return Minv_f - Minv_At @ lam, lam
 
 
+def rk4(accel: Callable, q: Array, qd: Array, t, dt) -> tuple[Array, Array, Any]:
+    """One classical RK4 step of q'' = a(q, q', t) over [t, t + dt].
+
+    Arguments:
+        accel: ``accel(q, qd, t) -> (qdd, aux)``; aux of the first stage (at (q, qd, t)) is returned.
+
+    Returns:
+        (q_next, qd_next, aux_of_first_stage).
+    """
+    k1v, aux = accel(q, qd, t)
+    k1q = qd
+    k2q, k2v = qd + 0.5 * dt * k1v, accel(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v, t + 0.5 * dt)[0]
+    k3q, k3v = qd + 0.5 * dt * k2v, accel(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v, t + 0.5 * dt)[0]
+    k4q, k4v = qd + dt * k3v, accel(q + dt * k3q, qd + dt * k3v, t + dt)[0]
+    qn = q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
+    qdn = qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    return qn, qdn, aux
+
+
 def _rk4(model, Minv, q, qd, t, dt, u_of, alpha, beta, method, force):
     """RK4 of `rk4_step`; also returns the multipliers of the first stage (at (q, qd, t))."""
 
@@ -199,14 +219,7 @@ def _rk4(model, Minv, q, qd, t, dt, u_of, alpha, beta, method, force):
         f = None if force is None else force(t_)
         return _plant_accel(model, Minv, q_, qd_, t_, u_of(t_), alpha, beta, method, f)
 
-    k1v, lam1 = deriv(q, qd, t)
-    k1q = qd
-    k2q, k2v = qd + 0.5 * dt * k1v, deriv(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v, t + 0.5 * dt)[0]
-    k3q, k3v = qd + 0.5 * dt * k2v, deriv(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v, t + 0.5 * dt)[0]
-    k4q, k4v = qd + dt * k3v, deriv(q + dt * k3q, qd + dt * k3v, t + dt)[0]
-    qn = q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
-    qdn = qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-    return qn, qdn, lam1
+    return rk4(deriv, q, qd, t, dt)
 
 
 def simulate(
