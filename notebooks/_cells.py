@@ -245,7 +245,7 @@ For the tip, $\sigma_q N H = 0$: a horizontal force on the cart does not acceler
 first has to tilt the rod. The tip position has relative degree 4 with respect to $F$, and the hyper-matrix
 of the acceleration-level method is singular. jaxctc says so instead of returning NaN silently: with
 `throw=False` the status of the first step is `TANGENTIAL` (later steps, whose state is no longer defined,
-report `SINGULAR`); with `throw=True` a `SolverError` points to direct discretization.
+report `NONFINITE`); with `throw=True` a `SolverError` points to direct discretization.
 '''),
 ("code", r'''
 ts = jnp.linspace(0.0, cp.t_final, 151 if SMALL else 301)
