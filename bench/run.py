@@ -190,14 +190,18 @@ def main(argv=None):
     tsg = jnp.asarray(np.arange(N) * DT)
     q0, qd0 = (jnp.asarray(a) for a in batch_states(ex, Bg))
 
-    def loss(logk):
+    def loss(logk, checkpoint=False):
         c = jaxctc.LagrangeCTC(ex.model, ex.servo, k_alpha=jnp.exp(logk[0]), k_beta=jnp.exp(logk[1]))
-        rr = jax.vmap(lambda a, b: jaxctc.closed_loop(jaxctc.Plant(mis), c, a, b, tsg).servo_error)(q0, qd0)
+        rr = jax.vmap(lambda a, b: jaxctc.closed_loop(jaxctc.Plant(mis), c, a, b, tsg, checkpoint=checkpoint).servo_error)(q0, qd0)
         return jnp.mean(rr**2)
 
     k0 = jnp.log(jnp.asarray([20.0, 100.0]))
     w3 = {}
-    for name, fn in (("forward", jax.jit(loss)), ("gradient", jax.jit(jax.value_and_grad(loss)))):
+    # "gradient": the plain rollout; "gradient_checkpoint": closed_loop(checkpoint=True) (scan body
+    # rematerialised in the backward pass), the setting tune.py offers for long horizons
+    variants = (("forward", jax.jit(loss)), ("gradient", jax.jit(jax.value_and_grad(loss))),
+                ("gradient_checkpoint", jax.jit(jax.value_and_grad(lambda k: loss(k, True)))))
+    for name, fn in variants:
         t0 = time.perf_counter()
         comp = fn.lower(k0).compile()
         tc = time.perf_counter() - t0
@@ -209,14 +213,20 @@ def main(argv=None):
         except Exception:  # noqa: BLE001
             mem = None
         w3[name] = dict(s=t, compile_s=tc, peak_bytes=mem)
-        if name == "gradient":
+        if name.startswith("gradient"):
             g = np.asarray(out[1])
-            w3["grad"] = g.tolist()
+            w3["grad" if name == "gradient" else "grad_checkpoint"] = g.tolist()
             if not np.all(np.isfinite(g)):
-                failures.append(f"W3: non-finite gradient {g}")
+                failures.append(f"W3 {name}: non-finite gradient {g}")
     w3["ratio"] = w3["gradient"]["s"] / w3["forward"]["s"]
+    w3["ratio_checkpoint"] = w3["gradient_checkpoint"]["s"] / w3["forward"]["s"]
+    dg = rel(np.asarray(w3["grad_checkpoint"]), np.asarray(w3["grad"]))
+    w3["agreement_checkpoint"] = dg
+    if not dg <= 1e-10:
+        failures.append(f"W3: checkpointed and plain gradients differ, rel {dg:.2e}")
     res["W3"] = w3
-    print(f"W3: forward {w3['forward']['s']:.3f}s gradient {w3['gradient']['s']:.3f}s ratio {w3['ratio']:.2f}", flush=True)
+    print(f"W3: forward {w3['forward']['s']:.3f}s gradient {w3['gradient']['s']:.3f}s ratio {w3['ratio']:.2f}; "
+          f"checkpointed {w3['gradient_checkpoint']['s']:.3f}s ratio {w3['ratio_checkpoint']:.2f}", flush=True)
 
     # ---------------- W2 direct discretization
     res["W2"] = w2 = {}
@@ -244,6 +254,29 @@ def main(argv=None):
         t, (qf, vf, st, its) = _best(lambda: jax.block_until_ready(comp(tgj)), reps)
         entry = dict(jaxctc=dict(s=t, steps_per_s=Bd * Nd / t, compile_s=tc, newton_iters_per_step=float(np.mean(its)),
                                  status_max=int(np.max(st))))
+        devs = jax.devices()
+        if len(devs) > 1 and Bd % len(devs) == 0:
+            # the same vmap with the batch split over the host devices (one per core), the
+            # counterpart of CasADi's map(B, "thread", cores) (as the W1 "jaxctc_sharded" column).
+            # shard_map, not jit with sharded inputs: each device then runs its own batched Newton
+            # while-loops; a globally sharded while-loop synchronises its trip-count predicate
+            # across the devices every iteration (measured slower than one device, NOTES.md).
+            from jax.sharding import Mesh, PartitionSpec
+
+            smap = getattr(jax, "shard_map", None)
+            if smap is None:
+                from jax.experimental.shard_map import shard_map as smap
+            spec = PartitionSpec("batch")
+            fsh = jax.jit(smap(jax.vmap(one_id), mesh=Mesh(np.array(devs), ("batch",)), in_specs=spec,
+                               out_specs=spec, check_vma=False))
+            compsh = fsh.lower(tgj).compile()
+            jax.block_until_ready(compsh(tgj))
+            tsh, (qsh, _, stsh, _) = _best(lambda: jax.block_until_ready(compsh(tgj)), reps)
+            entry["jaxctc_sharded"] = dict(s=tsh, steps_per_s=Bd * Nd / tsh, devices=len(devs), status_max=int(np.max(stsh)))
+            dsh = rel(np.asarray(qsh), np.asarray(qf))
+            entry["agreement_sharded"] = dsh
+            if not dsh <= 1e-10:
+                failures.append(f"W2 {name}: sharded and single-device final q differ, rel {dsh:.2e}")
         if ca is not None:
             tcas, qc = _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps)
             entry["casadi"] = dict(s=tcas, steps_per_s=Bd * Nd / tcas)
@@ -354,13 +387,23 @@ def _write(res, out, smoke):
     L += ["", "## W3 gradient of mean squared servo error w.r.t. (log k_alpha, log k_beta)", "",
           f"forward {w3['forward']['s']:.3f} s, value_and_grad {w3['gradient']['s']:.3f} s: ratio **{w3['ratio']:.2f}**; "
           f"memory (XLA memory_analysis, args+outputs+temps) forward {_fmt(w3['forward']['peak_bytes'])} B, "
-          f"gradient {_fmt(w3['gradient']['peak_bytes'])} B; compile forward {w3['forward']['compile_s']:.1f} s, gradient {w3['gradient']['compile_s']:.1f} s.", "",
+          f"gradient {_fmt(w3['gradient']['peak_bytes'])} B; compile forward {w3['forward']['compile_s']:.1f} s, gradient {w3['gradient']['compile_s']:.1f} s.", ""]
+    if "gradient_checkpoint" in w3:
+        gc = w3["gradient_checkpoint"]
+        L += [f"With `closed_loop(checkpoint=True)`: value_and_grad {gc['s']:.3f} s: ratio **{w3['ratio_checkpoint']:.2f}**; "
+              f"memory {_fmt(gc['peak_bytes'])} B; compile {gc['compile_s']:.1f} s; gradient agrees with the plain one to "
+              f"{w3['agreement_checkpoint']:.1e}.", ""]
+    L += [
           "## W2 direct discretization (backward Euler + Newton per step)", "",
-          "| model | jaxctc steps/s | Newton it/step | CasADi rootfinder steps/s | jaxctc/CasADi | agreement | compile s |", "|---|---|---|---|---|---|---|"]
+          "| model | jaxctc steps/s (1 device) | jaxctc sharded steps/s | Newton it/step | CasADi rootfinder steps/s (map thread) | "
+          "jaxctc/CasADi | sharded/CasADi | agreement | compile s |", "|---|---|---|---|---|---|---|---|---|"]
     for name, e in res["W2"].items():
         j = e["jaxctc"]["steps_per_s"]
+        js = e.get("jaxctc_sharded", {}).get("steps_per_s")
         c = e.get("casadi", {}).get("steps_per_s")
-        L.append(f"| {name} | {_fmt(j)} | {e['jaxctc']['newton_iters_per_step']:.2f} | {_fmt(c)} | {_fmt(None if c is None else j / c)} | {_fmt(e.get('agreement'))} | {e['jaxctc']['compile_s']:.1f} |")
+        L.append(f"| {name} | {_fmt(j)} | {_fmt(js)} | {e['jaxctc']['newton_iters_per_step']:.2f} | {_fmt(c)} | "
+                 f"{_fmt(None if c is None else j / c)} | {_fmt(None if c is None or js is None else js / c)} | "
+                 f"{_fmt(e.get('agreement'))} | {e['jaxctc']['compile_s']:.1f} |")
     L += ["", "Agreement of final states (max relative difference), W1: "
           + ", ".join(f"{k} {v:.1e}" for k, v in w1.get("agreement", {}).items()), "",
           f"JSON: `{os.path.relpath(path, out)}`.  Failures: {res['failures'] or 'none'}.", ""]

@@ -28,13 +28,44 @@ def solve_pivots(A: jax.Array, b: jax.Array) -> tuple[jax.Array, list]:
     """`solve`, also returning the pivots: the list of the k diagonal entries U_jj of the LU
     factors (P A = L U).  Row pivoting compares entries within one column, so scaling column j
     of A by 1/d_j scales U_jj by 1/d_j and changes nothing else: the pivots of a column-scaled
-    matrix are U_jj / d_j (used for the cheap singularity tests of `pivots_singular`)."""
+    matrix are U_jj / d_j (used for the cheap singularity tests of `pivots_singular`).
+
+    Differentiation (`_solve_pivots_jvp`): x is differentiated as x = A^-1 b, not through the
+    unrolled elimination; the pivots only feed status tests and get zero derivatives."""
+    return _solve_pivots(A, b)
+
+
+@jax.custom_jvp
+def _solve_pivots(A, b):
+    lu = _lu_factor(A)
+    return _lu_apply(lu, b), list(lu[0][i][i] for i in range(A.shape[0]))
+
+
+@_solve_pivots.defjvp
+def _solve_pivots_jvp(primals, tangents):
+    """JVP of x = A^-1 b: dx = A^-1 (db - dA x), with the LU factors of the primal solve.  The
+    tangent map is linear in (dA, db) through `_lu_apply` (selects with fixed predicates, products
+    with fixed multipliers), so reverse mode transposes it into one solve with A^T (grad_b =
+    A^-T g, grad_A = -grad_b x^T) instead of differentiating the pivot search and elimination.
+    The pivots are status quantities (stop_gradient semantics: zero tangents)."""
+    A, b = primals
+    dA, db = tangents
+    lu = _lu_factor(A)
+    x = _lu_apply(lu, b)
+    piv = list(lu[0][i][i] for i in range(A.shape[0]))
+    dx = _lu_apply(lu, db - dA @ x)
+    return (x, piv), (dx, [jnp.zeros_like(p) for p in piv])
+
+
+def _lu_factor(A):
+    """Unrolled LU with partial pivoting (first largest |pivot|, as LAPACK getrf): returns
+    (U rows as lists of scalars, per stage j the pivot offset p_j (row j + p_j swapped with row
+    j), per stage the multipliers L_ij of rows i > j).  Each stage is materialised with an
+    `optimization_barrier`: without it XLA fuses every later entry's whole dependency chain into
+    its consumers and recomputes it (measured 2.5x slower)."""
     k = A.shape[0]
-    vec = b.ndim == 1
-    bb = b[:, None] if vec else b
-    r = bb.shape[1]
-    rows = [[A[i, j] for j in range(k)] + [bb[i, c] for c in range(r)] for i in range(k)]
-    w = k + r
+    rows = [[A[i, j] for j in range(k)] for i in range(k)]
+    perm, mult = [], []
     for j in range(k):
         # pivot search among rows j..k-1 (first maximum, like idamax)
         best = jnp.abs(rows[j][j])
@@ -45,31 +76,59 @@ def solve_pivots(A: jax.Array, b: jax.Array) -> tuple[jax.Array, list]:
             best = jnp.where(take, a, best)
             p = jnp.where(take, i - j, p)
         if j + 1 < k:
-            piv = list(rows[j])
-            for i in range(j + 1, k):
-                sel = p == (i - j)
-                piv = [jnp.where(sel, rows[i][c], piv[c]) for c in range(w)]
-            for i in range(j + 1, k):
-                sel = p == (i - j)
-                rows[i] = [jnp.where(sel, rows[j][c], rows[i][c]) for c in range(w)]
-            rows[j] = piv
+            rows = _swap_rows(rows, j, p)
         inv = 1.0 / rows[j][j]
+        fs = []
         for i in range(j + 1, k):
             f = rows[i][j] * inv
-            rows[i] = [rows[i][c] if c <= j else rows[i][c] - f * rows[j][c] for c in range(w)]
-        # materialise each elimination stage: without the barrier XLA fuses every later entry's
-        # whole dependency chain into its consumers and recomputes it (measured 2.5x slower)
-        rows = jax.lax.optimization_barrier(rows)
-    # back substitution
+            fs.append(f)
+            rows[i] = [rows[i][c] if c <= j else rows[i][c] - f * rows[j][c] for c in range(k)]
+        perm.append(p)
+        mult.append(fs)
+        rows, mult[-1] = jax.lax.optimization_barrier((rows, fs))
+    return rows, perm, mult
+
+
+def _swap_rows(rows, j, p):
+    """Swap row j with row j + p (p a traced offset >= 0) in a list of rows of scalars."""
+    k, w = len(rows), len(rows[0])
+    piv = list(rows[j])
+    for i in range(j + 1, k):
+        sel = p == (i - j)
+        piv = [jnp.where(sel, rows[i][c], piv[c]) for c in range(w)]
+    out = list(rows)
+    for i in range(j + 1, k):
+        sel = p == (i - j)
+        out[i] = [jnp.where(sel, rows[j][c], rows[i][c]) for c in range(w)]
+    out[j] = piv
+    return out
+
+
+def _lu_apply(lu, b):
+    """x = A^-1 b from the factors of `_lu_factor` (row swaps and eliminations applied to b in
+    the order of the factorisation, then back substitution with U): the same operations on b as
+    a joint elimination of [A, b], and linear in b.  b: (k,) or (k, r)."""
+    U, perm, mult = lu
+    k = len(U)
+    vec = b.ndim == 1
+    bb = b[:, None] if vec else b
+    r = bb.shape[1]
+    rows = [[bb[i, c] for c in range(r)] for i in range(k)]
+    for j in range(k):
+        if j + 1 < k:
+            rows = _swap_rows(rows, j, perm[j])
+        for i in range(j + 1, k):
+            f = mult[j][i - j - 1]
+            rows[i] = [rows[i][c] - f * rows[j][c] for c in range(r)]
     x = [[None] * r for _ in range(k)]
     for i in reversed(range(k)):
         for c in range(r):
-            s = rows[i][k + c]
+            s = rows[i][c]
             for jj in range(i + 1, k):
-                s = s - rows[i][jj] * x[jj][c]
-            x[i][c] = s / rows[i][i]
+                s = s - U[i][jj] * x[jj][c]
+            x[i][c] = s / U[i][i]
     X = jnp.stack([jnp.stack(xi) for xi in x])
-    return (X[:, 0] if vec else X), [rows[i][i] for i in range(k)]
+    return X[:, 0] if vec else X
 
 
 def pivots_singular(pivots: list, rtol, atol=0.0) -> jax.Array:

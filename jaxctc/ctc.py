@@ -31,7 +31,7 @@ from . import _small, checks
 from .dynamics import dynamics_terms
 from .kinematics import baumgarte_rhs, constraint_levels, levels, servo_levels, time_derivative
 from .model import Model, ServoConstraint, validate_servo
-from .newton import newton
+from .newton import _newton, newton
 from .simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory, rk4
 from .status import Status, raise_on_failure
 
@@ -322,8 +322,37 @@ def _be_residual(model: Model, servo_fn, q, v, t_next, h, dims):
     return F
 
 
+def _be_value_and_jac(model: Model, servo_fn, q, v, t_next, h, dims):
+    """z -> (F(z), dF/dz) for the backward-Euler residual F of `_be_residual`, using its structure:
+    (lam, u) enter only the dynamics rows, linearly, through h (A(q1)^T lam - H(q1) u), so their
+    Jacobian columns are [h A(q1)^T; 0; 0] and [-h H(q1); 0; 0] (q1 = q + h v1 does not depend on
+    them); only the n columns of v1 take a forward-mode pass (`jax.jacfwd`), which also returns
+    F(z), A(q1) and H(q1).  Same residual and Jacobian as ``jax.jacfwd(F)`` (to round-off), with
+    n instead of n + m + l tangent directions."""
+    n, m = dims.n, dims.m
+    F = _be_residual(model, servo_fn, q, v, t_next, h, dims)
+
+    def fj(z):
+        lam, u = z[n : n + m], z[n + m :]
+
+        def of_v(v1):
+            q1 = q + h * v1
+            y = F(jnp.concatenate([v1, lam, u]))
+            return y, (y, constraint_levels(model, q1, v1, t_next).jac, model.H(q1))
+
+        J_v, (y, A, H) = jax.jacfwd(of_v, has_aux=True)(z[:n])
+        rest = jnp.zeros((y.shape[0] - n, m + H.shape[1]), y.dtype)
+        J_lu = jnp.concatenate([jnp.concatenate([h * A.T, -h * H], axis=1), rest], axis=0)
+        return y, jnp.concatenate([J_v, J_lu], axis=1)
+
+    return F, fj
+
+
 def _be_step(model, servo_fn, q, v, z_guess, t_next, h, dims, tol, max_iter):
-    sol = newton(_be_residual(model, servo_fn, q, v, t_next, h, dims), z_guess, tol=tol, max_iter=max_iter)
+    """One backward-Euler step: scaled Newton (`newton`) on `_be_residual`, Jacobian by
+    `_be_value_and_jac`."""
+    F, fj = _be_value_and_jac(model, servo_fn, q, v, t_next, h, dims)
+    sol = _newton(F, fj, z_guess, tol=tol, max_iter=max_iter)
     v1 = sol.z[: dims.n]
     return q + h * v1, sol
 

@@ -64,6 +64,8 @@ def equilibrate(J: Array) -> tuple[Array, Array]:
 
 
 def _lu_solve_scaled(Js: Array, b: Array) -> tuple[Array, Array]:
+    """Solve Js x = b by LU with partial pivoting (LAPACK getrf/getrs); also the pivot ratio
+    min |U_jj| / max |U_jj|."""
     lu, piv = jax.scipy.linalg.lu_factor(Js)
     d = jnp.abs(jnp.diag(lu))
     rcond = jnp.min(d) / jnp.maximum(jnp.max(d), jnp.finfo(Js.dtype).tiny)
@@ -95,10 +97,37 @@ def newton(
     Returns:
         `NewtonSolution`.
     """
+    return _newton(F, None, z0, tol=tol, xtol=xtol, max_iter=max_iter, scale=scale)
+
+
+def _value_and_jacfwd(F: Callable[[Array], Array]) -> Callable[[Array], tuple[Array, Array]]:
+    """z -> (F(z), dF/dz(z)) from one forward-mode pass (the primal of the JVPs is F(z))."""
+
+    def both(z):
+        y = F(z)
+        return y, y
+
+    def fj(z):
+        J, y = jax.jacfwd(both, has_aux=True)(z)
+        return y, J
+
+    return fj
+
+
+def _newton(F, value_and_jac, z0, *, tol=1e-10, xtol=1e-13, max_iter=20, scale=True) -> NewtonSolution:
+    """`newton`, with an optional structured ``value_and_jac(z) -> (F(z), dF/dz(z))`` (None: one
+    `jax.jacfwd` pass of F, `_value_and_jacfwd`).  Each iterate's residual and Jacobian come from
+    one evaluation, so an iteration costs one Jacobian pass: the residual at the new iterate (for
+    the convergence test) and the Jacobian there (for the next step) are the same pass, and the
+    Jacobian at the first guess serves both the equilibration and the first step.  The iterates,
+    tests and statuses are those of the plain loop (Jacobian at z, step, residual at z + dz).
+    value_and_jac is used by the forward iterations only; the implicit derivative (custom_root's
+    tangent_solve) linearises F itself."""
     z0 = jnp.asarray(z0)
+    fj = _value_and_jacfwd(F) if value_and_jac is None else value_and_jac
 
     def solve(f, guess):
-        J0 = jax.jacfwd(f)(guess)
+        Fz0, J0 = fj(guess)
         if scale:
             r, c = equilibrate(J0)
         else:
@@ -109,14 +138,13 @@ def newton(
             return jnp.max(jnp.abs(r * Fz))
 
         def cond(state):
-            return (state[2] < max_iter) & ~state[4]
+            return (state[3] < max_iter) & ~state[5]
 
         def body(state):
-            z, Fz, k, _, _, prev_step = state
-            J = jax.jacfwd(f)(z)
+            z, Fz, J, k, _, _, prev_step = state
             dz, rc = _lu_solve_scaled(r[:, None] * J * c[None, :], -r * Fz)
             z_new = z + c * dz
-            F_new = f(z_new)
+            F_new, J_new = fj(z_new)
             step = jnp.max(jnp.abs(dz))
             bad = ~jnp.all(jnp.isfinite(z_new)) | ~jnp.all(jnp.isfinite(F_new)) | (rc < PIVOT_TOL)
             # Converged: residual small AND the step has reached round-off level (tiny, or no
@@ -126,18 +154,19 @@ def newton(
             done = bad | (small & ((step <= xtol * (1.0 + jnp.max(jnp.abs(z_new / c)))) | (step > 0.5 * prev_step)))
             z_new = jnp.where(bad, z, z_new)  # keep the last good iterate
             F_new = jnp.where(bad, Fz, F_new)
-            return z_new, F_new, k + 1, rc, done, step
+            J_new = jnp.where(bad, J, J_new)
+            return z_new, F_new, J_new, k + 1, rc, done, step
 
-        Fz0 = f(guess)
         one = jnp.ones((), guess.dtype)
-        init = (guess, Fz0, jnp.asarray(0), one, jnp.asarray(False), jnp.asarray(jnp.inf, guess.dtype))
-        z, Fz, k, rc, _, _ = jax.lax.while_loop(cond, body, init)
+        init = (guess, Fz0, J0, jnp.asarray(0), one, jnp.asarray(False), jnp.asarray(jnp.inf, guess.dtype))
+        z, Fz, _, k, rc, _, _ = jax.lax.while_loop(cond, body, init)
         resid = res_norm(Fz)
+        # Fz is F(z) (the residual is carried with its iterate)
         finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz)) & jnp.isfinite(resid)
         # A singular Jacobian is reported even when the residual is small: the root is then not
         # isolated (e.g. redundant constraints leave the multipliers undetermined).
         status = jnp.where(
-            ~finite | ~jnp.isfinite(f(z)).all(),
+            ~finite,
             Status.NONFINITE,
             jnp.where(rc < PIVOT_TOL, Status.SINGULAR, jnp.where(resid <= tol, Status.SUCCESS, Status.NOT_CONVERGED)),
         )
