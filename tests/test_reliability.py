@@ -1,5 +1,6 @@
 """Issue 8: bad input, ill-posed problems, long horizons, property-based tests, reproducibility."""
 
+import functools
 import warnings
 
 import jax
@@ -192,10 +193,10 @@ def arm_fns(arm):
         sl = jaxctc.servo_levels(arm.servo, q, qd, 0.3)
         return sl.jac @ qdd + sl.gamma + ka * sl.vel + kb * sl.value, u
 
-    @jax.jit
-    def energy_error(model, q, qd, h):
-        ts = jnp.arange(201.0) * h
-        tr = jaxctc.simulate(model, q, qd, ts, jnp.zeros(2))
+    @functools.partial(jax.jit, static_argnames="substeps")
+    def energy_error(model, q, qd, substeps):
+        ts = jnp.arange(101.0) * 4e-3  # 0.4 s; RK4 step 4 ms / substeps
+        tr = jaxctc.simulate(model, q, qd, ts, jnp.zeros(2), substeps=substeps)
         C0 = model.C(q, jnp.zeros_like(q), 0.0)  # gravity only: V(q) = C . q (constant C)
         E = jax.vmap(lambda q_, v_: 0.5 * v_ @ model.M(q_) @ v_ + C0 @ q_)(tr.q, tr.qd)
         return jnp.max(jnp.abs(E - E[0])), tr.status
@@ -225,7 +226,7 @@ arm_params = dict(
     L2=st.floats(0.2, 1.0), j1=st.floats(0.02, 0.3), j2=st.floats(0.02, 0.3),
     radius=st.floats(0.0, 1.0), angle=st.floats(-3.0, 3.0), speed=st.floats(0.0, 2.0), seed=st.integers(0, 2**16),
 )
-PROP = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+PROP = settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 @PROP
@@ -256,24 +257,22 @@ def test_property_lagrange_step_imposes_gain_dynamics(arm, arm_fns, m1, m2, mt, 
     assert float(jnp.max(jnp.abs(res))) < 1e-8 * scale
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(**arm_params)
 def test_property_energy_balance(arm, arm_fns, m1, m2, mt, L1, L2, j1, j2, radius, angle, speed, seed):
-    """Unforced, undamped arm (gravity only): the energy drift falls with the step at the
-    integrator's order.  Both runs take 200 steps (h = 4 ms and 2 ms); a method of order p has
-    local error ~ h^(p+1), so the drift ratio is 2^(p+1).  We require e1 / e2 >= 16 (order >= 3;
-    RK4 gives ~32 when the drift is truncation-dominated; seen 21-880)."""
+    """Unforced, undamped arm (gravity only): the energy error over the same 0.4 s falls at the
+    integrator's order when the step is halved (4 ms -> 2 ms): RK4 (global order 4) gives ~16
+    (seen 11.7-19.6 on 25 random arms); we require >= 8 (observed order >= 3)."""
     model = random_arm(arm, m1, m2, mt, L1, L2, j1, j2)
     rng = np.random.default_rng(seed)
     q, qd = random_state(model, rng, radius, angle, speed)
-    e1, s1 = arm_fns[2](model, q, qd, 4e-3)
-    e2, s2 = arm_fns[2](model, q, qd, 2e-3)
+    e1, s1 = arm_fns[2](model, q, qd, 1)
+    e2, s2 = arm_fns[2](model, q, qd, 2)
     assert int(jnp.max(s1)) == 0 and int(jnp.max(s2)) == 0
     E_scale = float(0.5 * qd @ model.M(q) @ qd) + float(jnp.sum(jnp.abs(model.C(q, 0 * q, 0.0)))) + 1e-3
-    if float(e1) < 1e-12 * E_scale:  # already at round-off: nothing to compare
+    if float(e1) < 1e-11 * E_scale:  # already at round-off: nothing to compare
         return
-    # run 2 covers half the time: its drift per unit time is 2 e2 / T; per unit time, order p gives 2^p
-    assert float(e1) / (2.0 * float(e2)) >= 8.0 or float(e2) < 1e-12 * E_scale
+    assert float(e1) / float(e2) >= 8.0
 
 
 # --- reproducibility ---------------------------------------------------------------------------
