@@ -393,7 +393,7 @@ script = textwrap.dedent(f"""
         warnings.simplefilter("always")
         tr = jaxctc.inverse_dynamics(tc.model, tc.servo, ts, tc.q0, tc.qd0, method="discretization", throw=False)
     print(json.dumps(dict(x64=jaxctc.X64, dtype=str(tr.u.dtype), u=np.asarray(tr.u, np.float64).tolist(),
-                          status=np.asarray(tr.status).tolist(), warnings=[str(x.message)[:160] for x in w])))
+                          status=np.asarray(tr.status).tolist(), warnings=[str(x.message) for x in w])))
 """)
 res = subprocess.run([sys.executable, "-c", script], env={**os.environ, "JAXCTC_DISABLE_X64": "1"},
                      capture_output=True, text=True, check=True)
