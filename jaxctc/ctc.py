@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _small, checks
-from .dynamics import dynamics_terms
+from .dynamics import dynamics_terms, mass_inverse
 from .kinematics import baumgarte_rhs, constraint_levels, levels, servo_levels, time_derivative
 from .model import Model, ServoConstraint, validate_servo
 from .newton import _newton, newton
@@ -182,7 +182,7 @@ def ctc_accelerations(
     # exactly -(sigma_q N H) u = ..., the coupling matrix itself; tiny solves and singular values
     # unrolled (`_small`) so they vectorise across a batch.  Same results as the LAPACK path
     # (`_ctc_accelerations_lapack`) to round-off.
-    Minv = _m_inverse(M)
+    Minv = mass_inverse(M)
     Minv_At, Minv_H, Minv_C = Minv @ A.T, Minv @ H, Minv @ terms.C
     r1 = -A @ Minv_C - terms.b
     r2 = -S @ Minv_C - b_sigma
@@ -227,12 +227,6 @@ def _max(xs):
     for x in xs[1:]:
         out = jnp.maximum(out, x)
     return out
-
-
-def _m_inverse(M):
-    """M^-1 by Cholesky (for a constant M this is unbatched under vmap and loop-invariant)."""
-    cf = jax.scipy.linalg.cho_factor(M)
-    return jax.scipy.linalg.cho_solve(cf, jnp.eye(M.shape[0], dtype=M.dtype))
 
 
 def _pivot_tangential(piv_G, S, H, Minv, constant_mass):

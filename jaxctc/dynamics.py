@@ -48,6 +48,13 @@ def dynamics_terms(model: Model, q: Array, qd: Array, t, alpha=0.0, beta=0.0) ->
     return DynamicsTerms(model.M(q), model.C(q, qd, t), model.H(q), lv, b)
 
 
+def mass_inverse(M: Array) -> Array:
+    """M^-1 by Cholesky (M symmetric positive definite).  For a constant M (natural coordinates)
+    this is unbatched under vmap and hoisted out of loops: factor once, not per use (DESIGN 6)."""
+    cf = jax.scipy.linalg.cho_factor(M)
+    return jax.scipy.linalg.cho_solve(cf, jnp.eye(M.shape[0], dtype=M.dtype))
+
+
 def _hypermatrix(M, A, f, b):
     n, m = M.shape[0], A.shape[0]
     K = jnp.block([[M, A.T], [A, jnp.zeros((m, m), M.dtype)]])

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import METHODS, dynamics_terms, forward_dynamics
+from .dynamics import METHODS, dynamics_terms, forward_dynamics, mass_inverse
 from .kinematics import constraint_levels
 from .model import Model
 from .status import Status, raise_on_failure
@@ -171,8 +171,7 @@ def _plant_minv(model: Model, q: Array, method: str):
     m = jax.eval_shape(lambda q_: model.phi(q_, jnp.zeros((), q_.dtype)), q).shape[0]
     if m == 0 or m > _small.UNROLL_MAX:
         return None
-    M = model.M(q)
-    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), jnp.eye(M.shape[0], dtype=M.dtype))
+    return mass_inverse(model.M(q))
 
 
 def _plant_accel(model, Minv, q, qd, t, u, alpha, beta, method, f_ext):
