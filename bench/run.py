@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib
 import json
 import os
 import platform
@@ -184,49 +185,55 @@ def main(argv=None):
         print(f"horizon N={Nh}: jaxctc {hz['jaxctc'][Nh]['steps_per_s']:.3g} steps/s", flush=True)
     res["horizon"] = hz
 
-    # ---------------- W3 gradient of a tuning loss w.r.t. (k_alpha, k_beta)
+    # ---------------- W3 gradient of the tuning loss w.r.t. (log k_alpha, log k_beta)
+    # jaxctc.tune's own objective (tracking loss, masked batch mean over B tasks, mis-modelled
+    # plant): "forward" is its loss alone; "gradient" is its value_and_grad as `tune` computes it
+    # (gradient="auto": forward mode for 2 parameters); the reverse-mode variants are reported
+    # beside it, plain and with closed_loop(checkpoint=True).
+    tune_mod = importlib.import_module("jaxctc.tune")
     Bg = 4 if smoke else 256
     mis = ex.model.replace(params={**ex.model.params, "m_payload": jnp.asarray(4.4)})
     tsg = jnp.asarray(np.arange(N) * DT)
-    q0, qd0 = (jnp.asarray(a) for a in batch_states(ex, Bg))
+    q0, qd0 = batch_states(ex, Bg)
+    ctl = jaxctc.LagrangeCTC(ex.model, ex.servo, k_alpha=20.0, k_beta=100.0)
 
-    def loss(logk, checkpoint=False):
-        c = jaxctc.LagrangeCTC(ex.model, ex.servo, k_alpha=jnp.exp(logk[0]), k_beta=jnp.exp(logk[1]))
-        rr = jax.vmap(lambda a, b: jaxctc.closed_loop(jaxctc.Plant(mis), c, a, b, tsg, checkpoint=checkpoint).servo_error)(q0, qd0)
-        return jnp.mean(rr**2)
+    def objective(**kw):
+        return tune_mod.tuning_objective(jaxctc.Plant(mis), ctl, dict(q0=q0, qd0=qd0), tsg,
+                                         params_to_tune=("controller.k_alpha", "controller.k_beta"), **kw)
 
-    k0 = jnp.log(jnp.asarray([20.0, 100.0]))
-    w3 = {}
-    # "gradient": the plain rollout; "gradient_checkpoint": closed_loop(checkpoint=True) (scan body
-    # rematerialised in the backward pass), the setting tune.py offers for long horizons
-    variants = (("forward", jax.jit(loss)), ("gradient", jax.jit(jax.value_and_grad(loss))),
-                ("gradient_checkpoint", jax.jit(jax.value_and_grad(lambda k: loss(k, True)))))
+    _, theta0, vg_auto, batch_loss, data = objective()
+    vg_rev = objective(gradient="reverse")[2]
+    vg_ck = objective(gradient="reverse", checkpoint=True)[2]
+    w3 = dict(mode_auto=tune_mod.gradient_mode("auto", theta0), batch=Bg, steps=N)
+    variants = (("forward", jax.jit(batch_loss)), ("gradient", jax.jit(vg_auto)),
+                ("gradient_reverse", jax.jit(vg_rev)), ("gradient_checkpoint", jax.jit(vg_ck)))
     for name, fn in variants:
         t0 = time.perf_counter()
-        comp = fn.lower(k0).compile()
+        comp = fn.lower(theta0, data).compile()
         tc = time.perf_counter() - t0
-        jax.block_until_ready(comp(k0))
-        t, out = _best(lambda: jax.block_until_ready(comp(k0)), reps)
+        jax.block_until_ready(comp(theta0, data))
+        t, out = _best(lambda: jax.block_until_ready(comp(theta0, data)), reps)
         try:
             ma = comp.memory_analysis()
             mem = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
         except Exception:  # noqa: BLE001
             mem = None
-        w3[name] = dict(s=t, compile_s=tc, peak_bytes=mem)
-        if name.startswith("gradient"):
-            g = np.asarray(out[1])
-            w3["grad" if name == "gradient" else "grad_checkpoint"] = g.tolist()
+        w3[name] = dict(s=t, compile_s=tc, peak_bytes=mem, ratio=None)
+        if name != "forward":
+            g = np.array([float(out[1][k]) for k in sorted(out[1])])
+            w3[name].update(grad=g.tolist(), ratio=t / w3["forward"]["s"], masked=int(np.sum(~np.asarray(out[3]))))
             if not np.all(np.isfinite(g)):
                 failures.append(f"W3 {name}: non-finite gradient {g}")
-    w3["ratio"] = w3["gradient"]["s"] / w3["forward"]["s"]
-    w3["ratio_checkpoint"] = w3["gradient_checkpoint"]["s"] / w3["forward"]["s"]
-    dg = rel(np.asarray(w3["grad_checkpoint"]), np.asarray(w3["grad"]))
-    w3["agreement_checkpoint"] = dg
-    if not dg <= 1e-10:
-        failures.append(f"W3: checkpointed and plain gradients differ, rel {dg:.2e}")
+    w3["ratio"] = w3["gradient"]["ratio"]
+    for name in ("gradient_reverse", "gradient_checkpoint"):
+        d = rel(np.asarray(w3[name]["grad"]), np.asarray(w3["gradient"]["grad"]))
+        w3[name]["agreement"] = d
+        if not d <= 1e-10:
+            failures.append(f"W3: {name} and the auto-mode gradient differ, rel {d:.2e}")
     res["W3"] = w3
-    print(f"W3: forward {w3['forward']['s']:.3f}s gradient {w3['gradient']['s']:.3f}s ratio {w3['ratio']:.2f}; "
-          f"checkpointed {w3['gradient_checkpoint']['s']:.3f}s ratio {w3['ratio_checkpoint']:.2f}", flush=True)
+    print("W3: forward {:.3f}s; ".format(w3["forward"]["s"]) + ", ".join(
+        f"{k} {w3[k]['s']:.3f}s ratio {w3[k]['ratio']:.2f}" for k in ("gradient", "gradient_reverse", "gradient_checkpoint")),
+        flush=True)
 
     # ---------------- W2 direct discretization
     res["W2"] = w2 = {}
@@ -384,15 +391,19 @@ def _write(res, out, smoke):
     for Nh, v in res["horizon"]["jaxctc"].items():
         L.append(f"| {Nh} | {_fmt(v['steps_per_s'])} | {v['compile_s']:.1f} | {_fmt(res['horizon']['casadi'].get(Nh, {}).get('steps_per_s'))} |")
     w3 = res["W3"]
-    L += ["", "## W3 gradient of mean squared servo error w.r.t. (log k_alpha, log k_beta)", "",
-          f"forward {w3['forward']['s']:.3f} s, value_and_grad {w3['gradient']['s']:.3f} s: ratio **{w3['ratio']:.2f}**; "
-          f"memory (XLA memory_analysis, args+outputs+temps) forward {_fmt(w3['forward']['peak_bytes'])} B, "
-          f"gradient {_fmt(w3['gradient']['peak_bytes'])} B; compile forward {w3['forward']['compile_s']:.1f} s, gradient {w3['gradient']['compile_s']:.1f} s.", ""]
-    if "gradient_checkpoint" in w3:
-        gc = w3["gradient_checkpoint"]
-        L += [f"With `closed_loop(checkpoint=True)`: value_and_grad {gc['s']:.3f} s: ratio **{w3['ratio_checkpoint']:.2f}**; "
-              f"memory {_fmt(gc['peak_bytes'])} B; compile {gc['compile_s']:.1f} s; gradient agrees with the plain one to "
-              f"{w3['agreement_checkpoint']:.1e}.", ""]
+    L += ["", "## W3 gradient of the tuning loss (jaxctc.tune.tuning_objective) w.r.t. (log k_alpha, log k_beta)", "",
+          f"B = {w3.get('batch', '?')} tasks, {w3.get('steps', '?')} steps; forward (the masked batch-mean loss) "
+          f"{w3['forward']['s']:.3f} s, memory {_fmt(w3['forward']['peak_bytes'])} B (XLA memory_analysis, "
+          f"args + outputs + temps), compile {w3['forward']['compile_s']:.1f} s.", "",
+          "| gradient | s | gradient / forward | memory B | compile s | agreement with auto |", "|---|---|---|---|---|---|"]
+    labels = dict(gradient=f"`tune` default (gradient=\"auto\" -> {w3.get('mode_auto')} mode)",
+                  gradient_reverse="reverse mode (jax.value_and_grad)",
+                  gradient_checkpoint="reverse mode, closed_loop(checkpoint=True)")
+    for name, lab in labels.items():
+        g = w3[name]
+        L.append(f"| {lab} | {g['s']:.3f} | **{g['ratio']:.2f}** | {_fmt(g['peak_bytes'])} | {g['compile_s']:.1f} | "
+                 f"{_fmt(g.get('agreement', 0.0), 2) if name != 'gradient' else '-'} |")
+    L.append("")
     L += [
           "## W2 direct discretization (backward Euler + Newton per step)", "",
           "| model | jaxctc steps/s (1 device) | jaxctc sharded steps/s | Newton it/step | CasADi rootfinder steps/s (map thread) | "

@@ -10,10 +10,36 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["solve", "solve_pivots", "pivots_singular", "singular_values", "norm2", "UNROLL_MAX"]
+__all__ = ["matmul", "solve", "solve_pivots", "pivots_singular", "singular_values", "norm2", "UNROLL_MAX"]
 
 #: Largest size for which the unrolled routines are used (code size grows like k^3).
 UNROLL_MAX = 8
+
+
+def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
+    """A @ B written entry by entry (sums of scalar products, in the order of the contraction).
+
+    A: (r, c); B: (c,) or (c, k).  Under `jax.vmap` a batched `@` of tiny matrices becomes a
+    batched dot (or, with one operand unbatched, a GEMM with transposes around it), each a separate
+    kernel that materialises its operands; the unrolled form is elementwise over the batch, so XLA
+    fuses it with the producers and consumers (W1 step -14 % for the plant alone, bench/NOTES.md).
+    Exact zero sizes give zeros."""
+    vec = B.ndim == 1
+    Bm = B[:, None] if vec else B
+    (r, c), k = A.shape, Bm.shape[1]
+    if r == 0 or c == 0 or k == 0:
+        out = jnp.zeros((r, k), jnp.result_type(A, B))
+    else:
+        out = jnp.stack([jnp.stack([_dot_entries([A[i, j] for j in range(c)], [Bm[j, kk] for j in range(c)])
+                                    for kk in range(k)]) for i in range(r)])
+    return out[:, 0] if vec else out
+
+
+def _dot_entries(a: list, b: list):
+    s = a[0] * b[0]
+    for x, y in zip(a[1:], b[1:]):
+        s = s + x * y
+    return s
 
 
 def solve(A: jax.Array, b: jax.Array) -> jax.Array:

@@ -673,11 +673,6 @@ def _functions(d: Drawing, n: int) -> dict[str, Callable]:
     def length(p1, p2, q, params):
         return _norm(pos(p2, q, params) - pos(p1, q, params))
 
-    def angle(bar, q, params):
-        b = bars[bar]
-        v = pos(b.p2, q, params) - pos(b.p1, q, params)
-        return jnp.arctan2(v[1], v[0])
-
     def mass(q, params):
         dt = q.dtype
         M = jnp.zeros((n, n), dt)
@@ -722,17 +717,39 @@ def _functions(d: Drawing, n: int) -> dict[str, Callable]:
             C = C + jax.grad(rayleigh, argnums=1)(q, qd, params)
         return C
 
+    def point_gradient(fn, names, q, params):
+        """d fn / d q for a scalar fn(r_1, ..., r_k) of the positions of the named points: autodiff
+        in the 2k point coordinates only, placed into the n-vector entry by entry (fixed points
+        contribute nothing).  Same values as jax.grad over all of q; the column is a stack of
+        scalars instead of a scatter, so products with it fuse across a batch (DESIGN 6)."""
+        rs = [pos(nm, q, params) for nm in names]
+        grads = jax.grad(fn, argnums=tuple(range(len(names))))(*rs)
+        entries = [jnp.zeros((), q.dtype)] * n
+        for nm, g in zip(names, grads):
+            i = points[nm].index
+            if i is not None:
+                entries[i], entries[i + 1] = entries[i] + g[0], entries[i + 1] + g[1]
+        return jnp.stack(entries)
+
+    def bar_angle(r1, r2):
+        v = r2 - r1
+        return jnp.arctan2(v[1], v[0])
+
     def column(kind_spec, q, params):
-        if isinstance(kind_spec, CableSpec):
-            return -jax.grad(lambda qq: length(kind_spec.p1, kind_spec.p2, qq, params))(q)
-        if isinstance(kind_spec, ForceSpec):
-            rp_of = lambda qq: _force_point_dir(kind_spec, bars, points, qq, params)[0]  # noqa: E731
-            direction = _force_point_dir(kind_spec, bars, points, q, params)[1]
-            return jax.jacfwd(rp_of)(q).T @ direction
-        # torque
-        col = jax.grad(lambda qq: angle(kind_spec.bar, qq, params))(q)
+        if isinstance(kind_spec, CableSpec):  # tension pulls the ends together: -d length / d q
+            return -point_gradient(lambda r1, r2: _norm(r2 - r1), (kind_spec.p1, kind_spec.p2), q, params)
+        if isinstance(kind_spec, ForceSpec):  # J^T d by virtual work, d held fixed
+            direction = _force_point_dir(kind_spec, bars, points, q, params)[1]  # constant inside the grad
+            if kind_spec.bar is None:
+                return point_gradient(lambda r: jnp.dot(r, direction), (kind_spec.point,), q, params)
+            b, sp = bars[kind_spec.bar], params[f"s_{kind_spec.name}"]
+            return point_gradient(lambda r1, r2: jnp.dot((1.0 - sp) * r1 + sp * r2, direction), (b.p1, b.p2), q, params)
+        # torque: d theta_bar / d q - d theta_reaction / d q
+        b = bars[kind_spec.bar]
+        col = point_gradient(bar_angle, (b.p1, b.p2), q, params)
         if kind_spec.reaction is not None:
-            col = col - jax.grad(lambda qq: angle(kind_spec.reaction, qq, params))(q)
+            r = bars[kind_spec.reaction]
+            col = col - point_gradient(bar_angle, (r.p1, r.p2), q, params)
         return col
 
     inputs_in_order = sorted(

@@ -182,14 +182,15 @@ def _plant_accel(model, Minv, q, qd, t, u, alpha, beta, method, f_ext):
         return forward_dynamics(model, q, qd, t, u, alpha=alpha, beta=beta, method=method, f_ext=f_ext)
     u = jnp.asarray(u, q.dtype)
     terms = dynamics_terms(model, q, qd, t, alpha, beta)
-    f = terms.H @ u - terms.C
+    mm = _small.matmul  # tiny products unrolled so that they fuse across the batch (DESIGN 6)
+    f = mm(terms.H, u) - terms.C
     if f_ext is not None:
         f = f + f_ext
     A = terms.phi.jac
-    Minv_f = Minv @ f
-    Minv_At = Minv @ A.T
-    lam = _small.solve(A @ Minv_At, A @ Minv_f - terms.b)
-    return Minv_f - Minv_At @ lam, lam
+    Minv_f = mm(Minv, f)
+    Minv_At = mm(Minv, A.T)
+    lam = _small.solve(mm(A, Minv_At), mm(A, Minv_f) - terms.b)
+    return Minv_f - mm(Minv_At, lam), lam
 
 
 def rk4(accel: Callable, q: Array, qd: Array, t, dt) -> tuple[Array, Array, Any]:

@@ -12,6 +12,12 @@ How the gradient is computed
   wraps its iterations in `jax.lax.custom_root`, so reverse mode does one linear solve with the
   Jacobian at the root per step; the while loop is never unrolled (it cannot be: reverse mode
   through `lax.while_loop` is not defined, so a working gradient is the proof).
+- Mode (`gradient=`): "reverse" is `jax.value_and_grad` per task; "forward" is `jax.jacfwd`, one
+  JVP per scalar of theta, batched with `jax.vmap` so the primal rollout is computed once and no
+  residuals are stored (memory as the forward pass, cost ~ 1 + c p forward passes for p
+  parameters).  "auto" (default) takes forward mode for p <= FORWARD_MAX_PARAMS, where it is the
+  cheaper of the two (bench W3: 2 gains), reverse mode above.  Both give the same gradient to
+  round-off (tests/test_tune.py).
 - `checkpoint=True` wraps the scan body of `closed_loop` in `jax.checkpoint`: the backward pass
   stores only (q, qd, controller state) per step and recomputes the rest, so memory does not grow
   with horizon x (RK4 stages, Newton iterations, Jacobians) (see bench/tune_memory.py).
@@ -85,6 +91,8 @@ __all__ = [
     "TuningProblem",
     "tune",
     "tuning_objective",
+    "gradient_mode",
+    "FORWARD_MAX_PARAMS",
     "GainMap",
     "tracking_loss",
     "constraint_drift_loss",
@@ -100,6 +108,10 @@ __all__ = [
 ]
 
 Array = jax.Array
+
+#: `gradient="auto"` uses forward mode up to this many scalar parameters (reverse mode costs a few
+#: forward passes whatever their number; forward mode about one extra tangent pass per parameter).
+FORWARD_MAX_PARAMS = 4
 
 #: eps of the positive definite matrix parametrisation K = L L^T + eps I.
 MATRIX_EPS = 1e-8
@@ -409,6 +421,7 @@ def tuning_objective(
     seed: int = 0,
     checkpoint: bool = False,
     parametrization: str = "log",
+    gradient: str = "auto",
 ):
     """The masked batch-mean loss of `tune` and its gradient, as pure functions of theta.
 
@@ -418,15 +431,17 @@ def tuning_objective(
         (gain_map, theta0, value_and_grad, batch_loss, data):
             data: the task arrays (q0, qd0, servo_params, plant_params, keys), leading axis B;
             value_and_grad(theta, data) -> (mean_loss, grad, per_task_loss, ok): per-task
-            `jax.value_and_grad` under `jax.vmap`, masked with `jnp.where` before the mean
-            (ok: (B,) bool, False for masked tasks); batch_loss(theta, data) -> (mean_loss,
-            per_task, ok) is the forward pass only.  Neither is jitted; the task arrays are
+            gradient (`jax.value_and_grad` or `jax.jacfwd`, see `gradient_mode`) under
+            `jax.vmap`, masked with `jnp.where` before the mean (ok: (B,) bool, False for
+            masked tasks); batch_loss(theta, data) -> (mean_loss, per_task, ok) is the forward
+            pass only.  Neither is jitted; the task arrays are
             arguments, so one compilation serves every task set of the same shapes.
     """
     if isinstance(plant, Plant) is False and hasattr(plant, "phi"):
         plant = Plant(plant)
     gmap = GainMap.create(plant, controller, params_to_tune, parametrization)
     theta0 = gmap.init()
+    mode = gradient_mode(gradient, theta0)
     q0, qd0, sp, pp, keys = _task_arrays(tasks)
     if keys is None:
         keys = jax.random.split(jax.random.PRNGKey(int(seed)), q0.shape[0])
@@ -445,9 +460,22 @@ def tuning_objective(
         # first where: a masked task contributes a safe constant (no NaN in the forward value)
         return jnp.where(ok, value, 0.0), ok
 
+    def task_value_and_grad(theta, *task):
+        if mode == "reverse":
+            return jax.value_and_grad(task_loss, has_aux=True)(theta, *task)
+
+        def with_value(th):
+            value, ok = task_loss(th, *task)
+            return value, (value, ok)
+
+        # jacfwd: vmap of a JVP over the unit tangents of theta; the primal (and aux) do not
+        # depend on the tangent, so the rollout itself runs once
+        grads, (value, ok) = jax.jacfwd(with_value, has_aux=True)(theta)
+        return (value, ok), grads
+
     def value_and_grad(theta, data):
         B = data[0].shape[0]
-        vg = jax.vmap(jax.value_and_grad(task_loss, has_aux=True), in_axes=(None, 0, 0, 0, 0, 0))
+        vg = jax.vmap(task_value_and_grad, in_axes=(None, 0, 0, 0, 0, 0))
         (vals, ok), grads = vg(theta, *data)
         finite_g = jnp.all(jnp.stack([jnp.all(jnp.isfinite(g.reshape(B, -1)), axis=1)
                                       for g in jax.tree_util.tree_leaves(grads)]), axis=0)
@@ -467,6 +495,17 @@ def tuning_objective(
         return jnp.sum(vals) / count, vals, ok
 
     return gmap, theta0, value_and_grad, batch_loss, data
+
+
+def gradient_mode(gradient: str, theta) -> str:
+    """"forward" or "reverse" for `tune(gradient=...)`: "auto" is forward mode for at most
+    `FORWARD_MAX_PARAMS` scalar parameters in theta, reverse mode otherwise."""
+    if gradient not in ("auto", "forward", "reverse"):
+        raise ValueError(f"tune: 'gradient' must be 'auto', 'forward' or 'reverse', got {gradient!r}")
+    if gradient != "auto":
+        return gradient
+    p = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(theta))
+    return "forward" if p <= FORWARD_MAX_PARAMS else "reverse"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -548,12 +587,13 @@ def tune(
     noise_std=0.0,
     checkpoint: bool = False,
     parametrization: str = "log",
+    gradient: str = "auto",
     callback: Callable | None = None,
 ) -> TuneResult:
     """Tune gains by gradient descent on the batch-mean closed-loop loss (DESIGN section 5).
 
     Each step runs `closed_loop` for every train task (`jax.vmap`), takes per-task losses and
-    their gradients (`jax.value_and_grad`, through the RK4 plant, the controller's linear solves
+    their gradients (forward or reverse mode, `gradient_mode`; through the RK4 plant, the controller's linear solves
     and, for `DiscretizationCTC`, its Newton solves by implicit differentiation), masks failed
     tasks, averages and applies one optax update to the unconstrained parameters theta.
 
@@ -578,8 +618,9 @@ def tune(
         disturbance, disturbance_std, noise_std: passed to `closed_loop` (same for every task;
             the random parts use the task's key, fixed over the steps, so the loss is smooth).
         checkpoint: `jax.checkpoint` the scan body of `closed_loop` (bounded gradient memory on
-            long rollouts; same values).
+            long rollouts in reverse mode; same values; no effect in forward mode).
         parametrization: "log" (default) or "softplus", see the module docstring.
+        gradient: "auto" (default), "forward" or "reverse" (module docstring, "Mode").
         callback: optional callback(step, loss, gains, masked) called after every step.
 
     Returns:
@@ -593,7 +634,7 @@ def tune(
         raise ValueError(f"tune: 'steps' must be >= 0, got {steps}")
     common = dict(params_to_tune=params_to_tune, loss=loss, substeps=substeps, disturbance=disturbance,
                   disturbance_std=disturbance_std, noise_std=noise_std, seed=seed, checkpoint=checkpoint,
-                  parametrization=parametrization)
+                  parametrization=parametrization, gradient=gradient)
     gmap, theta, value_and_grad, batch_loss, data = tuning_objective(plant, controller, train_tasks, ts, **common)
     opt = optax.adam(0.05) if optimizer is None else optimizer
     with jax.numpy_dtype_promotion("standard"):

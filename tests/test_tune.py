@@ -65,6 +65,32 @@ def test_gradient_matches_finite_differences(crane, name):
             assert abs(fd - g) <= 1e-5 * abs(g), (n, h, g, fd)
 
 
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_forward_and_reverse_mode_agree(crane, name):
+    """gradient="forward" (jax.jacfwd, the "auto" choice for <= FORWARD_MAX_PARAMS gains, checked
+    against finite differences above) and gradient="reverse" (jax.value_and_grad, through the
+    transposed solves and custom_root) give the same loss and gradient to round-off; "auto"
+    picks by the parameter count."""
+    make, names = CASES[name]
+    ts = jnp.arange(0.0, 0.06 + 1e-9, 0.02)
+    out = {}
+    for mode in ("forward", "reverse"):
+        _, theta0, vg, _, data = T.tuning_objective(
+            jaxctc.Plant(crane.model), make(crane), _tasks(crane, 2, speed=0.5), ts, params_to_tune=names,
+            loss=T.weighted((1e4, T.tracking_loss), (1e10, T.constraint_drift_loss)), gradient=mode)
+        out[mode] = jax.jit(vg)(theta0, data)
+    (mf, gf, vf, okf), (mr, gr, vr, okr) = out["forward"], out["reverse"]
+    assert bool(np.all(okf)) and bool(np.all(okr))
+    np.testing.assert_allclose(vf, vr, rtol=1e-13)
+    for n in names:
+        assert abs(float(gr[n])) > 0
+        np.testing.assert_allclose(float(gf[n]), float(gr[n]), rtol=1e-9, atol=1e-12 * abs(float(mr)))
+    assert T.gradient_mode("auto", theta0) == "forward"
+    assert T.gradient_mode("auto", {"k": jnp.zeros(T.FORWARD_MAX_PARAMS + 1)}) == "reverse"
+    with pytest.raises(ValueError, match="'gradient' must be"):
+        T.gradient_mode("backward", theta0)
+
+
 def test_positive_parametrisation():
     """log/softplus keep gains positive; matrix gains stay symmetric positive definite."""
     ex = models.get("crane")
