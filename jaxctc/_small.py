@@ -22,24 +22,44 @@ def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
     A: (r, c); B: (c,) or (c, k).  Under `jax.vmap` a batched `@` of tiny matrices becomes a
     batched dot (or, with one operand unbatched, a GEMM with transposes around it), each a separate
     kernel that materialises its operands; the unrolled form is elementwise over the batch, so XLA
-    fuses it with the producers and consumers (W1 step -14 % for the plant alone, bench/NOTES.md).
-    Exact zero sizes give zeros."""
+    fuses it with the producers and consumers (bench/NOTES.md, round 4).
+
+    Differentiation (custom JVP): the tangent dA @ B + A @ dB is written as broadcast products
+    summed over the contraction, so that reverse mode transposes them into broadcasts and sums
+    instead of r c k scalar products (each scalar's transpose would scatter into a zero matrix:
+    quadratic in the matrix size), and a vmapped tangent (jax.jacfwd) adds no batched dots.  Exact zero sizes
+    give zeros."""
+    return _matmul(A, B)
+
+
+@jax.custom_jvp
+def _matmul(A, B):
     vec = B.ndim == 1
     Bm = B[:, None] if vec else B
     (r, c), k = A.shape, Bm.shape[1]
     if r == 0 or c == 0 or k == 0:
         out = jnp.zeros((r, k), jnp.result_type(A, B))
     else:
-        out = jnp.stack([jnp.stack([_dot_entries([A[i, j] for j in range(c)], [Bm[j, kk] for j in range(c)])
-                                    for kk in range(k)]) for i in range(r)])
+        # sum over j of the outer products A[:, j] B[j, :]: c elementwise terms (few traced ops)
+        out = A[:, 0:1] * Bm[0:1, :]
+        for j in range(1, c):
+            out = out + A[:, j : j + 1] * Bm[j : j + 1, :]
     return out[:, 0] if vec else out
 
 
-def _dot_entries(a: list, b: list):
-    s = a[0] * b[0]
-    for x, y in zip(a[1:], b[1:]):
-        s = s + x * y
-    return s
+@_matmul.defjvp
+def _matmul_jvp(primals, tangents):
+    A, B = primals
+    dA, dB = tangents
+    return _matmul(A, B), _matmul_sum(dA, B) + _matmul_sum(A, dB)
+
+
+def _matmul_sum(A, B):
+    """A @ B as one broadcast product and sum over the contraction (linear in each argument;
+    transposes into broadcasts and sums, batches over extra axes without batched dots)."""
+    if B.ndim == 1:
+        return jnp.sum(A * B[None, :], axis=1)
+    return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
 
 
 def solve(A: jax.Array, b: jax.Array) -> jax.Array:
@@ -139,7 +159,7 @@ def _lu_apply(lu, b):
     vec = b.ndim == 1
     bb = b[:, None] if vec else b
     r = bb.shape[1]
-    rows = [[bb[i, c] for c in range(r)] for i in range(k)]
+    rows = [_unstack(row) for row in _unstack(bb)]
     for j in range(k):
         if j + 1 < k:
             rows = _swap_rows(rows, j, perm[j])
@@ -155,6 +175,12 @@ def _lu_apply(lu, b):
             x[i][c] = s / U[i][i]
     X = jnp.stack([jnp.stack(xi) for xi in x])
     return X[:, 0] if vec else X
+
+
+def _unstack(x):
+    """The entries of x along its first axis, as a list (one split, then reshapes): reverse mode
+    transposes it into one concatenate, where indexing x[i] would scatter every entry into zeros."""
+    return [p.reshape(p.shape[1:]) for p in jnp.split(x, x.shape[0])]
 
 
 def pivots_singular(pivots: list, rtol, atol=0.0) -> jax.Array:

@@ -243,7 +243,7 @@ class Drawing:
         bars = {b.name: b for b in self.bars}
         for f in self.forces:
             if f.name == name:
-                return _force_point_dir(f, bars, {p.name: p for p in self.points}, q, params)
+                return _force_point_dir(f, bars, lambda nm: self.position(nm, q, params), params)
         raise ValueError(f"Drawing: unknown force {name!r}; known forces: {[f.name for f in self.forces]}")
 
 
@@ -262,14 +262,15 @@ def _norm(v: Array) -> Array:
     return jnp.sqrt(jnp.sum(v * v, axis=-1))
 
 
-def _force_point_dir(f: ForceSpec, bars, points, q, params) -> tuple[Array, Array]:
+def _force_point_dir(f: ForceSpec, bars, pos: Callable[[str], Array], params) -> tuple[Array, Array]:
+    """(point of application, global unit direction) of force f; pos(name) -> (x, z)."""
     d = jnp.asarray(params[f"d_{f.name}"])
     d = d / _norm(d)
     if f.bar is None:
-        return _position(points[f.point], q, params), d
+        return pos(f.point), d
     b = bars[f.bar]
-    r1 = _position(points[b.p1], q, params)
-    r2 = _position(points[b.p2], q, params)
+    r1 = pos(b.p1)
+    r2 = pos(b.p2)
     s = params[f"s_{f.name}"]
     rp = (1.0 - s) * r1 + s * r2
     if f.frame == "global":
@@ -668,10 +669,18 @@ def _functions(d: Drawing, n: int) -> dict[str, Callable]:
     """Pure functions of (q, params) for M, C, H, phi from an immutable Drawing."""
     points = {p.name: p for p in d.points}
     bars = {b.name: b for b in d.bars}
-    pos = lambda name, q, params: _position(points[name], q, params)  # noqa: E731
+    free = sorted((p for p in d.points if p.index is not None), key=lambda p: p.index)
+    assert [p.index for p in free] == list(range(0, n, 2)), "free points own consecutive coordinate pairs"
 
-    def length(p1, p2, q, params):
-        return _norm(pos(p2, q, params) - pos(p1, q, params))
+    def table(q, params) -> dict:
+        """All point positions at q: the free points by one split of q into (x, z) pairs, whose
+        transpose (reverse mode) is one concatenate instead of a scatter per point."""
+        out = {p.name: jnp.asarray(params[f"r_{p.name}"], q.dtype) for p in d.points if p.index is None}
+        out.update(zip((p.name for p in free), jnp.split(q, len(free))))
+        return out
+
+    def length(p1, p2, P):
+        return _norm(P[p2] - P[p1])
 
     def mass(q, params):
         dt = q.dtype
@@ -692,22 +701,23 @@ def _functions(d: Drawing, n: int) -> dict[str, Callable]:
 
     def potential(q, params):
         g = params["g"]
+        P = table(q, params)
         V = jnp.zeros((), q.dtype)
         for name in d.point_masses:
-            V = V + params[f"m_{name}"] * g * pos(name, q, params)[1]
+            V = V + params[f"m_{name}"] * g * P[name][1]
         for b in d.bars:
             c = params[f"c_{b.name}"]
-            zc = (1.0 - c) * pos(b.p1, q, params)[1] + c * pos(b.p2, q, params)[1]
+            zc = (1.0 - c) * P[b.p1][1] + c * P[b.p2][1]
             V = V + params[f"m_{b.name}"] * g * zc
         for s in d.springs:
-            e = length(s.p1, s.p2, q, params) - params[f"l0_{s.name}"]
+            e = length(s.p1, s.p2, P) - params[f"l0_{s.name}"]
             V = V + 0.5 * params[f"k_{s.name}"] * e * e
         return V
 
     def rayleigh(q, qd, params):
         R = jnp.zeros((), q.dtype)
         for dm in d.dampers:
-            ld = jax.jvp(lambda qq: length(dm.p1, dm.p2, qq, params), (q,), (qd,))[1]
+            ld = jax.jvp(lambda qq: length(dm.p1, dm.p2, table(qq, params)), (q,), (qd,))[1]
             R = R + 0.5 * params[f"c_{dm.name}"] * ld * ld
         return R
 
@@ -717,14 +727,13 @@ def _functions(d: Drawing, n: int) -> dict[str, Callable]:
             C = C + jax.grad(rayleigh, argnums=1)(q, qd, params)
         return C
 
-    def point_gradient(fn, names, q, params):
+    def point_gradient(fn, names, P, dtype):
         """d fn / d q for a scalar fn(r_1, ..., r_k) of the positions of the named points: autodiff
         in the 2k point coordinates only, placed into the n-vector entry by entry (fixed points
         contribute nothing).  Same values as jax.grad over all of q; the column is a stack of
         scalars instead of a scatter, so products with it fuse across a batch (DESIGN 6)."""
-        rs = [pos(nm, q, params) for nm in names]
-        grads = jax.grad(fn, argnums=tuple(range(len(names))))(*rs)
-        entries = [jnp.zeros((), q.dtype)] * n
+        grads = jax.grad(fn, argnums=tuple(range(len(names))))(*(P[nm] for nm in names))
+        entries = [jnp.zeros((), dtype)] * n
         for nm, g in zip(names, grads):
             i = points[nm].index
             if i is not None:
@@ -735,21 +744,21 @@ def _functions(d: Drawing, n: int) -> dict[str, Callable]:
         v = r2 - r1
         return jnp.arctan2(v[1], v[0])
 
-    def column(kind_spec, q, params):
+    def column(kind_spec, P, params, dtype):
         if isinstance(kind_spec, CableSpec):  # tension pulls the ends together: -d length / d q
-            return -point_gradient(lambda r1, r2: _norm(r2 - r1), (kind_spec.p1, kind_spec.p2), q, params)
+            return -point_gradient(lambda r1, r2: _norm(r2 - r1), (kind_spec.p1, kind_spec.p2), P, dtype)
         if isinstance(kind_spec, ForceSpec):  # J^T d by virtual work, d held fixed
-            direction = _force_point_dir(kind_spec, bars, points, q, params)[1]  # constant inside the grad
+            direction = _force_point_dir(kind_spec, bars, P.__getitem__, params)[1]  # constant inside the grad
             if kind_spec.bar is None:
-                return point_gradient(lambda r: jnp.dot(r, direction), (kind_spec.point,), q, params)
+                return point_gradient(lambda r: jnp.dot(r, direction), (kind_spec.point,), P, dtype)
             b, sp = bars[kind_spec.bar], params[f"s_{kind_spec.name}"]
-            return point_gradient(lambda r1, r2: jnp.dot((1.0 - sp) * r1 + sp * r2, direction), (b.p1, b.p2), q, params)
+            return point_gradient(lambda r1, r2: jnp.dot((1.0 - sp) * r1 + sp * r2, direction), (b.p1, b.p2), P, dtype)
         # torque: d theta_bar / d q - d theta_reaction / d q
         b = bars[kind_spec.bar]
-        col = point_gradient(bar_angle, (b.p1, b.p2), q, params)
+        col = point_gradient(bar_angle, (b.p1, b.p2), P, dtype)
         if kind_spec.reaction is not None:
             r = bars[kind_spec.reaction]
-            col = col - point_gradient(bar_angle, (r.p1, r.p2), q, params)
+            col = col - point_gradient(bar_angle, (r.p1, r.p2), P, dtype)
         return col
 
     inputs_in_order = sorted(
@@ -759,7 +768,8 @@ def _functions(d: Drawing, n: int) -> dict[str, Callable]:
     def inputs(q, params):
         if not inputs_in_order:
             return jnp.zeros((n, 0), q.dtype)
-        return jnp.stack([column(s, q, params) for s in inputs_in_order], axis=1)
+        P = table(q, params)
+        return jnp.stack([column(s, P, params, q.dtype) for s in inputs_in_order], axis=1)
 
     by_name = {}
     for b in d.bars:
@@ -771,15 +781,16 @@ def _functions(d: Drawing, n: int) -> dict[str, Callable]:
     order = [by_name[c] for c in d.constraints]  # declaration order
 
     def constraints(q, t, params):
+        P = table(q, params)
         out = []
         for kind, spec in order:
             if kind in ("bar", "distance"):
-                v = pos(spec.p2, q, params) - pos(spec.p1, q, params)
+                v = P[spec.p2] - P[spec.p1]
                 out.append(jnp.sum(v * v) - params[f"L_{spec.name}"] ** 2)
             else:
                 ax = params[f"axis_{spec.name}"]
                 nrm = _perp(ax / _norm(ax))
-                out.append(jnp.dot(nrm, pos(spec.point, q, params) - params[f"origin_{spec.name}"]))
+                out.append(jnp.dot(nrm, P[spec.point] - params[f"origin_{spec.name}"]))
         return jnp.stack(out)
 
     return dict(mass=mass, forces=forces, inputs=inputs, constraints=constraints)

@@ -34,11 +34,14 @@ def _tasks(ex, n, speed=0.05, seed=0):
     return dict(q0=q0, qd0=np.stack(qd0), plant_params=pp)
 
 
+# (controller, tuned names, gradient mode): the FD test checks reverse mode on LagrangeCTC and
+# forward mode (the "auto" choice for <= FORWARD_MAX_PARAMS gains) through DiscretizationCTC's
+# Newton solves; test_forward_and_reverse_mode_agree adds reverse mode through those solves.
 CASES = {
     "lagrange": (lambda ex: jaxctc.LagrangeCTC(ex.model, ex.servo),
-                 ("controller.k_alpha", "controller.k_beta", "plant.alpha", "plant.beta")),
+                 ("controller.k_alpha", "controller.k_beta", "plant.alpha", "plant.beta"), "reverse"),
     "discretization": (lambda ex: jaxctc.DiscretizationCTC(ex.model, ex.servo, dt=0.01),
-                       ("controller.kp", "controller.kd")),
+                       ("controller.kp", "controller.kd"), "auto"),
 }
 
 
@@ -48,11 +51,12 @@ def test_gradient_matches_finite_differences(crane, name):
     (coarse step dt = 20 ms so the plant's Baumgarte gains matter; theta = log gain).
     For DiscretizationCTC this goes through one Newton solve per sample: reverse mode through
     lax.while_loop is undefined, so the gradient exists only through custom_root (implicit)."""
-    make, names = CASES[name]
+    make, names, mode = CASES[name]
     ts = jnp.arange(0.0, 0.12 + 1e-9, 0.02)
     gmap, theta0, vg, bl, data = T.tuning_objective(
         jaxctc.Plant(crane.model), make(crane), _tasks(crane, 2, speed=0.5), ts, params_to_tune=names,
-        loss=T.weighted((1e4, T.tracking_loss), (1e10, T.constraint_drift_loss), (1e-4, T.input_rate_loss)))
+        loss=T.weighted((1e4, T.tracking_loss), (1e10, T.constraint_drift_loss), (1e-4, T.input_rate_loss)),
+        gradient=mode)
     vg = jax.jit(vg)
     mean, grad, _, ok = vg(theta0, data)
     assert bool(np.all(ok))
@@ -65,13 +69,12 @@ def test_gradient_matches_finite_differences(crane, name):
             assert abs(fd - g) <= 1e-5 * abs(g), (n, h, g, fd)
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
-def test_forward_and_reverse_mode_agree(crane, name):
-    """gradient="forward" (jax.jacfwd, the "auto" choice for <= FORWARD_MAX_PARAMS gains, checked
-    against finite differences above) and gradient="reverse" (jax.value_and_grad, through the
-    transposed solves and custom_root) give the same loss and gradient to round-off; "auto"
-    picks by the parameter count."""
-    make, names = CASES[name]
+def test_forward_and_reverse_mode_agree(crane):
+    """DiscretizationCTC (Newton per sample): gradient="forward" (jax.jacfwd, FD-checked above)
+    and gradient="reverse" (jax.value_and_grad, through the transposed implicit-function solves
+    of custom_root) give the same loss and gradient to round-off; "auto" picks by the number of
+    scalar parameters."""
+    make, names, _ = CASES["discretization"]
     ts = jnp.arange(0.0, 0.06 + 1e-9, 0.02)
     out = {}
     for mode in ("forward", "reverse"):
