@@ -188,8 +188,8 @@ def main(argv=None):
     # ---------------- W3 gradient of the tuning loss w.r.t. (log k_alpha, log k_beta)
     # jaxctc.tune's own objective (tracking loss, masked batch mean over B tasks, mis-modelled
     # plant): "forward" is its loss alone; "gradient" is its value_and_grad as `tune` computes it
-    # (gradient="auto": forward mode for 2 parameters); the reverse-mode variants are reported
-    # beside it, plain and with closed_loop(checkpoint=True).
+    # (gradient="auto" without checkpoint: forward mode for 2 parameters); reverse mode is reported
+    # beside it, plain and with checkpoint=True (what gradient="auto" uses with checkpoint).
     tune_mod = importlib.import_module("jaxctc.tune")
     Bg = 4 if smoke else 256
     mis = ex.model.replace(params={**ex.model.params, "m_payload": jnp.asarray(4.4)})
@@ -207,6 +207,8 @@ def main(argv=None):
     w3 = dict(mode_auto=tune_mod.gradient_mode("auto", theta0), batch=Bg, steps=N)
     variants = (("forward", jax.jit(batch_loss)), ("gradient", jax.jit(vg_auto)),
                 ("gradient_reverse", jax.jit(vg_rev)), ("gradient_checkpoint", jax.jit(vg_ck)))
+    if smoke:  # the smoke test checks that the code runs: plain reverse mode differs by one keyword
+        variants = variants[:2] + variants[3:]
     for name, fn in variants:
         t0 = time.perf_counter()
         comp = fn.lower(theta0, data).compile()
@@ -225,14 +227,15 @@ def main(argv=None):
             if not np.all(np.isfinite(g)):
                 failures.append(f"W3 {name}: non-finite gradient {g}")
     w3["ratio"] = w3["gradient"]["ratio"]
-    for name in ("gradient_reverse", "gradient_checkpoint"):
+    for name in (k for k in ("gradient_reverse", "gradient_checkpoint") if k in w3):
         d = rel(np.asarray(w3[name]["grad"]), np.asarray(w3["gradient"]["grad"]))
         w3[name]["agreement"] = d
         if not d <= 1e-10:
             failures.append(f"W3: {name} and the auto-mode gradient differ, rel {d:.2e}")
     res["W3"] = w3
     print("W3: forward {:.3f}s; ".format(w3["forward"]["s"]) + ", ".join(
-        f"{k} {w3[k]['s']:.3f}s ratio {w3[k]['ratio']:.2f}" for k in ("gradient", "gradient_reverse", "gradient_checkpoint")),
+        f"{k} {w3[k]['s']:.3f}s ratio {w3[k]['ratio']:.2f}" for k in ("gradient", "gradient_reverse", "gradient_checkpoint")
+        if k in w3),
         flush=True)
 
     # ---------------- W2 direct discretization
@@ -400,6 +403,8 @@ def _write(res, out, smoke):
                   gradient_reverse="reverse mode (jax.value_and_grad)",
                   gradient_checkpoint="reverse mode, closed_loop(checkpoint=True)")
     for name, lab in labels.items():
+        if name not in w3:
+            continue
         g = w3[name]
         L.append(f"| {lab} | {g['s']:.3f} | **{g['ratio']:.2f}** | {_fmt(g['peak_bytes'])} | {g['compile_s']:.1f} | "
                  f"{_fmt(g.get('agreement', 0.0), 2) if name != 'gradient' else '-'} |")

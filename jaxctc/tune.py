@@ -14,10 +14,12 @@ How the gradient is computed
   through `lax.while_loop` is not defined, so a working gradient is the proof).
 - Mode (`gradient=`): "reverse" is `jax.value_and_grad` per task; "forward" is `jax.jacfwd`, one
   JVP per scalar of theta, batched with `jax.vmap` so the primal rollout is computed once and no
-  residuals are stored (memory as the forward pass, cost ~ 1 + c p forward passes for p
-  parameters).  "auto" (default) takes forward mode for p <= FORWARD_MAX_PARAMS, where it is the
-  cheaper of the two (bench W3: 2 gains), reverse mode above.  Both give the same gradient to
-  round-off (tests/test_tune.py).
+  residuals are stored (memory of the order of the forward pass, cost ~ 1 + c p forward passes
+  for p parameters).  "auto" (default) takes forward mode for p <= FORWARD_MAX_PARAMS without
+  `checkpoint`, where it beats plain reverse mode in time and memory (bench W3, 2 gains: 6.9 vs
+  11.0 forward passes, 8e7 vs 2e9 B; 4 gains: about equal time), and reverse mode otherwise;
+  `checkpoint=True` asks for checkpointed reverse mode (bench W3: 5.2 forward passes, the
+  fastest of the three there).  All give the same gradient to round-off (tests/test_tune.py).
 - `checkpoint=True` wraps the scan body of `closed_loop` in `jax.checkpoint`: the backward pass
   stores only (q, qd, controller state) per step and recomputes the rest, so memory does not grow
   with horizon x (RK4 stages, Newton iterations, Jacobians) (see bench/tune_memory.py).
@@ -110,7 +112,7 @@ __all__ = [
 Array = jax.Array
 
 #: `gradient="auto"` uses forward mode up to this many scalar parameters (reverse mode costs a few
-#: forward passes whatever their number; forward mode about one extra tangent pass per parameter).
+#: forward passes whatever their number; forward mode about one or two more per parameter).
 FORWARD_MAX_PARAMS = 4
 
 #: eps of the positive definite matrix parametrisation K = L L^T + eps I.
@@ -441,7 +443,7 @@ def tuning_objective(
         plant = Plant(plant)
     gmap = GainMap.create(plant, controller, params_to_tune, parametrization)
     theta0 = gmap.init()
-    mode = gradient_mode(gradient, theta0)
+    mode = gradient_mode(gradient, theta0, checkpoint)
     q0, qd0, sp, pp, keys = _task_arrays(tasks)
     if keys is None:
         keys = jax.random.split(jax.random.PRNGKey(int(seed)), q0.shape[0])
@@ -497,13 +499,16 @@ def tuning_objective(
     return gmap, theta0, value_and_grad, batch_loss, data
 
 
-def gradient_mode(gradient: str, theta) -> str:
-    """"forward" or "reverse" for `tune(gradient=...)`: "auto" is forward mode for at most
-    `FORWARD_MAX_PARAMS` scalar parameters in theta, reverse mode otherwise."""
+def gradient_mode(gradient: str, theta, checkpoint: bool = False) -> str:
+    """"forward" or "reverse" for `tune(gradient=..., checkpoint=...)`: "auto" is forward mode for
+    at most `FORWARD_MAX_PARAMS` scalar parameters in theta unless `checkpoint` (a reverse-mode
+    setting) is asked for, reverse mode otherwise."""
     if gradient not in ("auto", "forward", "reverse"):
         raise ValueError(f"tune: 'gradient' must be 'auto', 'forward' or 'reverse', got {gradient!r}")
     if gradient != "auto":
         return gradient
+    if checkpoint:
+        return "reverse"
     p = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(theta))
     return "forward" if p <= FORWARD_MAX_PARAMS else "reverse"
 
@@ -618,7 +623,8 @@ def tune(
         disturbance, disturbance_std, noise_std: passed to `closed_loop` (same for every task;
             the random parts use the task's key, fixed over the steps, so the loss is smooth).
         checkpoint: `jax.checkpoint` the scan body of `closed_loop` (bounded gradient memory on
-            long rollouts in reverse mode; same values; no effect in forward mode).
+            long rollouts in reverse mode; same values; with gradient="auto" it selects reverse
+            mode).
         parametrization: "log" (default) or "softplus", see the module docstring.
         gradient: "auto" (default), "forward" or "reverse" (module docstring, "Mode").
         callback: optional callback(step, loss, gains, masked) called after every step.

@@ -89,6 +89,7 @@ def test_forward_and_reverse_mode_agree(crane):
         assert abs(float(gr[n])) > 0
         np.testing.assert_allclose(float(gf[n]), float(gr[n]), rtol=1e-9, atol=1e-12 * abs(float(mr)))
     assert T.gradient_mode("auto", theta0) == "forward"
+    assert T.gradient_mode("auto", theta0, checkpoint=True) == "reverse"
     assert T.gradient_mode("auto", {"k": jnp.zeros(T.FORWARD_MAX_PARAMS + 1)}) == "reverse"
     with pytest.raises(ValueError, match="'gradient' must be"):
         T.gradient_mode("backward", theta0)
