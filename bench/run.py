@@ -44,13 +44,18 @@ def peak_flops():
     return 2.0 * n**3 / t
 
 
+#: closed_loop(unroll=...) of the W1 rollout: 2 steps per loop iteration (+10 % throughput,
+#: about twice the compile time, same results; bench/NOTES.md round 4)
+W1_UNROLL = 2
+
+
 def jax_w1(ex, N):
     ctl = jaxctc.LagrangeCTC(ex.model, ex.servo)
     plant = jaxctc.Plant(ex.model)
     ts = jnp.asarray(np.arange(N + 1) * DT)  # N steps: state after N steps is q[-1]
 
     def roll(q0, qd0):
-        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts)
+        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, unroll=W1_UNROLL)
         return r.q[-1], r.qd[-1], jnp.max(r.status)
 
     return jax.jit(jax.vmap(roll))
@@ -109,7 +114,8 @@ def main(argv=None):
                      python=sys.version.split()[0]),
         versions=dict(jax=jax.__version__, numpy=np.__version__, jaxctc=jaxctc.__version__,
                       casadi=None if ca is None else ca.__version__),
-        settings=dict(dt=DT, steps=N, batches=Bs, smoke=smoke, xla_flags=os.environ.get("XLA_FLAGS", "")),
+        settings=dict(dt=DT, steps=N, batches=Bs, smoke=smoke, xla_flags=os.environ.get("XLA_FLAGS", ""),
+                      w1_unroll=W1_UNROLL),
     )
     peak = peak_flops()
     res["peak_flops_np_dot"] = peak

@@ -157,7 +157,7 @@ def configure(plant: Plant, controller, servo_params=None, plant_params=None):
 
 
 def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, disturbance, disturbance_std,
-           noise_std, metrics, settle_tol, sharding):
+           noise_std, metrics, settle_tol, sharding, unroll=1):
     """Metrics of every task of a chunk, and the full Rollouts of the rows `slots` (K,)."""
     _TRACES["chunk"] += 1
     d_std = np.asarray(disturbance_std, np.float64) if isinstance(disturbance_std, tuple) else disturbance_std
@@ -166,7 +166,7 @@ def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, dis
     def one(q0, qd0, sp, pp, key):
         pl, ct = configure(plant, controller, sp, pp)
         roll = closed_loop(pl, ct, q0, qd0, ts, substeps=substeps, disturbance=disturbance,
-                           disturbance_std=d_std, noise_std=n_std, key=key)
+                           disturbance_std=d_std, noise_std=n_std, key=key, unroll=unroll)
         return {name: fn(roll, settle_tol) for name, fn in metrics}, roll
 
     out, rolls = jax.vmap(one)(q0, qd0, sp, pp, keys)
@@ -178,7 +178,8 @@ def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, dis
 
 _chunk_jit = jax.jit(
     _chunk,
-    static_argnames=("substeps", "disturbance", "disturbance_std", "noise_std", "metrics", "settle_tol", "sharding"),
+    static_argnames=("substeps", "disturbance", "disturbance_std", "noise_std", "metrics", "settle_tol", "sharding",
+                     "unroll"),
 )
 
 
@@ -391,6 +392,7 @@ def evaluate(
     on_chunk: Optional[Callable[[int, int], None]] = None,
     metadata: Optional[Mapping[str, Any]] = None,
     throw: bool = False,
+    unroll: int = 1,
 ) -> BatchResult:
     """Run `closed_loop` for every task of `tasks` (jit + vmap, chunked, sharded); keep metrics.
 
@@ -403,8 +405,8 @@ def evaluate(
         controller: `LagrangeCTC`, `DiscretizationCTC` or any controller with a `servo` field.
         tasks: the `TaskSet` (B tasks).
         ts: (N,) control sample times.
-        substeps, disturbance, disturbance_std, noise_std: as in `closed_loop` (the random ones
-            need `tasks.keys`).
+        substeps, disturbance, disturbance_std, noise_std, unroll: as in `closed_loop` (the
+            random ones need `tasks.keys`; unroll=2 trades compile time for throughput).
         chunk_size: tasks per jitted call (rounded up to a multiple of the device count);
             default min(B, 64) rounded.  Memory is O(chunk_size * N), independent of B.
         metrics: names of the `METRICS` to compute (default all; "status" and "first_failure"
@@ -474,7 +476,9 @@ def evaluate(
     host = tasks.to_numpy()
     if not random:
         host = host.replace(keys=None)
-    static = dict(substeps=int(substeps), disturbance=disturbance,
+    if int(unroll) < 1:
+        raise ValueError(f"evaluate: 'unroll' must be a positive integer, got {unroll}")
+    static = dict(substeps=int(substeps), unroll=int(unroll), disturbance=disturbance,
                   disturbance_std=_hashable(disturbance_std) if random else 0.0,
                   noise_std=_hashable(noise_std) if random else 0.0,
                   settle_tol=float(settle_tol))

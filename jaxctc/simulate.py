@@ -364,6 +364,7 @@ def closed_loop(
     key: Array | None = None,
     throw: bool = False,
     checkpoint: bool = False,
+    unroll: int = 1,
 ) -> Rollout:
     """Run a controller against a plant as one `lax.scan` (jit-, vmap- and grad-able).
 
@@ -387,6 +388,9 @@ def closed_loop(
             gradients then store only the carry (q, qd, controller state) per step and recompute
             each step's internals, so gradient memory grows with the horizon by the carry size
             only.  Results are identical; forward cost is unchanged, the backward pass recomputes.
+        unroll: control steps per iteration of the scan's loop (`jax.lax.scan(unroll=...)`):
+            2 lets XLA fuse across two steps (W1 bench: ~10 % more throughput on a CPU) at about
+            twice the compile time; same results.
 
     Returns:
         `Rollout`.
@@ -404,9 +408,11 @@ def closed_loop(
     q0, qd0 = checks.state(model, q0, qd0, "closed_loop")
     ts = checks.time_grid(ts, "closed_loop", dtype=q0.dtype)
     checks.consistent(model, q0, qd0, ts[0], "closed_loop")
-    substeps = int(substeps)
+    substeps, unroll = int(substeps), int(unroll)
     if substeps < 1:
         raise ValueError(f"closed_loop: 'substeps' must be a positive integer, got {substeps}")
+    if unroll < 1:
+        raise ValueError(f"closed_loop: 'unroll' must be a positive integer, got {unroll}")
     random = not (_is_zero(disturbance_std) and _is_zero(noise_std))
     if random and key is None:
         raise ValueError("closed_loop: a nonzero 'disturbance_std' or 'noise_std' needs a jax.random 'key'")
@@ -456,7 +462,7 @@ def closed_loop(
 
     c0 = controller.init(q0, qd0, ts[0])
     body = jax.checkpoint(step, prevent_cse=False) if checkpoint else step
-    _, (q, qd, u, lam, se, ce, st) = jax.lax.scan(body, (q0, qd0, c0), jnp.arange(N))
+    _, (q, qd, u, lam, se, ce, st) = jax.lax.scan(body, (q0, qd0, c0), jnp.arange(N), unroll=unroll)
     roll = Rollout(ts, q, qd, u, lam, se, ce, st)
     if throw:
         raise_on_failure(st, "closed_loop")

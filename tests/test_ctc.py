@@ -129,6 +129,21 @@ def test_vmap_64_initial_states(crane, crane_loop):
         np.testing.assert_allclose(batched.u[i], single.u, rtol=1e-12, atol=1e-10)
 
 
+def test_closed_loop_unroll_same_results(crane, crane_loop):
+    """closed_loop(unroll=2) (two control steps per scan iteration) reproduces unroll=1 (the
+    `crane_loop` fixture) on the same perturbed start; unroll < 1 is refused by name."""
+    ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo, k_alpha=K_ALPHA, k_beta=K_BETA)
+    ts = jnp.linspace(0.0, 2.0, 1001)
+    p = jaxctc.consistent_initial_conditions(crane.model, crane.q0 + jnp.array([0.02, 0, 0.01, 0.0, 0.01, 0.0]), crane.qd0)
+    ref = crane_loop(crane.model, p.q, p.qd)
+    r = jax.jit(lambda q0, qd0: jaxctc.closed_loop(crane.model, ctrl, q0, qd0, ts, substeps=2, unroll=2))(p.q, p.qd)
+    for a, b in ((r.q, ref.q), (r.qd, ref.qd), (r.u, ref.u), (r.servo_error, ref.servo_error)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(r.status, ref.status)
+    with pytest.raises(ValueError, match="'unroll' must be a positive integer, got 0"):
+        jaxctc.closed_loop(crane.model, ctrl, p.q, p.qd, ts, unroll=0)
+
+
 # --- tangential problem: the trolley crane (relative degree 4, exact inputs by flatness) --------
 
 
