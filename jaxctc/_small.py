@@ -17,7 +17,7 @@ UNROLL_MAX = 8
 
 
 def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
-    """A @ B written entry by entry (sums of scalar products, in the order of the contraction).
+    """A @ B as the sum over j of the outer products A[:, j] B[j, :] (unrolled, c terms).
 
     A: (r, c); B: (c,) or (c, k).  Under `jax.vmap` a batched `@` of tiny matrices becomes a
     batched dot (or, with one operand unbatched, a GEMM with transposes around it), each a separate
@@ -26,9 +26,8 @@ def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
 
     Differentiation (custom JVP): the tangent dA @ B + A @ dB is written as broadcast products
     summed over the contraction, so that reverse mode transposes them into broadcasts and sums
-    instead of r c k scalar products (each scalar's transpose would scatter into a zero matrix:
-    quadratic in the matrix size), and a vmapped tangent (jax.jacfwd) adds no batched dots.  Exact zero sizes
-    give zeros."""
+    instead of slices (each slice's transpose would scatter into a zero matrix), and a vmapped
+    tangent (jax.jacfwd) adds no batched dots.  Exact zero sizes give zeros."""
     return _matmul(A, B)
 
 
