@@ -12,12 +12,19 @@ import numpy as np
 
 from .model import Model
 
-__all__ = ["state", "time_grid", "is_concrete", "consistent", "warn_float32"]
+__all__ = ["state", "time_grid", "is_concrete", "consistent", "warn_float32", "positive_int"]
 
 
 def is_concrete(x) -> bool:
     """True when x is a concrete array (not a tracer inside jit/vmap/grad)."""
     return not isinstance(x, jax.core.Tracer)
+
+
+def positive_int(value, name: str, where: str) -> int:
+    """int(value), or ValueError "<where>: '<name>' must be a positive integer, got <value>"."""
+    if int(value) < 1:
+        raise ValueError(f"{where}: '{name}' must be a positive integer, got {value}")
+    return int(value)
 
 
 def _n_of(model: Model, q0) -> int:

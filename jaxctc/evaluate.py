@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import checks
 from .model import Model
 from .simulate import Plant, Rollout, closed_loop
 from .status import SolverError, Status
@@ -455,8 +456,8 @@ def evaluate(
     random = not (np.all(np.asarray(disturbance_std) == 0) and np.all(np.asarray(noise_std) == 0))
     if random and tasks.keys is None:
         raise ValueError("evaluate: a nonzero 'disturbance_std' or 'noise_std' needs per-task keys (TaskSet.keys)")
-    if int(substeps) < 1:
-        raise ValueError(f"evaluate: 'substeps' must be a positive integer, got {substeps}")
+    substeps = checks.positive_int(substeps, "substeps", "evaluate")
+    unroll = checks.positive_int(unroll, "unroll", "evaluate")
     keep_idx = np.zeros((0,), np.int64) if keep is None else np.asarray(sorted(set(int(k) for k in keep)), np.int64)
     if keep_idx.size and (keep_idx.min() < 0 or keep_idx.max() >= B):
         raise ValueError(f"evaluate: 'keep' indices must be in [0, {B}), got {keep_idx.tolist()}")
@@ -465,9 +466,7 @@ def evaluate(
     D = len(devices)
     if chunk_size is None:
         chunk_size = min(B, 64)
-    if int(chunk_size) < 1:
-        raise ValueError(f"evaluate: 'chunk_size' must be a positive integer, got {chunk_size}")
-    chunk = int(math.ceil(int(chunk_size) / D) * D)
+    chunk = int(math.ceil(checks.positive_int(chunk_size, "chunk_size", "evaluate") / D) * D)
     n_chunks = int(math.ceil(B / chunk))
     mesh = jax.sharding.Mesh(np.asarray(devices), ("tasks",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("tasks"))
@@ -476,9 +475,7 @@ def evaluate(
     host = tasks.to_numpy()
     if not random:
         host = host.replace(keys=None)
-    if int(unroll) < 1:
-        raise ValueError(f"evaluate: 'unroll' must be a positive integer, got {unroll}")
-    static = dict(substeps=int(substeps), unroll=int(unroll), disturbance=disturbance,
+    static = dict(substeps=substeps, unroll=unroll, disturbance=disturbance,
                   disturbance_std=_hashable(disturbance_std) if random else 0.0,
                   noise_std=_hashable(noise_std) if random else 0.0,
                   settle_tol=float(settle_tol))

@@ -273,9 +273,7 @@ def simulate(
                 f"simulate: argument 'u' must have shape ({N}, {dims.l}) (one input per grid point) "
                 f"or ({dims.l},) (constant), got {u.shape}"
             )
-    substeps = int(substeps)
-    if substeps < 1:
-        raise ValueError(f"simulate: 'substeps' must be a positive integer, got {substeps}")
+    substeps = checks.positive_int(substeps, "substeps", "simulate")
 
     def u_at(k, t):
         return u_of(t) if us is None else us[k]
@@ -408,11 +406,8 @@ def closed_loop(
     q0, qd0 = checks.state(model, q0, qd0, "closed_loop")
     ts = checks.time_grid(ts, "closed_loop", dtype=q0.dtype)
     checks.consistent(model, q0, qd0, ts[0], "closed_loop")
-    substeps, unroll = int(substeps), int(unroll)
-    if substeps < 1:
-        raise ValueError(f"closed_loop: 'substeps' must be a positive integer, got {substeps}")
-    if unroll < 1:
-        raise ValueError(f"closed_loop: 'unroll' must be a positive integer, got {unroll}")
+    substeps = checks.positive_int(substeps, "substeps", "closed_loop")
+    unroll = checks.positive_int(unroll, "unroll", "closed_loop")
     random = not (_is_zero(disturbance_std) and _is_zero(noise_std))
     if random and key is None:
         raise ValueError("closed_loop: a nonzero 'disturbance_std' or 'noise_std' needs a jax.random 'key'")

@@ -16,9 +16,9 @@ How the gradient is computed
   JVP per scalar of theta, batched with `jax.vmap` so the primal rollout is computed once and no
   residuals are stored (memory of the order of the forward pass, cost ~ 1 + c p forward passes
   for p parameters).  "auto" (default) takes forward mode for p <= FORWARD_MAX_PARAMS without
-  `checkpoint`, where it beats plain reverse mode in time and memory (bench W3, 2 gains: 6.9 vs
-  11.0 forward passes, 8e7 vs 2e9 B; 4 gains: about equal time), and reverse mode otherwise;
-  `checkpoint=True` asks for checkpointed reverse mode (bench W3: 5.2 forward passes, the
+  `checkpoint`, where it beats plain reverse mode in time and memory (bench W3, 2 gains: 5.8 vs
+  9.0 forward passes, 8e7 vs 2e9 B; 4 gains: about equal time), and reverse mode otherwise;
+  `checkpoint=True` asks for checkpointed reverse mode (bench W3: 5.0 forward passes, the
   fastest of the three there).  All give the same gradient to round-off (tests/test_tune.py).
 - `checkpoint=True` wraps the scan body of `closed_loop` in `jax.checkpoint`: the backward pass
   stores only (q, qd, controller state) per step and recomputes the rest, so memory does not grow
@@ -436,8 +436,8 @@ def tuning_objective(
             gradient (`jax.value_and_grad` or `jax.jacfwd`, see `gradient_mode`) under
             `jax.vmap`, masked with `jnp.where` before the mean (ok: (B,) bool, False for
             masked tasks); batch_loss(theta, data) -> (mean_loss, per_task, ok) is the forward
-            pass only.  Neither is jitted; the task arrays are
-            arguments, so one compilation serves every task set of the same shapes.
+            pass only.  Neither is jitted; the task arrays are arguments, so one compilation
+            serves every task set of the same shapes.
     """
     if isinstance(plant, Plant) is False and hasattr(plant, "phi"):
         plant = Plant(plant)
@@ -598,9 +598,10 @@ def tune(
     """Tune gains by gradient descent on the batch-mean closed-loop loss (DESIGN section 5).
 
     Each step runs `closed_loop` for every train task (`jax.vmap`), takes per-task losses and
-    their gradients (forward or reverse mode, `gradient_mode`; through the RK4 plant, the controller's linear solves
-    and, for `DiscretizationCTC`, its Newton solves by implicit differentiation), masks failed
-    tasks, averages and applies one optax update to the unconstrained parameters theta.
+    their gradients (forward or reverse mode, `gradient_mode`; through the RK4 plant, the
+    controller's linear solves and, for `DiscretizationCTC`, its Newton solves by implicit
+    differentiation), masks failed tasks, averages and applies one optax update to the
+    unconstrained parameters theta.
 
     Arguments:
         plant: the `Plant` (its model's params are replaced per task by the task's plant params).
