@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 __all__ = ["matmul", "solve", "solve_pivots", "pivots_singular", "singular_values", "norm2", "UNROLL_MAX"]
 
@@ -46,11 +47,19 @@ def _matmul(A, B):
     return out[:, 0] if vec else out
 
 
-@_matmul.defjvp
 def _matmul_jvp(primals, tangents):
     A, B = primals
     dA, dB = tangents
-    return _matmul(A, B), _matmul_sum(dA, B) + _matmul_sum(A, dB)
+    out = _matmul(A, B)
+    # symbolic zeros: a constant operand (the unbatched M^-1 of the plant) has no tangent, and
+    # XLA would not remove a product with instantiated zeros (0 * x is not 0 for x = inf / NaN)
+    terms = [_matmul_sum(*ab) for ab, d in (((dA, B), dA), ((A, dB), dB)) if not isinstance(d, SymbolicZero)]
+    if not terms:
+        return out, jnp.zeros_like(out)
+    return out, sum(terms[1:], terms[0])
+
+
+_matmul.defjvp(_matmul_jvp, symbolic_zeros=True)
 
 
 def _matmul_sum(A, B):

@@ -1,8 +1,8 @@
 """Constraint kinematics from autodiff: eqs. (3.25)-(3.27) for phi and (3.29)-(3.31) for sigma.
 
-Users write position-level functions g(q, t) only.  With one forward-mode pass each:
+Users write position-level functions g(q, t) only.  With one autodiff pass each:
 
-    g_q           = jacfwd(g)                                      (Jacobian)
+    g_q           = jacfwd(g), or jacrev(g) for fewer rows than q   (Jacobian)
     g'            = g_q q' + g_t        = JVP of g in (q', 1)        (3.25) / (3.29)
     gamma         = d/dt (g') at q''=0  = JVP of g' in (q', 1)       (3.26) / (3.30)
 
@@ -67,7 +67,9 @@ def levels(g: Callable[[Array, Array], Array], q: Array, qd: Array, t) -> Levels
     value, vel = jax.jvp(g, (q, t), (qd, jnp.ones_like(t)))
     # gamma: differentiate (q, t) -> g'(q, qd, t) along (qd, 1) with qd fixed
     gamma = jax.jvp(lambda q_, t_: gdot(q_, qd, t_), (q, t), (qd, jnp.ones_like(t)))[1]
-    jac = jax.jacfwd(g)(q, t)
+    # k x n Jacobian: reverse mode when it has fewer rows than columns (k cotangents instead of
+    # n tangents; e.g. one bar constraint on six natural coordinates)
+    jac = (jax.jacrev if value.shape[0] < q.shape[0] else jax.jacfwd)(g)(q, t)
     return Levels(value, jac.reshape(value.shape + q.shape), vel, gamma)
 
 

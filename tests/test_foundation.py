@@ -232,3 +232,42 @@ def test_model_is_pytree_with_static_callables():
     assert len(leaves) == len(model.params)
     m2 = jax.tree_util.tree_map(lambda x: x * 2.0, model)
     assert m2.forces is model.forces and m2.params["m1"] == 2.0
+
+
+def test_levels_jacobian_either_mode():
+    """levels(...).jac (reverse mode for fewer rows than q, forward mode otherwise) equals the
+    forward-mode Jacobian jax.jacfwd(g) for a 1 x 4, a 2 x 4 and a 5 x 4 constraint function."""
+    q, qd, t = jnp.array([0.3, -0.9, 0.5, -1.7]), jnp.array([0.2, 0.1, -0.4, 0.3]), 0.6
+
+    def g(k):
+        return lambda q, t: jnp.stack([jnp.sin(q[i % 4] * q[(i + 1) % 4] + t * i) for i in range(k)])
+
+    for k in (1, 2, 5):
+        lv = jaxctc.levels(g(k), q, qd, t)
+        np.testing.assert_allclose(lv.jac, jax.jacfwd(g(k))(q, t), rtol=1e-14, atol=1e-15)
+
+
+def test_small_matmul_derivatives_match_matmul():
+    """jaxctc._small.matmul (unrolled, custom JVP that skips symbolic-zero tangents) has the JVP
+    and VJP of A @ B (jnp.matmul, another formulation): both operands differentiated, one held
+    constant (an unbatched constant under vmap, as M^-1 in the plant), matrix and vector B."""
+    from jaxctc import _small
+
+    rng = np.random.default_rng(3)
+    A, B, b = (jnp.asarray(rng.standard_normal(s)) for s in ((3, 4), (4, 2), (4,)))
+    dA, dB, db = (jnp.asarray(rng.standard_normal(s)) for s in ((3, 4), (4, 2), (4,)))
+    for Y, dY in ((B, dB), (b, db)):
+        for f, g, args, tans in (
+            (_small.matmul, jnp.matmul, (A, Y), (dA, dY)),
+            (lambda y: _small.matmul(A, y), lambda y: A @ y, (Y,), (dY,)),
+            (lambda a: _small.matmul(a, Y), lambda a: a @ Y, (A,), (dA,)),
+        ):
+            (o1, t1), (o2, t2) = jax.jvp(f, args, tans), jax.jvp(g, args, tans)
+            np.testing.assert_allclose(o1, o2, rtol=1e-14)
+            np.testing.assert_allclose(t1, t2, rtol=1e-13)
+            ct = jnp.ones_like(o1)
+            for v1, v2 in zip(jax.vjp(f, *args)[1](ct), jax.vjp(g, *args)[1](ct)):
+                np.testing.assert_allclose(v1, v2, rtol=1e-13)
+    Ys, dYs = jnp.stack([B, 2 * B]), jnp.stack([dB, -dB])
+    t1 = jax.jvp(jax.vmap(lambda y: _small.matmul(A, y)), (Ys,), (dYs,))[1]
+    np.testing.assert_allclose(t1, jnp.einsum("ij,bjk->bik", A, dYs), rtol=1e-13)
