@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
-__all__ = ["matmul", "solve", "solve_pivots", "pivots_singular", "singular_values", "norm2", "UNROLL_MAX"]
+__all__ = ["matmul", "schur_solve", "solve", "solve_pivots", "pivots_singular", "singular_values", "norm2", "UNROLL_MAX"]
 
 #: Largest size for which the unrolled routines are used (code size grows like k^3).
 UNROLL_MAX = 8
@@ -68,6 +68,60 @@ def _matmul_sum(A, B):
     if B.ndim == 1:
         return jnp.sum(A * B[None, :], axis=1)
     return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
+
+
+def schur_solve(Minv: jax.Array, A: jax.Array, f: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(q'', lam) of M q'' + A^T lam = f, A q'' = b by the Schur complement of M (3.32):
+
+        P = A M^-1 A^T,  lam = P^-1 (A M^-1 f - b),  q'' = M^-1 (f - A^T lam).
+
+    Minv: (n, n) = M^-1; A: (m, n), m <= UNROLL_MAX; f: (n,); b: (m,).  Products by `matmul`, the
+    m x m solve by the unrolled LU.
+
+    Differentiation (custom JVP, implicit): the tangent solves the same system,
+    M dq'' + A^T dlam = df - dA^T lam - dM q'',  A dq'' = db - dA q'', reusing the LU of P:
+
+        r = M^-1 (df - dA^T lam) + dMinv (f - A^T lam),  dlam = P^-1 (A r + dA q'' - db),
+        dq'' = r - M^-1 A^T dlam,
+
+    about half the products of differentiating the explicit formula term by term (plant JVP
+    -12 %, bench/NOTES.md round 5).  Symbolic-zero tangents (a constant M^-1) are skipped; the
+    tangent map is linear in (dMinv, dA, df, db), so reverse mode transposes it."""
+    return _schur(Minv, A, f, b)
+
+
+def _schur_parts(Minv, A, f, b):
+    Minv_f = _matmul(Minv, f)
+    Minv_At = _matmul(Minv, A.T)
+    lu = _lu_factor(_matmul(A, Minv_At))
+    lam = _lu_apply(lu, _matmul(A, Minv_f) - b)
+    return Minv_f - _matmul(Minv_At, lam), lam, Minv_At, lu
+
+
+@jax.custom_jvp
+def _schur(Minv, A, f, b):
+    return _schur_parts(Minv, A, f, b)[:2]
+
+
+def _schur_jvp(primals, tangents):
+    Minv, A, f, b = primals
+    dMinv, dA, df, db = (None if isinstance(t, SymbolicZero) else t for t in tangents)
+    qdd, lam, Minv_At, lu = _schur_parts(Minv, A, f, b)
+    g = [t for t in (df, None if dA is None else -_matmul_sum(dA.T, lam)) if t is not None]
+    r = [_matmul_sum(Minv, sum(g[1:], g[0]))] if g else []
+    if dMinv is not None:
+        r.append(_matmul_sum(dMinv, f - _matmul(A.T, lam)))
+    r = sum(r[1:], r[0]) if r else jnp.zeros_like(qdd)
+    rhs = _matmul_sum(A, r)
+    if dA is not None:
+        rhs = rhs + _matmul_sum(dA, qdd)
+    if db is not None:
+        rhs = rhs - db
+    dlam = _lu_apply(lu, rhs)
+    return (qdd, lam), (r - _matmul_sum(Minv_At, dlam), dlam)
+
+
+_schur.defjvp(_schur_jvp, symbolic_zeros=True)
 
 
 def solve(A: jax.Array, b: jax.Array) -> jax.Array:

@@ -176,21 +176,16 @@ def _plant_minv(model: Model, q: Array, method: str):
 
 def _plant_accel(model, Minv, q, qd, t, u, alpha, beta, method, f_ext):
     """(q'', lam) of the stabilised plant (3.28).  With Minv (constant M): the Schur complement
-    P = A M^-1 A^T, lam = P^-1 (A M^-1 f - b), q'' = M^-1 (f - A^T lam), unrolled for small m;
-    otherwise `forward_dynamics`."""
+    P = A M^-1 A^T, lam = P^-1 (A M^-1 f - b), q'' = M^-1 (f - A^T lam), unrolled for small m and
+    differentiated implicitly (`_small.schur_solve`); otherwise `forward_dynamics`."""
     if Minv is None:
         return forward_dynamics(model, q, qd, t, u, alpha=alpha, beta=beta, method=method, f_ext=f_ext)
     u = jnp.asarray(u, q.dtype)
     terms = dynamics_terms(model, q, qd, t, alpha, beta)
-    mm = _small.matmul  # tiny products unrolled so that they fuse across the batch (DESIGN 6)
-    f = mm(terms.H, u) - terms.C
+    f = _small.matmul(terms.H, u) - terms.C  # unrolled: fuses across the batch (DESIGN 6)
     if f_ext is not None:
         f = f + f_ext
-    A = terms.phi.jac
-    Minv_f = mm(Minv, f)
-    Minv_At = mm(Minv, A.T)
-    lam = _small.solve(mm(A, Minv_At), mm(A, Minv_f) - terms.b)
-    return Minv_f - mm(Minv_At, lam), lam
+    return _small.schur_solve(Minv, terms.phi.jac, f, terms.b)
 
 
 def rk4(accel: Callable, q: Array, qd: Array, t, dt) -> tuple[Array, Array, Any]:

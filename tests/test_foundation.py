@@ -271,3 +271,36 @@ def test_small_matmul_derivatives_match_matmul():
     Ys, dYs = jnp.stack([B, 2 * B]), jnp.stack([dB, -dB])
     t1 = jax.jvp(jax.vmap(lambda y: _small.matmul(A, y)), (Ys,), (dYs,))[1]
     np.testing.assert_allclose(t1, jnp.einsum("ij,bjk->bik", A, dYs), rtol=1e-13)
+
+
+def test_schur_solve_and_its_derivatives_match_the_hypermatrix():
+    """jaxctc._small.schur_solve (Schur complement, implicit custom JVP) against a dense solve of
+    the hyper-matrix [[M, A^T], [A, 0]] [q''; lam] = [f; b] (3.28) differentiated by JAX (another
+    formulation): values, JVP and VJP with every argument varying, and the JVP with a constant
+    M^-1 (symbolic-zero tangent, as in the plant) under vmap."""
+    from jaxctc import _small
+
+    rng = np.random.default_rng(7)
+    L = rng.standard_normal((6, 6))
+    Minv = jnp.asarray(np.linalg.inv(L @ L.T + 6.0 * np.eye(6)))
+    A, f, b = (jnp.asarray(rng.standard_normal(s)) for s in ((2, 6), (6,), (2,)))
+
+    def dense(Minv, A, f, b):
+        K = jnp.block([[jnp.linalg.inv(Minv), A.T], [A, jnp.zeros((2, 2))]])
+        x = jnp.linalg.solve(K, jnp.concatenate([f, b]))
+        return x[:6], x[6:]
+
+    args = (Minv, A, f, b)
+    tans = tuple(jnp.asarray(rng.standard_normal(a.shape)) for a in args)
+    (o1, t1), (o2, t2) = jax.jvp(_small.schur_solve, args, tans), jax.jvp(dense, args, tans)
+    for x, y in zip(o1 + t1, o2 + t2):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13)
+    ct = (jnp.asarray(rng.standard_normal(6)), jnp.asarray(rng.standard_normal(2)))
+    for x, y in zip(jax.vjp(_small.schur_solve, *args)[1](ct), jax.vjp(dense, *args)[1](ct)):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13)
+    As = jnp.stack([A, 1.5 * A]); dAs = jnp.stack([tans[1], -tans[1]])
+    fs, dfs = jnp.stack([f, -f]), jnp.stack([tans[2], tans[2]])
+    t1 = jax.jvp(jax.vmap(lambda A_, f_: _small.schur_solve(Minv, A_, f_, b)), (As, fs), (dAs, dfs))[1]
+    t2 = jax.jvp(jax.vmap(lambda A_, f_: dense(Minv, A_, f_, b)), (As, fs), (dAs, dfs))[1]
+    for x, y in zip(t1, t2):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13)
