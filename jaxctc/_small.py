@@ -7,6 +7,8 @@ loops over the batch that XLA fuses and vectorises.  Sizes are static (Python lo
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
@@ -17,23 +19,31 @@ __all__ = ["matmul", "schur_solve", "solve", "solve_pivots", "pivots_singular", 
 UNROLL_MAX = 8
 
 
-def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
-    """A @ B as the sum over j of the outer products A[:, j] B[j, :] (unrolled, c terms).
+def matmul(A: jax.Array, B: jax.Array, unroll: bool = True) -> jax.Array:
+    """A @ B for tiny matrices, with a tangent rule that suits both differentiation modes.
 
-    A: (r, c); B: (c,) or (c, k).  Under `jax.vmap` a batched `@` of tiny matrices becomes a
-    batched dot (or, with one operand unbatched, a GEMM with transposes around it), each a separate
-    kernel that materialises its operands; the unrolled form is elementwise over the batch, so XLA
-    fuses it with the producers and consumers (bench/NOTES.md, round 4).
+    A: (r, c); B: (c,) or (c, k).
+    unroll=True: the sum over j of the outer products A[:, j] B[j, :] (c elementwise terms).  Under
+    `jax.vmap` a batched `@` of tiny matrices becomes a batched dot (or, with one operand
+    unbatched, a GEMM with transposes around it), each a separate kernel that materialises its
+    operands; the unrolled form is elementwise over the batch, so XLA fuses it with the producers
+    and consumers (the plant's RK4 stages, bench/NOTES.md round 4).
+    unroll=False: XLA's dot (the controller, whose products with the unbatched M^-1 are GEMMs;
+    unrolled they were slower, round 4).
 
-    Differentiation (custom JVP): the tangent dA @ B + A @ dB is written as broadcast products
-    summed over the contraction, so that reverse mode transposes them into broadcasts and sums
-    instead of slices (each slice's transpose would scatter into a zero matrix), and a vmapped
-    tangent (jax.jacfwd) adds no batched dots.  Exact zero sizes give zeros."""
-    return _matmul(A, B)
+    Differentiation (custom JVP, the same for both): the tangent dA @ B + A @ dB is written as
+    broadcast products summed over the contraction, so that reverse mode transposes them into
+    broadcasts and sums instead of slices (each slice's transpose would scatter into a zero
+    matrix), and a vmapped tangent (jax.jacfwd) adds no batched dots (round 5: -20 % W3 forward
+    mode for the controller's products).  Symbolic-zero tangents (a constant M^-1) are skipped.
+    Exact zero sizes give zeros."""
+    return _matmul(A, B, bool(unroll))
 
 
-@jax.custom_jvp
-def _matmul(A, B):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _matmul(A, B, unroll=True):
+    if not unroll:
+        return A @ B
     vec = B.ndim == 1
     Bm = B[:, None] if vec else B
     (r, c), k = A.shape, Bm.shape[1]
@@ -47,10 +57,10 @@ def _matmul(A, B):
     return out[:, 0] if vec else out
 
 
-def _matmul_jvp(primals, tangents):
+def _matmul_jvp(unroll, primals, tangents):
     A, B = primals
     dA, dB = tangents
-    out = _matmul(A, B)
+    out = _matmul(A, B, unroll)
     # symbolic zeros: a constant operand (the unbatched M^-1 of the plant) has no tangent, and
     # XLA would not remove a product with instantiated zeros (0 * x is not 0 for x = inf / NaN)
     terms = [_matmul_sum(*ab) for ab, d in (((dA, B), dA), ((A, dB), dB)) if not isinstance(d, SymbolicZero)]

@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -183,24 +184,25 @@ def ctc_accelerations(
     # unrolled (`_small`) so they vectorise across a batch.  Same results as the LAPACK path
     # (`_ctc_accelerations_lapack`) to round-off.
     Minv = mass_inverse(M)
-    Minv_At, Minv_H, Minv_C = Minv @ A.T, Minv @ H, Minv @ terms.C
-    r1 = -A @ Minv_C - terms.b
-    r2 = -S @ Minv_C - b_sigma
+    mm = functools.partial(_small.matmul, unroll=False)  # XLA dots, tangents without batched dots
+    Minv_At, Minv_H, Minv_C = mm(Minv, A.T), mm(Minv, H), mm(Minv, terms.C)
+    r1 = -mm(A, Minv_C) - terms.b
+    r2 = -mm(S, Minv_C) - b_sigma
     if m > 0:
-        P = A @ Minv_At
-        X, piv_P = _small.solve_pivots(P, jnp.concatenate([A @ Minv_H, r1[:, None]], axis=1))
+        P = mm(A, Minv_At)
+        X, piv_P = _small.solve_pivots(P, jnp.concatenate([mm(A, Minv_H), r1[:, None]], axis=1))
         Pinv_AMH, Pinv_r1 = X[:, :l], X[:, l]
-        NH = Minv_H - Minv_At @ Pinv_AMH
-        G = S @ NH
-        u, piv_G = _small.solve_pivots(G, S @ (Minv_At @ Pinv_r1) - r2)
-        lam = Pinv_r1 + Pinv_AMH @ u
+        NH = Minv_H - mm(Minv_At, Pinv_AMH)
+        G = mm(S, NH)
+        u, piv_G = _small.solve_pivots(G, mm(S, mm(Minv_At, Pinv_r1)) - r2)
+        lam = Pinv_r1 + mm(Pinv_AMH, u)
         singular_P = _small.pivots_singular(piv_P, 1e-13)
     else:
-        G = S @ Minv_H
+        G = mm(S, Minv_H)
         u, piv_G = _small.solve_pivots(G, -r2)
         lam = jnp.zeros((0,), q.dtype)
         singular_P = jnp.asarray(False)
-    qdd = Minv_H @ u - Minv_C - Minv_At @ lam
+    qdd = mm(Minv_H, u) - Minv_C - mm(Minv_At, lam)
     # status from the pivots of the eliminations just done (a few comparisons); the returned
     # rcond keeps its singular-value definition and is dead code (removed by XLA) where, as in
     # `LagrangeCTC.step`, only u and the status are used.
