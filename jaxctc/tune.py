@@ -16,10 +16,10 @@ How the gradient is computed
   JVP per scalar of theta, batched with `jax.vmap` so the primal rollout is computed once and no
   residuals are stored (memory of the order of the forward pass, cost ~ 1 + c p forward passes
   for p parameters).  "auto" (default) takes forward mode for p <= FORWARD_MAX_PARAMS without
-  `checkpoint`, where it beats plain reverse mode in time and memory (bench W3, 2 gains: 4.4 vs
-  8.6 forward passes, 8e7 vs 2e9 B; 4 gains: about equal time, measured before the faster
+  `checkpoint`, where it beats plain reverse mode in time and memory (bench W3, 2 gains: 3.8 vs
+  8.6-9.1 forward passes, 8e7 vs 2e9 B; 4 gains: about equal time, measured before the faster
   tangents of bench/NOTES.md round 5), and reverse mode otherwise; `checkpoint=True` asks for
-  checkpointed reverse mode (bench W3: 5.2 forward passes, memory bounded for any number of
+  checkpointed reverse mode (bench W3: 4.8-5.0 forward passes, memory bounded for any number of
   parameters).  All give the same gradient to round-off (tests/test_tune.py).
 - `checkpoint=True` wraps the scan body of `closed_loop` in `jax.checkpoint`: the backward pass
   stores only (q, qd, controller state) per step and recomputes the rest, so memory does not grow
