@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
-__all__ = ["matmul", "schur_solve", "solve", "solve_pivots", "pivots_singular", "singular_values", "norm2", "UNROLL_MAX"]
+__all__ = ["matmul", "schur_solve", "solve_pivots", "pivots_singular", "singular_values", "norm2", "UNROLL_MAX"]
 
 #: Largest size for which the unrolled routines are used (code size grows like k^3).
 UNROLL_MAX = 8
@@ -134,16 +134,9 @@ def _schur_jvp(primals, tangents):
 _schur.defjvp(_schur_jvp, symbolic_zeros=True)
 
 
-def solve(A: jax.Array, b: jax.Array) -> jax.Array:
-    """x = A^-1 b by Gaussian elimination with partial pivoting (first largest |pivot|, as LAPACK).
-
-    A: (k, k); b: (k,) or (k, r).
-    """
-    return solve_pivots(A, b)[0]
-
-
 def solve_pivots(A: jax.Array, b: jax.Array) -> tuple[jax.Array, list]:
-    """`solve`, also returning the pivots: the list of the k diagonal entries U_jj of the LU
+    """x = A^-1 b by Gaussian elimination with partial pivoting (first largest |pivot|, as LAPACK;
+    A: (k, k); b: (k,) or (k, r)), and the pivots: the list of the k diagonal entries U_jj of the LU
     factors (P A = L U).  Row pivoting compares entries within one column, so scaling column j
     of A by 1/d_j scales U_jj by 1/d_j and changes nothing else: the pivots of a column-scaled
     matrix are U_jj / d_j (used for the cheap singularity tests of `pivots_singular`).

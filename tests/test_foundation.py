@@ -1,5 +1,8 @@
 """Issue 2: model layer, autodiff kinematics, the four forward-dynamics methods, simulation."""
 
+import functools
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -248,19 +251,20 @@ def test_levels_jacobian_either_mode():
 
 
 def test_small_matmul_derivatives_match_matmul():
-    """jaxctc._small.matmul (unrolled, custom JVP that skips symbolic-zero tangents) has the JVP
-    and VJP of A @ B (jnp.matmul, another formulation): both operands differentiated, one held
+    """jaxctc._small.matmul (unrolled or XLA's dot, custom JVP that skips symbolic-zero tangents)
+    has the JVP and VJP of A @ B (jnp.matmul, another formulation): both operands differentiated, one held
     constant (an unbatched constant under vmap, as M^-1 in the plant), matrix and vector B."""
     from jaxctc import _small
 
     rng = np.random.default_rng(3)
     A, B, b = (jnp.asarray(rng.standard_normal(s)) for s in ((3, 4), (4, 2), (4,)))
     dA, dB, db = (jnp.asarray(rng.standard_normal(s)) for s in ((3, 4), (4, 2), (4,)))
-    for Y, dY in ((B, dB), (b, db)):
+    for (Y, dY), unroll in itertools.product(((B, dB), (b, db)), (True, False)):
+        mm = functools.partial(_small.matmul, unroll=unroll)
         for f, g, args, tans in (
-            (_small.matmul, jnp.matmul, (A, Y), (dA, dY)),
-            (lambda y: _small.matmul(A, y), lambda y: A @ y, (Y,), (dY,)),
-            (lambda a: _small.matmul(a, Y), lambda a: a @ Y, (A,), (dA,)),
+            (mm, jnp.matmul, (A, Y), (dA, dY)),
+            (lambda y: mm(A, y), lambda y: A @ y, (Y,), (dY,)),
+            (lambda a: mm(a, Y), lambda a: a @ Y, (A,), (dA,)),
         ):
             (o1, t1), (o2, t2) = jax.jvp(f, args, tans), jax.jvp(g, args, tans)
             np.testing.assert_allclose(o1, o2, rtol=1e-14)
