@@ -57,16 +57,24 @@ def _matmul(A, B, unroll=True):
     return out[:, 0] if vec else out
 
 
+def _live(tangents):
+    """Tangents with symbolic zeros as None: a constant operand (the unbatched M^-1 of the plant)
+    then adds no work; XLA would not remove a product with instantiated zeros (0 * x is not 0 for
+    x = inf / NaN)."""
+    return tuple(None if isinstance(t, SymbolicZero) else t for t in tangents)
+
+
+def _sum(terms, like):
+    """Sum of the terms that are not None; zeros like `like` if there are none."""
+    terms = [t for t in terms if t is not None]
+    return sum(terms[1:], terms[0]) if terms else jnp.zeros_like(like)
+
+
 def _matmul_jvp(unroll, primals, tangents):
     A, B = primals
-    dA, dB = tangents
+    dA, dB = _live(tangents)
     out = _matmul(A, B, unroll)
-    # symbolic zeros: a constant operand (the unbatched M^-1 of the plant) has no tangent, and
-    # XLA would not remove a product with instantiated zeros (0 * x is not 0 for x = inf / NaN)
-    terms = [_matmul_sum(*ab) for ab, d in (((dA, B), dA), ((A, dB), dB)) if not isinstance(d, SymbolicZero)]
-    if not terms:
-        return out, jnp.zeros_like(out)
-    return out, sum(terms[1:], terms[0])
+    return out, _sum([None if dA is None else _matmul_sum(dA, B), None if dB is None else _matmul_sum(A, dB)], out)
 
 
 _matmul.defjvp(_matmul_jvp, symbolic_zeros=True)
@@ -115,18 +123,12 @@ def _schur(Minv, A, f, b):
 
 def _schur_jvp(primals, tangents):
     Minv, A, f, b = primals
-    dMinv, dA, df, db = (None if isinstance(t, SymbolicZero) else t for t in tangents)
+    dMinv, dA, df, db = _live(tangents)
     qdd, lam, Minv_At, lu = _schur_parts(Minv, A, f, b)
-    g = [t for t in (df, None if dA is None else -_matmul_sum(dA.T, lam)) if t is not None]
-    r = [_matmul_sum(Minv, sum(g[1:], g[0]))] if g else []
-    if dMinv is not None:
-        r.append(_matmul_sum(dMinv, f - _matmul(A.T, lam)))
-    r = sum(r[1:], r[0]) if r else jnp.zeros_like(qdd)
-    rhs = _matmul_sum(A, r)
-    if dA is not None:
-        rhs = rhs + _matmul_sum(dA, qdd)
-    if db is not None:
-        rhs = rhs - db
+    g = None if df is None and dA is None else _sum([df, None if dA is None else -_matmul_sum(dA.T, lam)], f)
+    r = _sum([None if g is None else _matmul_sum(Minv, g),
+              None if dMinv is None else _matmul_sum(dMinv, f - _matmul(A.T, lam))], qdd)
+    rhs = _sum([_matmul_sum(A, r), None if dA is None else _matmul_sum(dA, qdd), None if db is None else -db], b)
     dlam = _lu_apply(lu, rhs)
     return (qdd, lam), (r - _matmul_sum(Minv_At, dlam), dlam)
 
