@@ -7,7 +7,7 @@ import numpy as np
 
 import jaxctc
 import jaxctc.models
-from jaxctc.simulate import DEFAULT_ALPHA, DEFAULT_BETA
+from jaxctc._simulate import DEFAULT_ALPHA, DEFAULT_BETA
 
 DT = 1e-3
 K_ALPHA, K_BETA = 20.0, 100.0  # LagrangeCTC defaults

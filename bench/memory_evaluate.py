@@ -17,8 +17,8 @@ import numpy as np
 
 import jaxctc
 import jaxctc.models
-from jaxctc.evaluate import evaluate
-from jaxctc.tasks import TaskSet
+from jaxctc._evaluate import evaluate
+from jaxctc._tasks import TaskSet
 
 
 def rss_mib() -> float:

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxctc
-from jaxctc.ctc import static_inputs
+from jaxctc._ctc import static_inputs
 
 from .common import DT, batch_states, crane, crane_numbers
 from .numpy_impl import CraneNumpy
@@ -196,7 +196,7 @@ def main(argv=None):
     # plant): "forward" is its loss alone; "gradient" is its value_and_grad as `tune` computes it
     # (gradient="auto" without checkpoint: forward mode for 2 parameters); reverse mode is reported
     # beside it, plain and with checkpoint=True (what gradient="auto" uses with checkpoint).
-    tune_mod = importlib.import_module("jaxctc.tune")
+    tune_mod = importlib.import_module("jaxctc._tune")
     Bg = 4 if smoke else 256
     mis = ex.model.replace(params={**ex.model.params, "m_payload": jnp.asarray(4.4)})
     tsg = jnp.asarray(np.arange(N) * DT)

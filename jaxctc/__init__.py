@@ -6,11 +6,11 @@ __version__ = "0.1.0"
 
 X64 = _enable_x64()
 
-from .status import SolverError, Status  # noqa: E402
-from .model import Dims, Model, ServoConstraint  # noqa: E402
-from .kinematics import Levels, baumgarte_rhs, constraint_levels, levels, servo_levels  # noqa: E402
-from .dynamics import forward_dynamics  # noqa: E402
-from .simulate import (  # noqa: E402
+from ._status import SolverError, Status  # noqa: E402
+from ._model import Dims, Model, ServoConstraint  # noqa: E402
+from ._kinematics import Levels, baumgarte_rhs, constraint_levels, levels, servo_levels  # noqa: E402
+from ._dynamics import forward_dynamics  # noqa: E402
+from ._simulate import (  # noqa: E402
     Plant,
     ProjectedState,
     Rollout,
@@ -19,8 +19,8 @@ from .simulate import (  # noqa: E402
     consistent_initial_conditions,
     simulate,
 )
-from .newton import NewtonSolution, newton  # noqa: E402
-from .ctc import (  # noqa: E402
+from ._newton import NewtonSolution, newton  # noqa: E402
+from ._ctc import (  # noqa: E402
     Coupling,
     DiscretizationCTC,
     LagrangeCTC,
@@ -28,9 +28,9 @@ from .ctc import (  # noqa: E402
     ctc_accelerations,
     inverse_dynamics,
 )
-from .tasks import TaskSet  # noqa: E402
-from .evaluate import BatchResult, evaluate, load  # noqa: E402
-from .tune import (  # noqa: E402
+from ._tasks import TaskSet  # noqa: E402
+from ._evaluate import BatchResult, evaluate, load  # noqa: E402
+from ._tune import (  # noqa: E402
     TuneResult,
     constraint_drift_loss,
     effort_loss,

@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import Model
+from ._model import Model
 
 __all__ = [
     "Mechanism",

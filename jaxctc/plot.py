@@ -196,7 +196,7 @@ def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.
 
 
 def _status_names():
-    from .status import Status
+    from ._status import Status
 
     return Status
 

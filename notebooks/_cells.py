@@ -548,7 +548,7 @@ Two tuning problems ship with `jaxctc.tune`:
 ("code", COMMON),
 ("code", r'''
 # jaxctc.tune is the function `tune`; the shipped problems live in the module jaxctc.tune
-from jaxctc.tune import baumgarte_problem, crane_servo_problem
+from jaxctc._tune import baumgarte_problem, crane_servo_problem
 size = dict(n_train=2, n_val=2, t_final=0.5) if SMALL else {}
 steps_b, steps_s = (6, 4) if SMALL else (30, 30)
 '''),

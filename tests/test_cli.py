@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxctc.evaluate import load
+from jaxctc._evaluate import load
 
 
 def jaxctc_cli(*args, timeout=300):

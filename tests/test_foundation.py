@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxctc
-from jaxctc.dynamics import METHODS
+from jaxctc._dynamics import METHODS
 from models_for_tests import double_pendulum, free_masses, pendulum
 
 

@@ -13,7 +13,7 @@ import pytest
 
 import jaxctc
 import jaxctc.models as models
-from jaxctc.kinematics import levels
+from jaxctc._kinematics import levels
 from jaxctc.models import crane as crane_mod
 
 RNG = np.random.default_rng(7)

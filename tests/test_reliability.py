@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 import jaxctc
 from jaxctc import models
-from jaxctc.dynamics import METHODS
+from jaxctc._dynamics import METHODS
 from jaxctc.models.planar_arm import inverse_kinematics
 
 
@@ -152,7 +152,7 @@ def test_batch_failure_names_task_index(arm):
     status = jax.jit(jax.vmap(one))(targets)
     assert not np.any(np.asarray(status[0])) and not np.any(np.asarray(status[2])) and np.any(np.asarray(status[1]))
     with pytest.raises(jaxctc.SolverError, match=r"failed at task 1, step \d+: NOT_CONVERGED"):
-        jaxctc.status.raise_on_failure(status, "batch", axis_names=("task", "step"))
+        jaxctc._status.raise_on_failure(status, "batch", axis_names=("task", "step"))
 
 
 # --- long horizon ------------------------------------------------------------------------------
@@ -281,8 +281,8 @@ def test_property_energy_balance(arm, arm_fns, m1, m2, mt, L1, L2, j1, j2, radiu
 def test_same_seed_bitwise_identical(arm, tmp_path):
     """The same seed gives bitwise the same BatchResult (sampling, noise and metrics), and the
     result carries the version and configuration."""
-    from jaxctc.evaluate import evaluate, load
-    from jaxctc.tasks import TaskSet
+    from jaxctc._evaluate import evaluate, load
+    from jaxctc._tasks import TaskSet
 
     ctrl = jaxctc.LagrangeCTC(arm.model, arm.servo)
     ts = np.arange(11) * 0.01

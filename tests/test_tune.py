@@ -14,7 +14,7 @@ import jaxctc
 from jaxctc import models
 import importlib
 
-T = importlib.import_module("jaxctc.tune")  # the module (jaxctc.tune is the function)
+T = importlib.import_module("jaxctc._tune")  # the module (jaxctc.tune is the function)
 
 
 @pytest.fixture(scope="module")

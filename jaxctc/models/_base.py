@@ -8,7 +8,7 @@ from typing import Any, Mapping, Optional
 import jax
 import jax.numpy as jnp
 
-from ..model import Model, ServoConstraint
+from .._model import Model, ServoConstraint
 from ..natural import Mechanism
 
 __all__ = ["Example", "smoothstep9", "rest_to_rest"]

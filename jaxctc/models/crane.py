@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import ServoConstraint
+from .._model import ServoConstraint
 from ..natural import Mechanism
 from ._base import Example, rest_to_rest
 

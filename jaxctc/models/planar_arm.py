@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..model import ServoConstraint
+from .._model import ServoConstraint
 from ..natural import Mechanism
 from ._base import Example, circle_intersection, rest_to_rest
 

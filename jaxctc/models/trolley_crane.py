@@ -7,7 +7,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..model import ServoConstraint
+from .._model import ServoConstraint
 from ..natural import Mechanism
 from ._base import Example, rest_to_rest
 

@@ -123,10 +123,10 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
 
     import jaxctc
     import jaxctc.models
-    from .ctc import DiscretizationCTC, LagrangeCTC
-    from .evaluate import evaluate
-    from .simulate import Plant
-    from .tasks import TaskSet
+    from ._ctc import DiscretizationCTC, LagrangeCTC
+    from ._evaluate import evaluate
+    from ._simulate import Plant
+    from ._tasks import TaskSet
 
     ex = jaxctc.models.get(model_name)
     servo = ex.servo
@@ -287,7 +287,7 @@ def _tune():
     # the module, not the function: jaxctc.tune (the attribute) is the re-exported function
     import importlib
 
-    return importlib.import_module("jaxctc.tune")
+    return importlib.import_module("jaxctc._tune")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -313,7 +313,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return EXIT_USAGE
     prog = f"jaxctc {args.command}"
     try:
-        from .status import SolverError
+        from ._status import SolverError
 
         errors = (ValueError, TypeError, OSError, KeyError, SolverError)
     except Exception:  # pragma: no cover

@@ -28,13 +28,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _small, checks
-from .dynamics import dynamics_terms, mass_inverse
-from .kinematics import baumgarte_rhs, constraint_levels, levels, servo_levels, time_derivative
-from .model import Model, ServoConstraint, validate_servo
-from .newton import _newton, newton
-from .simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory, rk4
-from .status import Status, raise_on_failure
+from . import _small, _checks as checks
+from ._dynamics import dynamics_terms, mass_inverse
+from ._kinematics import baumgarte_rhs, constraint_levels, levels, servo_levels, time_derivative
+from ._model import Model, ServoConstraint, validate_servo
+from ._newton import _newton, newton
+from ._simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory, rk4
+from ._status import Status, raise_on_failure
 
 __all__ = [
     "Coupling",

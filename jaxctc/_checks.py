@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import Model
+from ._model import Model
 
 __all__ = ["state", "time_grid", "is_concrete", "consistent", "warn_float32", "positive_int"]
 
@@ -60,7 +60,7 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
     if callable(model.mass):
         M0 = model.M(out[0])
         if is_concrete(M0):  # not under jit/vmap tracing
-            from .model import _check_spd
+            from ._model import _check_spd
 
             _check_spd(np.asarray(M0), f"{where}: the mass matrix mass(q0, params)")
     return tuple(out)
@@ -69,7 +69,7 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
 def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = 1e-6, servo=None) -> None:
     """Raise ValueError when a concrete initial state violates phi = 0, phi' = 0 (and, if `servo`
     is given, sigma = 0, sigma' = 0) by more than `tol` (max abs), naming the residual."""
-    from .kinematics import constraint_levels, servo_levels
+    from ._kinematics import constraint_levels, servo_levels
 
     lv = constraint_levels(model, q0, qd0, t0)
     if not (is_concrete(lv.value) and is_concrete(lv.vel)):  # traced (jit/vmap): skip

@@ -18,7 +18,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .status import Status
+from ._status import Status
 
 __all__ = ["NewtonSolution", "newton", "equilibrate", "PIVOT_TOL"]
 

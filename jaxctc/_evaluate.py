@@ -45,11 +45,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import checks
-from .model import Model
-from .simulate import Plant, Rollout, closed_loop
-from .status import SolverError, Status
-from .tasks import TaskSet
+from . import _checks as checks
+from ._model import Model
+from ._simulate import Plant, Rollout, closed_loop
+from ._status import SolverError, Status
+from ._tasks import TaskSet
 
 __all__ = ["evaluate", "BatchResult", "load", "METRICS", "configure", "DEFAULT_SETTLE_TOL"]
 

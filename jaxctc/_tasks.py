@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import Model, ServoConstraint
-from .simulate import consistent_initial_conditions
+from ._model import Model, ServoConstraint
+from ._simulate import consistent_initial_conditions
 
 __all__ = ["TaskSet", "MASS_KEYS"]
 

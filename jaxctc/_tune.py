@@ -86,8 +86,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .simulate import Plant, Rollout, closed_loop
-from .status import Status
+from ._simulate import Plant, Rollout, closed_loop
+from ._status import Status
 
 __all__ = [
     "TuneResult",
@@ -751,7 +751,7 @@ class TuningProblem:
 def _crane_tasks_with_velocity(example, n: int, seed: int, speed: float):
     """n copies of the crane's default task whose payload starts with a random rigid velocity
     (translation + rotation of the bar, projected onto phi' = 0 and sigma' consistent)."""
-    from .simulate import consistent_initial_conditions
+    from ._simulate import consistent_initial_conditions
 
     rng = np.random.default_rng(seed)
     q0 = np.asarray(example.q0)
@@ -777,7 +777,7 @@ def baumgarte_problem(*, n_train: int = 4, n_val: int = 4, dt: float = 0.02, t_f
     Returns:
         `TuningProblem`.
     """
-    from .ctc import LagrangeCTC
+    from ._ctc import LagrangeCTC
     from . import models
 
     ex = models.get("crane")
@@ -840,8 +840,8 @@ def servo_problem(
         `TuningProblem`.
     """
     from . import models
-    from .ctc import DiscretizationCTC, LagrangeCTC
-    from .tasks import TaskSet
+    from ._ctc import DiscretizationCTC, LagrangeCTC
+    from ._tasks import TaskSet
 
     ex = models.get(model)
     plant = Plant(ex.model)

@@ -14,11 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import METHODS, dynamics_terms, forward_dynamics, mass_inverse
-from .kinematics import constraint_levels
-from .model import Model
-from .status import Status, raise_on_failure
-from . import _small, checks
+from ._dynamics import METHODS, dynamics_terms, forward_dynamics, mass_inverse
+from ._kinematics import constraint_levels
+from ._model import Model
+from ._status import Status, raise_on_failure
+from . import _small, _checks as checks
 
 __all__ = [
     "Trajectory",

@@ -16,7 +16,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .model import Model, ServoConstraint
+from ._model import Model, ServoConstraint
 
 __all__ = [
     "Levels",

@@ -19,8 +19,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .kinematics import Levels, baumgarte_rhs, constraint_levels
-from .model import Model
+from ._kinematics import Levels, baumgarte_rhs, constraint_levels
+from ._model import Model
 
 __all__ = ["forward_dynamics", "METHODS", "DynamicsTerms", "dynamics_terms"]
 
