@@ -34,7 +34,7 @@ class CraneCasadi:
         self.M = ca.DM(M)
         q = ca.SX.sym("q", 6)
         t = ca.SX.sym("t")
-        g, c, mp, m2 = float(p["g"]), float(p["c_payload"]), float(p["m_payload"]), float(p["m_P2"])
+        g, c, mp, m2 = float(p["g"]), float(p["com_payload"]), float(p["m_payload"]), float(p["m_P2"])
         L, s = float(p["L_payload"]), float(p["s_FT"])
         r1 = ca.DM(np.asarray(p["r_P1"], float))
         r2, r3, r4 = q[0:2], q[2:4], q[4:6]

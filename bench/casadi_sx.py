@@ -16,7 +16,7 @@ def model_sx(exm, servo):
     if exm.name == "crane":
         n, m, l = 6, 1, 4
         q = ca.SX.sym("q", n)
-        c, mp, m2 = float(p["c_payload"]), float(p["m_payload"]), float(p["m_P2"])
+        c, mp, m2 = float(p["com_payload"]), float(p["m_payload"]), float(p["m_P2"])
         r1 = ca.DM(p["r_P1"])
         r2, r3, r4 = q[0:2], q[2:4], q[4:6]
         V = m2 * g * q[1] + mp * g * ((1 - c) * q[3] + c * q[5])
@@ -37,7 +37,7 @@ def model_sx(exm, servo):
         n, m, l = 4, 2, 1
         q = ca.SX.sym("q", n)
         mb = float(p["m_pendulum"])
-        cb = float(p["c_pendulum"])
+        cb = float(p["com_pendulum"])
         V = float(p["m_cart"]) * g * q[1] + float(p["m_tip"]) * g * q[3] + mb * g * ((1 - cb) * q[1] + cb * q[3])
         d = p["d_F"] / np.linalg.norm(p["d_F"])
         H = ca.vertcat(d[0], d[1], 0.0, 0.0)

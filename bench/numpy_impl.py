@@ -15,7 +15,7 @@ class CraneNumpy:
         self.p, self.r = p, r
         self.Minv = np.linalg.inv(M)
         g = float(p["g"])
-        c = float(p["c_payload"])
+        c = float(p["com_payload"])
         mp = float(p["m_payload"])
         self.C = np.array([0.0, float(p["m_P2"]) * g, 0.0, mp * g * (1 - c), 0.0, mp * g * c])
         self.L = float(p["L_payload"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import importlib
 import json
 import os
 import platform
@@ -18,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxctc
-from jaxctc._ctc import static_inputs
+from jaxctc._discretization import static_inputs
 
 from .common import DT, batch_states, crane, crane_numbers
 from .numpy_impl import CraneNumpy
@@ -192,11 +191,12 @@ def main(argv=None):
     res["horizon"] = hz
 
     # ---------------- W3 gradient of the tuning loss w.r.t. (log k_alpha, log k_beta)
-    # jaxctc.tune's own objective (tracking loss, masked batch mean over B tasks, mis-modelled
+    # `jaxctc.tune`'s own objective (tracking loss, masked batch mean over B tasks, mis-modelled
     # plant): "forward" is its loss alone; "gradient" is its value_and_grad as `tune` computes it
     # (gradient="auto" without checkpoint: forward mode for 2 parameters); reverse mode is reported
     # beside it, plain and with checkpoint=True (what gradient="auto" uses with checkpoint).
-    tune_mod = importlib.import_module("jaxctc._tune")
+    from jaxctc._tune import gradient_mode, tuning_objective
+
     Bg = 4 if smoke else 256
     mis = ex.model.replace(params={**ex.model.params, "m_payload": jnp.asarray(4.4)})
     tsg = jnp.asarray(np.arange(N) * DT)
@@ -204,13 +204,13 @@ def main(argv=None):
     ctl = jaxctc.LagrangeCTC(ex.model, ex.servo, k_alpha=20.0, k_beta=100.0)
 
     def objective(**kw):
-        return tune_mod.tuning_objective(jaxctc.Plant(mis), ctl, dict(q0=q0, qd0=qd0), tsg,
-                                         params_to_tune=("controller.k_alpha", "controller.k_beta"), **kw)
+        return tuning_objective(jaxctc.Plant(mis), ctl, jaxctc.TaskSet(jnp.asarray(q0), jnp.asarray(qd0)), tsg,
+                                params_to_tune=("controller.k_alpha", "controller.k_beta"), **kw)
 
     _, theta0, vg_auto, batch_loss, data = objective()
     vg_rev = objective(gradient="reverse")[2]
     vg_ck = objective(gradient="reverse", checkpoint=True)[2]
-    w3 = dict(mode_auto=tune_mod.gradient_mode("auto", theta0), batch=Bg, steps=N)
+    w3 = dict(mode_auto=gradient_mode("auto", theta0), batch=Bg, steps=N)
     variants = (("forward", jax.jit(batch_loss)), ("gradient", jax.jit(vg_auto)),
                 ("gradient_reverse", jax.jit(vg_rev)), ("gradient_checkpoint", jax.jit(vg_ck)))
     if smoke:  # the smoke test checks that the code runs: plain reverse mode differs by one keyword
@@ -400,7 +400,7 @@ def _write(res, out, smoke):
     for Nh, v in res["horizon"]["jaxctc"].items():
         L.append(f"| {Nh} | {_fmt(v['steps_per_s'])} | {v['compile_s']:.1f} | {_fmt(res['horizon']['casadi'].get(Nh, {}).get('steps_per_s'))} |")
     w3 = res["W3"]
-    L += ["", "## W3 gradient of the tuning loss (jaxctc.tune.tuning_objective) w.r.t. (log k_alpha, log k_beta)", "",
+    L += ["", "## W3 gradient of the tuning loss (jaxctc._tune.tuning_objective) w.r.t. (log k_alpha, log k_beta)", "",
           f"B = {w3.get('batch', '?')} tasks, {w3.get('steps', '?')} steps; forward (the masked batch-mean loss) "
           f"{w3['forward']['s']:.3f} s, memory {_fmt(w3['forward']['peak_bytes'])} B (XLA memory_analysis, "
           f"args + outputs + temps), compile {w3['forward']['compile_s']:.1f} s.", "",

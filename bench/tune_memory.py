@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxctc
-from jaxctc import models, tune as T
+from jaxctc import models, tracking_loss
 
 
 def temp_mib(ctrl, name, N, checkpoint):
@@ -24,7 +24,7 @@ def temp_mib(ctrl, name, N, checkpoint):
     def f(g, q0, qd0):
         c = dataclasses.replace(ctrl, **{name: g})
         r = jaxctc.closed_loop(ex.model, c, q0, qd0, ts, checkpoint=checkpoint)
-        return T.tracking_loss(r)
+        return tracking_loss(r)
 
     mem = jax.jit(jax.grad(f)).lower(jnp.asarray(100.0), ex.q0, ex.qd0).compile().memory_analysis()
     return mem.temp_size_in_bytes / 2**20

@@ -1,4 +1,10 @@
-"""jaxctc: computed torque control of multibody systems in redundant coordinates, in JAX."""
+"""jaxctc: computed torque control of multibody systems in redundant coordinates, in JAX.
+
+The theory the code implements, with the source text's equation numbers, is in docs/theory.md
+("Computed torque control of systems with redundant coordinates", section 3.1).  Implementation
+modules are private (``jaxctc._simulate`` ...); the public API is what this file re-exports, plus
+the submodules `jaxctc.models`, `jaxctc.natural` and `jaxctc.plot`.
+"""
 
 from ._config import enable_x64 as _enable_x64
 
@@ -6,56 +12,94 @@ __version__ = "0.1.0"
 
 X64 = _enable_x64()
 
-from ._status import SolverError, Status  # noqa: E402
-from ._model import Dims, Model, ServoConstraint  # noqa: E402
-from ._kinematics import Levels, baumgarte_rhs, constraint_levels, levels, servo_levels  # noqa: E402
-from ._dynamics import forward_dynamics  # noqa: E402
+# status codes and errors
+from ._status import SolverError as SolverError, Status as Status, jit as jit  # noqa: E402
+
+# the model layer (3.1)-(3.3) and its kinematics (3.25)-(3.31)
+from ._model import Dims as Dims, Model as Model, ServoConstraint as ServoConstraint  # noqa: E402
+from ._kinematics import (  # noqa: E402
+    Levels as Levels,
+    baumgarte_rhs as baumgarte_rhs,
+    constraint_levels as constraint_levels,
+    levels as levels,
+    servo_levels as servo_levels,
+)
+
+# forward dynamics (3.28)-(3.41) and simulation
+from ._dynamics import (  # noqa: E402
+    ClosedFormMultipliers as ClosedFormMultipliers,
+    Formulation as Formulation,
+    HyperMatrix as HyperMatrix,
+    Projection as Projection,
+    WeightedProjection as WeightedProjection,
+    forward_dynamics as forward_dynamics,
+)
 from ._simulate import (  # noqa: E402
-    Plant,
-    ProjectedState,
-    Rollout,
-    Trajectory,
-    closed_loop,
-    consistent_initial_conditions,
-    simulate,
+    Plant as Plant,
+    ProjectedState as ProjectedState,
+    Rollout as Rollout,
+    Trajectory as Trajectory,
+    closed_loop as closed_loop,
+    consistent_initial_conditions as consistent_initial_conditions,
+    simulate as simulate,
 )
-from ._newton import NewtonSolution, newton  # noqa: E402
-from ._ctc import (  # noqa: E402
-    Coupling,
-    DiscretizationCTC,
-    LagrangeCTC,
-    coupling,
-    ctc_accelerations,
-    inverse_dynamics,
+from ._newton import NewtonSolution as NewtonSolution, newton as newton  # noqa: E402
+
+# inverse dynamics: one entry point, one method object per method (docs/theory.md, section 4)
+from ._inverse import InverseDynamicsMethod as InverseDynamicsMethod, inverse_dynamics as inverse_dynamics  # noqa: E402
+from ._multipliers import (  # noqa: E402
+    Coupling as Coupling,
+    LagrangeCTC as LagrangeCTC,
+    Multipliers as Multipliers,
+    coupling as coupling,
+    ctc_accelerations as ctc_accelerations,
 )
-from ._tasks import TaskSet  # noqa: E402
-from ._evaluate import BatchResult, evaluate, load  # noqa: E402
-from ._tune import (  # noqa: E402
-    TuneResult,
-    constraint_drift_loss,
-    effort_loss,
-    input_rate_loss,
-    tracking_loss,
-    tune,
-    weighted,
+from ._discretization import Discretization as Discretization, DiscretizationCTC as DiscretizationCTC  # noqa: E402
+from ._fully_actuated import FullyActuated as FullyActuated  # noqa: E402
+
+# controllers
+from ._controller import ControlOutput as ControlOutput, Controller as Controller  # noqa: E402
+
+# batches and tuning
+from ._tasks import TaskSet as TaskSet  # noqa: E402
+from ._evaluate import BatchResult as BatchResult, evaluate as evaluate, load as load  # noqa: E402
+from ._losses import (  # noqa: E402
+    constraint_drift_loss as constraint_drift_loss,
+    effort_loss as effort_loss,
+    input_rate_loss as input_rate_loss,
+    tracking_loss as tracking_loss,
+    weighted as weighted,
 )
-from . import models, natural, plot  # noqa: E402
-from .models import Example  # noqa: E402
-from .natural import Mechanism  # noqa: E402
+from ._tune import TuneResult as TuneResult, tune as tune  # noqa: E402
+
+# public submodules
+from . import models as models, natural as natural, plot as plot  # noqa: E402
+from .models import Example as Example  # noqa: E402
+from .natural import Mechanism as Mechanism  # noqa: E402
 
 __all__ = [
     "BatchResult",
+    "ClosedFormMultipliers",
+    "ControlOutput",
+    "Controller",
     "Coupling",
     "Dims",
+    "Discretization",
     "DiscretizationCTC",
     "Example",
+    "Formulation",
+    "FullyActuated",
+    "HyperMatrix",
+    "InverseDynamicsMethod",
     "LagrangeCTC",
     "Levels",
     "Mechanism",
     "Model",
+    "Multipliers",
     "NewtonSolution",
     "Plant",
     "ProjectedState",
+    "Projection",
     "Rollout",
     "ServoConstraint",
     "SolverError",
@@ -63,6 +107,7 @@ __all__ = [
     "TaskSet",
     "Trajectory",
     "TuneResult",
+    "WeightedProjection",
     "baumgarte_rhs",
     "closed_loop",
     "consistent_initial_conditions",
@@ -75,6 +120,7 @@ __all__ = [
     "forward_dynamics",
     "input_rate_loss",
     "inverse_dynamics",
+    "jit",
     "levels",
     "load",
     "models",

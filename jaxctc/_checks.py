@@ -12,7 +12,7 @@ import numpy as np
 
 from ._model import Model
 
-__all__ = ["state", "time_grid", "is_concrete", "consistent", "warn_float32", "positive_int"]
+__all__ = ["state", "time_grid", "is_concrete", "consistent", "warn_float32", "positive_int", "positive_tol"]
 
 
 def is_concrete(x) -> bool:
@@ -25,6 +25,14 @@ def positive_int(value, name: str, where: str) -> int:
     if int(value) < 1:
         raise ValueError(f"{where}: '{name}' must be a positive integer, got {value}")
     return int(value)
+
+
+def positive_tol(value, name: str, where: str) -> None:
+    """ValueError "<where>: '<name>' must be a positive finite number, got <value>" (concrete only)."""
+    if is_concrete(value):
+        v = np.asarray(value)
+        if not (np.all(np.isfinite(v)) and np.all(v > 0)):
+            raise ValueError(f"{where}: '{name}' must be a positive finite number, got {value}")
 
 
 def _n_of(model: Model, q0) -> int:

@@ -3,10 +3,14 @@
     jaxctc demo [--out DIR] [--tasks N]          crane tasks under LagrangeCTC, summary, plots
     jaxctc evaluate --model NAME --controller NAME --tasks N --seed S --out DIR [...]
     jaxctc models                                 the example models, their sizes and tasks
+    jaxctc tune --model NAME --controller NAME --tasks N --steps K --out DIR   gradient gain tuning
 
 Every subcommand is one entry of `SUBCOMMANDS`: a help line, a function that adds its arguments
-to an `argparse` parser and a function that runs it (returns the exit code).  To add one (e.g.
-`jaxctc tune`) write those two functions and add a line to the table.
+to an `argparse` parser and a function that runs it (returns the exit code).  To add one, write
+those two functions and add a line to the table.
+
+Plots are written to files: unless MPLBACKEND is set, `main` selects matplotlib's
+non-interactive Agg backend before anything imports pyplot.
 
 Errors in the arguments or the run (unknown model, bad counts, an unwritable folder, a failed
 solve) print one line "jaxctc <cmd>: error: ..." on stderr and exit with a nonzero code.
@@ -123,7 +127,8 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
 
     import jaxctc
     import jaxctc.models
-    from ._ctc import DiscretizationCTC, LagrangeCTC
+    from ._discretization import DiscretizationCTC
+    from ._multipliers import LagrangeCTC
     from ._evaluate import evaluate
     from ._simulate import Plant
     from ._tasks import TaskSet
@@ -178,9 +183,6 @@ def _task_name(ex, servo) -> str:
 
 
 def _plots(result, out: str) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
@@ -265,29 +267,88 @@ def _models_run(args) -> int:
     return 0
 
 
+def _tune_args(p):
+    p.add_argument("--model", default="crane", help="example model (see 'jaxctc models'; default crane)")
+    p.add_argument("--controller", default="lagrange", choices=CONTROLLERS + ("baumgarte",),
+                   help="'lagrange' (K_alpha, K_beta), 'discretization' (K_P, K_D), or 'baumgarte' "
+                        "(plant alpha, beta; crane only, tuning problem 1)")
+    p.add_argument("--tasks", type=_positive_int, default=6, help="number of train tasks (same number held out)")
+    p.add_argument("--steps", type=_nonneg_int, default=30, help="optimiser steps (default 30)")
+    p.add_argument("--lr", type=_positive_float, default=0.1, help="adam learning rate (on log gains)")
+    p.add_argument("--t-final", type=_positive_float, default=1.5, help="rollout horizon in s (default 1.5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint", action="store_true", help="jax.checkpoint the rollout scan body")
+    p.add_argument("--out", required=True, help="output folder")
+
+
+def _tune_run(args) -> int:
+    """Gradient tuning (`jaxctc.tune`) of a shipped problem: gains.json, history.json, history.csv, loss.png."""
+    out = _writable_dir(args.out)
+    import json
+
+    import numpy as np
+    import optax
+
+    from . import plot
+    from .models import baumgarte_problem, servo_problem
+
+    if args.controller == "baumgarte":
+        if args.model != "crane":
+            raise ValueError("--controller baumgarte is defined for --model crane only")
+        prob = baumgarte_problem(n_train=args.tasks, n_val=args.tasks, t_final=args.t_final, seed=args.seed)
+    else:
+        prob = servo_problem(args.model, args.controller, n_train=args.tasks, n_val=args.tasks,
+                             t_final=args.t_final, seed=args.seed)
+    res = prob.run(steps=args.steps, optimizer=optax.adam(args.lr), checkpoint=bool(args.checkpoint),
+                   val_every=max(1, args.steps // 10))
+    summary = dict(model=args.model, controller=args.controller, problem=prob.description,
+                   params_to_tune=list(prob.params_to_tune), loss=repr(prob.loss), **res.to_dict())
+    with open(os.path.join(out, "gains.json"), "w") as f:
+        json.dump(dict(gains=summary["gains"], initial_gains=summary["initial_gains"]), f, indent=2)
+    with open(os.path.join(out, "history.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    with open(os.path.join(out, "history.csv"), "w") as f:
+        f.write("step,train_loss,masked\n")
+        for k, (v, m) in enumerate(zip(res.loss_history, res.masked)):
+            f.write(f"{k},{v:.12e},{m}\n")
+    plot.plot_tuning(res, title=prob.description).savefig(os.path.join(out, "loss.png"), dpi=100)
+    print(f"jaxctc tune: {prob.description}")
+    for k, v in res.gains.items():
+        print(f"  {k}: {np.asarray(res.initial_gains[k]).tolist()} -> {np.asarray(v).tolist()}")
+    print(f"  train loss {res.loss_history[0] if res.loss_history.size else res.final_loss:.4g} -> {res.final_loss:.4g}"
+          + (f", validation {res.val_initial:.4g} -> {res.val_final:.4g} (x{res.val_factor:.2f})"
+             if res.val_history.size else "")
+          + f", masked tasks (max per step) {int(res.masked.max()) if res.masked.size else 0}, {res.wall_time:.1f} s")
+    print(f"  wrote {out}/gains.json, history.json, history.csv, loss.png")
+    return 0
+
+
 class Subcommand(NamedTuple):
     help: str
     add_arguments: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
 
 
-#: name -> Subcommand.  Add a subcommand (e.g. "tune") with one line here.
+#: name -> Subcommand.  Add a subcommand with one line here.
 SUBCOMMANDS: dict[str, Subcommand] = {
     "demo": Subcommand("evaluate a few hundred crane tasks (Fig. 3.1) under LagrangeCTC; summary, plots",
                        _demo_args, _demo_run),
     "evaluate": Subcommand("evaluate sampled tasks of an example model under a controller", _evaluate_args,
                            _evaluate_run),
     "models": Subcommand("list the example models with their sizes and tasks", _models_args, _models_run),
-    "tune": Subcommand("gradient tuning of CTC servo gains or plant Baumgarte gains (optax)",
-                       lambda p: _tune().tune_arguments(p), lambda a: _tune().tune_main(a)),
+    "tune": Subcommand("gradient tuning of CTC servo gains or plant Baumgarte gains (optax)", _tune_args,
+                       _tune_run),
 }
 
 
-def _tune():
-    # the module, not the function: jaxctc.tune (the attribute) is the re-exported function
-    import importlib
+def _file_backend() -> None:
+    """matplotlib's non-interactive Agg backend (the command line only writes files), unless the
+    user chose a backend with MPLBACKEND or pyplot is already imported."""
+    if os.environ.get("MPLBACKEND") or "matplotlib.pyplot" in sys.modules:
+        return
+    import matplotlib
 
-    return importlib.import_module("jaxctc._tune")
+    matplotlib.use("Agg")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -312,6 +373,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.print_help(sys.stderr)
         return EXIT_USAGE
     prog = f"jaxctc {args.command}"
+    _file_backend()
     try:
         from ._status import SolverError
 

@@ -14,7 +14,8 @@ acceleration-level constraint (3.27).  The projection forms yield lam by least s
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+from typing import ClassVar, NamedTuple, Union
 
 import jax
 import jax.numpy as jnp
@@ -22,12 +23,20 @@ import jax.numpy as jnp
 from ._kinematics import Levels, baumgarte_rhs, constraint_levels
 from ._model import Model
 
-__all__ = ["forward_dynamics", "METHODS", "DynamicsTerms", "dynamics_terms"]
+__all__ = [
+    "forward_dynamics",
+    "METHODS",
+    "DynamicsTerms",
+    "dynamics_terms",
+    "Formulation",
+    "HyperMatrix",
+    "ClosedFormMultipliers",
+    "Projection",
+    "WeightedProjection",
+    "formulation",
+]
 
 Array = jax.Array
-
-METHODS = ("hypermatrix", "multipliers", "projection", "weighted_projection")
-
 
 class DynamicsTerms(NamedTuple):
     """The terms of (3.1), (3.27) at one state: M, C, H, the constraint levels and b."""
@@ -50,7 +59,7 @@ def dynamics_terms(model: Model, q: Array, qd: Array, t, alpha=0.0, beta=0.0) ->
 
 def mass_inverse(M: Array) -> Array:
     """M^-1 by Cholesky (M symmetric positive definite).  For a constant M (natural coordinates)
-    this is unbatched under vmap and hoisted out of loops: factor once, not per use (DESIGN 6)."""
+    this is unbatched under vmap and hoisted out of loops: factor once, not per use (docs/theory.md, section 6)."""
     cf = jax.scipy.linalg.cho_factor(M)
     return jax.scipy.linalg.cho_solve(cf, jnp.eye(M.shape[0], dtype=M.dtype))
 
@@ -92,12 +101,76 @@ def _weighted_projection(M, A, f, b):
     return _projected(M, A, f, b, A_tilde)  # (3.41)
 
 
-_SOLVERS = dict(
-    hypermatrix=_hypermatrix,
-    multipliers=_multipliers,
-    projection=_projection,
-    weighted_projection=_weighted_projection,
-)
+@dataclasses.dataclass(frozen=True)
+class Formulation:
+    """A forward-dynamics formulation: ``formulation(M, A, f, b) -> (q'', lam)`` solves (3.1) with
+    the stabilised acceleration-level constraint A q'' = b (3.27), f = H u - C.
+
+    Subclasses are small frozen (hashable) objects, so a `Plant` holds one as a static field.
+    `schur` marks the formulations whose solution the plant may compute through the Schur
+    complement of a constant M (docs/theory.md, section 6): the same q'' and lam to round-off.
+    """
+
+    name: ClassVar[str] = ""
+    schur: ClassVar[bool] = False
+
+    def __call__(self, M: Array, A: Array, f: Array, b: Array) -> tuple[Array, Array]:
+        raise NotImplementedError
+
+
+@dataclasses.dataclass(frozen=True)
+class HyperMatrix(Formulation):
+    """The hyper-matrix (3.28): [[M, A^T], [A, 0]] [q''; lam] = [f; b], one dense solve."""
+
+    name: ClassVar[str] = "hypermatrix"
+    schur: ClassVar[bool] = True
+
+    def __call__(self, M, A, f, b):
+        return _hypermatrix(M, A, f, b)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedFormMultipliers(Formulation):
+    """Closed-form multipliers (3.32), then q'' = M^-1 (f - A^T lam)."""
+
+    name: ClassVar[str] = "multipliers"
+    schur: ClassVar[bool] = True
+
+    def __call__(self, M, A, f, b):
+        return _multipliers(M, A, f, b)
+
+
+@dataclasses.dataclass(frozen=True)
+class Projection(Formulation):
+    """Projection onto the admissible motions (3.37)-(3.39) with the Moore-Penrose pseudoinverse."""
+
+    name: ClassVar[str] = "projection"
+
+    def __call__(self, M, A, f, b):
+        return _projection(M, A, f, b)
+
+
+@dataclasses.dataclass(frozen=True)
+class WeightedProjection(Formulation):
+    """Projection with the mass-weighted pseudoinverse (3.40)-(3.41)."""
+
+    name: ClassVar[str] = "weighted_projection"
+
+    def __call__(self, M, A, f, b):
+        return _weighted_projection(M, A, f, b)
+
+
+_FORMULATIONS = {cls.name: cls for cls in (HyperMatrix, ClosedFormMultipliers, Projection, WeightedProjection)}
+METHODS = tuple(_FORMULATIONS)
+
+
+def formulation(method: Union[str, Formulation], where: str = "forward_dynamics") -> Formulation:
+    """The `Formulation` named by `method` (one of `METHODS`), or `method` itself."""
+    if isinstance(method, Formulation):
+        return method
+    if method not in _FORMULATIONS:
+        raise ValueError(f"{where}: method must be one of {METHODS} or a jaxctc.Formulation, got {method!r}")
+    return _FORMULATIONS[method]()
 
 
 def forward_dynamics(
@@ -109,7 +182,7 @@ def forward_dynamics(
     *,
     alpha=0.0,
     beta=0.0,
-    method: str = "hypermatrix",
+    method: Union[str, Formulation] = "hypermatrix",
     f_ext: Array | None = None,
 ) -> tuple[Array, Array]:
     """Accelerations and multipliers of the constrained plant for a given input u.
@@ -120,16 +193,16 @@ def forward_dynamics(
         t: time (scalar).
         u: inputs, (l,).
         alpha, beta: Baumgarte gains of (3.27) (0 = no stabilisation).
-        method: "hypermatrix" (3.28), "multipliers" (3.32), "projection" (3.37)-(3.39) or
-            "weighted_projection" (3.40)-(3.41).
+        method: a `Formulation` (`HyperMatrix()` (3.28), `ClosedFormMultipliers()` (3.32),
+            `Projection()` (3.37)-(3.39), `WeightedProjection()` (3.40)-(3.41)), or its name:
+            "hypermatrix", "multipliers", "projection", "weighted_projection".
         f_ext: optional external generalised force (n,) added to the right-hand side of (3.1)
             (disturbances): M q'' + C + phi_q^T lam = H u + f_ext.
 
     Returns:
         (qdd, lam): (n,) accelerations and (m,) Lagrange multipliers.
     """
-    if method not in _SOLVERS:
-        raise ValueError(f"forward_dynamics: method must be one of {METHODS}, got {method!r}")
+    solve = formulation(method)
     q = jnp.asarray(q)
     qd = jnp.asarray(qd, q.dtype)
     u = jnp.asarray(u, q.dtype)
@@ -142,4 +215,4 @@ def forward_dynamics(
     A = terms.phi.jac
     if A.shape[0] == 0:  # no geometric constraints: M q'' = f
         return jnp.linalg.solve(terms.M, f), jnp.zeros((0,), q.dtype)
-    return _SOLVERS[method](terms.M, A, f, terms.b)
+    return solve(terms.M, A, f, terms.b)

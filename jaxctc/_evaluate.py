@@ -1,4 +1,4 @@
-"""Batch evaluation of task sets: jit + vmap of `closed_loop`, chunked, sharded (DESIGN section 5).
+"""Batch evaluation of task sets: jit + vmap of `closed_loop`, chunked, sharded (docs/theory.md, section 5).
 
 `evaluate(plant, controller, tasks, ts)` runs one closed loop (`jaxctc.closed_loop`) per task of
 a `TaskSet` and keeps per-task metrics only (plus, on request, the full trajectories of a few
@@ -14,7 +14,8 @@ tasks), so memory stays bounded at any batch size:
   unchanged (vmap semantics);
 - with `checkpoint=DIR` every finished chunk is written to DIR atomically; `resume=True` skips
   the chunks already there, so an interrupted evaluation continues where it stopped and gives
-  the same result as an uninterrupted one.
+  the same result as an uninterrupted one.  The result (`BatchResult`), its files and the
+  checkpoint files are in `jaxctc._results`.
 
 Several hosts
 -------------
@@ -38,7 +39,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from typing import Any, Callable, Mapping, Optional, Sequence, Union
 
 import jax
@@ -47,6 +47,7 @@ import numpy as np
 
 from . import _checks as checks
 from ._model import Model
+from ._results import FORMAT_VERSION, TRAJECTORY, BatchResult, json_default, load, open_checkpoint, save_chunk
 from ._simulate import Plant, Rollout, closed_loop
 from ._status import SolverError, Status
 from ._tasks import TaskSet
@@ -58,8 +59,6 @@ Array = jax.Array
 #: Default settling threshold on |servo error| (2-norm over the l servo-constraints, in the
 #: task's units, e.g. metres).
 DEFAULT_SETTLE_TOL = 1e-3
-
-FORMAT_VERSION = 1
 
 
 # ------------------------------------------------------------------------------------------------
@@ -167,7 +166,8 @@ def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, dis
     def one(q0, qd0, sp, pp, key):
         pl, ct = configure(plant, controller, sp, pp)
         roll = closed_loop(pl, ct, q0, qd0, ts, substeps=substeps, disturbance=disturbance,
-                           disturbance_std=d_std, noise_std=n_std, key=key, unroll=unroll)
+                           disturbance_std=d_std, noise_std=n_std, key=key, unroll=unroll,
+                           throw=False)  # per-task status: a failing task must not stop the batch
         return {name: fn(roll, settle_tol) for name, fn in metrics}, roll
 
     out, rolls = jax.vmap(one)(q0, qd0, sp, pp, keys)
@@ -203,148 +203,6 @@ def _put(x: np.ndarray, sharding):
     """A global array sharded along its first axis, built from the (identical) host copy."""
     x = np.asarray(x)
     return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-
-@dataclasses.dataclass
-class BatchResult:
-    """Per-task metrics of a batch evaluation (and the trajectories of a few kept tasks).
-
-    Fields:
-        metrics: {name: (B, ...) numpy array}, see `jaxctc.evaluate.METRICS` (always "status"
-            and "first_failure").
-        ts: (N,) control sample times.
-        kept: indices (K,) of the tasks whose full trajectories are stored.
-        trajectories: {Rollout field: (K, N, ...)} for the kept tasks (empty if none).
-        meta: JSON-able metadata (jaxctc version, model, controller and gains, seed, ts, date,
-            chunk size, devices, ...).
-    """
-
-    metrics: dict
-    ts: np.ndarray
-    kept: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0,), np.int64))
-    trajectories: dict = dataclasses.field(default_factory=dict)
-    meta: dict = dataclasses.field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.metrics["status"].shape[0])
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.metrics[name]
-
-    @property
-    def status(self) -> np.ndarray:
-        """(B,) worst step status per task (`jaxctc.Status` codes)."""
-        return self.metrics["status"]
-
-    @property
-    def ok(self) -> np.ndarray:
-        """(B,) bool: tasks whose every step succeeded."""
-        return self.metrics["status"] == 0
-
-    def status_counts(self) -> dict[str, int]:
-        """{status name: number of tasks} for the statuses that occur."""
-        s = self.status
-        return {Status(int(c)).name: int(np.sum(s == c)) for c in np.unique(s)}
-
-    def trajectory(self, task: int) -> Rollout:
-        """The stored `Rollout` of a kept task (by its task index)."""
-        where = np.flatnonzero(self.kept == task)
-        if where.size == 0:
-            raise KeyError(f"BatchResult: task {task} was not kept; kept tasks: {self.kept.tolist()} "
-                           "(pass keep=[...] to jaxctc.evaluate)")
-        j = int(where[0])
-        return Rollout(**{f.name: self.trajectories[f.name][j] for f in dataclasses.fields(Rollout)})
-
-    def summary(self) -> str:
-        """A text table: status counts, quantiles of the error metrics, peak inputs."""
-        lines = [f"{len(self)} tasks, {self.meta.get('model', '?')} / {self.meta.get('controller', {}).get('name', '?')}"]
-        lines.append("status: " + ", ".join(f"{k} {v}" for k, v in self.status_counts().items()))
-        ok = self.ok
-        qs = (0.0, 0.5, 0.9, 0.99, 1.0)
-        head = f"{'metric (ok tasks)':<24}" + "".join(f"{'q' + format(q, 'g'):>12}" for q in qs)
-        lines += [head, "-" * len(head)]
-        for name in ("servo_rms", "servo_max", "servo_final", "constraint_max", "settling_time"):
-            if name not in self.metrics:
-                continue
-            v = np.asarray(self.metrics[name], np.float64)[ok]
-            row = "".join(f"{x:>12.3e}" for x in np.quantile(v, qs, method="nearest")) if v.size else "   (no successful task)"
-            lines.append(f"{name:<24}{row}")
-        if "u_peak" in self.metrics and ok.any():
-            up = np.asarray(self.metrics["u_peak"])[ok]
-            names = self.meta.get("input_names") or [f"u{i}" for i in range(up.shape[1])]
-            for i, nm in enumerate(names):
-                row = "".join(f"{x:>12.3e}" for x in np.quantile(up[:, i], qs, method="nearest"))
-                lines.append(f"{'|' + nm + '| peak':<24}{row}")
-        return "\n".join(lines)
-
-    # --- files ------------------------------------------------------------------------------------
-    def _arrays(self) -> dict[str, np.ndarray]:
-        arrays = {f"metric/{k}": np.asarray(v) for k, v in self.metrics.items()}
-        arrays["ts"] = np.asarray(self.ts)
-        arrays["kept"] = np.asarray(self.kept, np.int64)
-        arrays.update({f"trajectory/{k}": np.asarray(v) for k, v in self.trajectories.items()})
-        return arrays
-
-    def save(self, path: Union[str, os.PathLike]) -> str:
-        """Write the result to `path` (an .npz: arrays plus the JSON metadata), atomically.
-
-        The file is written to a temporary file in the same folder and moved into place with
-        `os.replace`, so a reader (or a kill) never sees a half-written file.  Load with
-        `jaxctc.load`.  Returns the path written.
-        """
-        path = os.fspath(path)
-        if not path.endswith(".npz"):
-            path += ".npz"
-        arrays = self._arrays()
-        arrays["meta.json"] = np.asarray(json.dumps(self.meta, sort_keys=True, default=_json_default))
-        _atomic_savez(path, arrays)
-        return path
-
-
-def _json_default(x):
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating,)):
-        return float(x)
-    if isinstance(x, (np.ndarray, jax.Array)):
-        return np.asarray(x).tolist()
-    if isinstance(x, tuple):
-        return list(x)
-    return repr(x)
-
-
-def _atomic_savez(path: str, arrays: Mapping[str, np.ndarray]) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def load(path: Union[str, os.PathLike]) -> BatchResult:
-    """Read a `BatchResult` written by `BatchResult.save`.
-
-    Raises:
-        OSError: missing or unreadable file; ValueError: not a jaxctc result file.
-    """
-    path = os.fspath(path)
-    if not os.path.exists(path) and os.path.exists(path + ".npz"):
-        path += ".npz"
-    with np.load(path, allow_pickle=False) as z:
-        if "meta.json" not in z.files:
-            raise ValueError(f"jaxctc.load: {path} is not a jaxctc result file (no 'meta.json' entry)")
-        meta = json.loads(str(z["meta.json"]))
-        metrics = {k[len("metric/"):]: z[k] for k in z.files if k.startswith("metric/")}
-        traj = {k[len("trajectory/"):]: z[k] for k in z.files if k.startswith("trajectory/")}
-        return BatchResult(metrics=metrics, ts=z["ts"], kept=z["kept"], trajectories=traj, meta=meta)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -397,7 +255,7 @@ def evaluate(
 ) -> BatchResult:
     """Run `closed_loop` for every task of `tasks` (jit + vmap, chunked, sharded); keep metrics.
 
-    Task i runs the closed loop of DESIGN section 5 with the plant params `tasks.plant_params[i]`,
+    Task i runs the closed loop of docs/theory.md, section 5, with the plant params `tasks.plant_params[i]`,
     the controller's servo-constraint (3.3) with params `tasks.servo_params[i]`, the initial state
     (tasks.q0[i], tasks.qd0[i]) and the disturbance / noise key `tasks.keys[i]`.
 
@@ -489,31 +347,9 @@ def evaluate(
                                np.frombuffer(json.dumps([names, repr(static), type(controller).__name__,
                                                          B]).encode(), np.uint8))
 
-    done: dict[int, dict[str, np.ndarray]] = {}
-    ckdir = None
-    if checkpoint is not None:
-        ckdir = os.fspath(checkpoint)
-        os.makedirs(ckdir, exist_ok=True)
-        manifest = os.path.join(ckdir, "manifest.json")
-        if resume and os.path.exists(manifest):
-            with open(manifest) as fh:
-                old = json.load(fh)
-            if old.get("fingerprint") != fingerprint:
-                raise ValueError(
-                    f"evaluate: the checkpoint in {ckdir} belongs to a different evaluation (other tasks, "
-                    "grid, plant, controller or options); use another folder or resume=False to start over"
-                )
-            for i in range(n_chunks):
-                f = os.path.join(ckdir, f"chunk_{i:05d}.npz")
-                if os.path.exists(f):
-                    with np.load(f, allow_pickle=False) as z:
-                        done[i] = {k: z[k] for k in z.files}
-        elif is_main:
-            for f in os.listdir(ckdir):
-                if f.startswith("chunk_") and f.endswith(".npz"):
-                    os.unlink(os.path.join(ckdir, f))
-            _atomic_write_text(manifest, json.dumps(dict(fingerprint=fingerprint, tasks=B, chunk_size=chunk,
-                                                         chunks=n_chunks, format=FORMAT_VERSION)))
+    ckdir = None if checkpoint is None else os.fspath(checkpoint)
+    done = {} if ckdir is None else open_checkpoint(ckdir, fingerprint, n_chunks, resume=resume, write=is_main,
+                                                    tasks=B, chunk_size=chunk, chunks=n_chunks)
 
     from tqdm.auto import tqdm
 
@@ -521,7 +357,6 @@ def evaluate(
     bar.update(sum(min(chunk, B - i * chunk) for i in done))
     chunk_of_kept = keep_idx // chunk
     n_slots = int(np.bincount(chunk_of_kept).max()) if keep_idx.size else 0
-    kept_rows: dict[int, dict] = {}
     try:
         for i in range(n_chunks):
             if i in done:
@@ -539,27 +374,27 @@ def evaluate(
                                     metrics=metric_fns, sharding=sharding, **static)
             res = {k: _to_host(v)[: hi - lo] for k, v in out.items()}
             for f in dataclasses.fields(Rollout):
-                res[f"traj/{f.name}"] = _to_host(getattr(rolls, f.name))[: mine.size]
-            res["traj_index"] = (mine + lo).astype(np.int64)
+                res[TRAJECTORY + f.name] = _to_host(getattr(rolls, f.name))[: mine.size]
+            res["kept"] = (mine + lo).astype(np.int64)
             done[i] = res
             if ckdir is not None and is_main:
-                _atomic_savez(os.path.join(ckdir, f"chunk_{i:05d}.npz"), res)
+                save_chunk(ckdir, i, res)
             bar.update(hi - lo)
             if on_chunk is not None:
                 on_chunk(i, n_chunks)
     finally:
         bar.close()
 
-    result_metrics = {k: np.concatenate([done[i][k] for i in range(n_chunks)], axis=0) for k, _ in metric_fns}
+    def gather(key):  # the chunks' rows in task order (kept tasks: in the sorted order of keep_idx)
+        return np.concatenate([done[i][key] for i in range(n_chunks)], axis=0)
+
+    result_metrics = {k: gather(k) for k, _ in metric_fns}
     trajectories = {}
     if keep_idx.size:
-        for i in range(n_chunks):
-            if "traj_index" not in done[i]:
-                raise ValueError(f"evaluate: checkpoint chunk {i} holds no trajectories (written by another version)")
-            for j, task in enumerate(done[i]["traj_index"]):
-                kept_rows[int(task)] = {f.name: done[i][f"traj/{f.name}"][j] for f in dataclasses.fields(Rollout)}
-        trajectories = {f.name: np.stack([kept_rows[int(t)][f.name] for t in keep_idx])
-                        for f in dataclasses.fields(Rollout)}
+        if any("kept" not in done[i] for i in range(n_chunks)) or not np.array_equal(gather("kept"), keep_idx):
+            raise ValueError("evaluate: the checkpoint's chunks do not hold the kept trajectories (written by another "
+                             "version); use another folder or resume=False to start over")
+        trajectories = {f.name: gather(TRAJECTORY + f.name) for f in dataclasses.fields(Rollout)}
 
     import jaxctc
 
@@ -589,7 +424,7 @@ def evaluate(
     meta.update({k: v for k, v in tasks.meta})
     if metadata:
         meta.update(dict(metadata))
-    meta = json.loads(json.dumps(meta, default=_json_default))
+    meta = json.loads(json.dumps(meta, default=json_default))
     result = BatchResult(metrics=result_metrics, ts=ts_host, kept=keep_idx, trajectories=trajectories, meta=meta)
     if throw and not np.all(result.ok):
         bad = np.flatnonzero(~result.ok)
@@ -599,12 +434,3 @@ def evaluate(
             f"{int(result.metrics['first_failure'][bad[0]])}: {code.name} ({code.explanation})", code, (int(bad[0]),))
     return result
 
-
-def _atomic_write_text(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)

@@ -1,4 +1,4 @@
-"""Bounded, scaled, batch-safe Newton for the nonlinear systems of the CTC methods (DESIGN 4B, 4C).
+"""Bounded, scaled, batch-safe Newton for the nonlinear systems of the CTC methods (docs/theory.md, section 4B, 4C).
 
 - Jacobian by forward-mode autodiff (`jax.jacfwd`), never by hand or by finite differences.
 - Row and column equilibration of the Jacobian (computed at the first guess and then frozen), so

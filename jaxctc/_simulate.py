@@ -14,10 +14,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._dynamics import METHODS, dynamics_terms, forward_dynamics, mass_inverse
+from ._controller import Controller
+from ._dynamics import Formulation, dynamics_terms, forward_dynamics, formulation, mass_inverse
 from ._kinematics import constraint_levels
 from ._model import Model
 from ._status import Status, raise_on_failure
+from ._stepping import Sample, rk4, time_loop
 from . import _small, _checks as checks
 
 __all__ = [
@@ -25,7 +27,6 @@ __all__ = [
     "ProjectedState",
     "consistent_initial_conditions",
     "simulate",
-    "rk4",
     "rk4_step",
     "DEFAULT_ALPHA",
     "DEFAULT_BETA",
@@ -53,6 +54,8 @@ class Trajectory:
         u: (N, l) input acting at t[k] (for zero-order hold: on [t[k], t[k+1])).
         lam: (N, m) Lagrange multipliers at t[k].
         status: (N,) int `jaxctc.Status` codes per step (0 = success).
+        stats: dict of per-step diagnostics of the method that produced it (Newton iterations,
+            condition estimates, ...; empty for `simulate`).
     """
 
     t: Array
@@ -61,6 +64,7 @@ class Trajectory:
     u: Array
     lam: Array
     status: Array
+    stats: dict = dataclasses.field(default_factory=dict)
 
     @property
     def ok(self) -> Array:
@@ -149,7 +153,7 @@ def rk4_step(
     *,
     alpha=DEFAULT_ALPHA,
     beta=DEFAULT_BETA,
-    method: str = "hypermatrix",
+    method: Union[str, Formulation] = "hypermatrix",
     force: Callable | None = None,
 ) -> tuple[Array, Array]:
     """One classical RK4 step of the stabilised plant (3.28) over [t, t + dt].
@@ -159,62 +163,43 @@ def rk4_step(
         force: optional extra generalised force f(t) -> (n,) added to the right-hand side
             (a disturbance), i.e. M q'' + C + phi_q^T lam = H u + f.
     """
+    accel = plant_field(model, q, alpha, beta, method)
     u_of = u if callable(u) else (lambda _t: u)
-    qn, qdn, _ = _rk4(model, _plant_minv(model, q, method), q, qd, t, dt, u_of, alpha, beta, method, force)
+
+    def field(q_, qd_, t_):
+        return accel(q_, qd_, t_, u_of(t_), None if force is None else force(t_))
+
+    qn, qdn, _ = rk4(field, q, qd, t, dt)
     return qn, qdn
 
 
-def _plant_minv(model: Model, q: Array, method: str):
-    """M^-1 for the Schur-complement plant path (constant M, small m), else None (DESIGN 6)."""
-    if method not in ("hypermatrix", "multipliers") or not model.constant_mass:
-        return None
-    m = jax.eval_shape(lambda q_: model.phi(q_, jnp.zeros((), q_.dtype)), q).shape[0]
-    if m == 0 or m > _small.UNROLL_MAX:
-        return None
-    return mass_inverse(model.M(q))
+def plant_field(model: Model, q0: Array, alpha, beta, method) -> Callable:
+    """The plant's vector field ``accel(q, qd, t, u, f_ext=None) -> (q'', lam)`` of the stabilised
+    index-1 form (3.28), for `time_loop`; f_ext is an optional generalised force added to the
+    right-hand side of (3.1) (a disturbance).
 
-
-def _plant_accel(model, Minv, q, qd, t, u, alpha, beta, method, f_ext):
-    """(q'', lam) of the stabilised plant (3.28).  With Minv (constant M): the Schur complement
-    P = A M^-1 A^T, lam = P^-1 (A M^-1 f - b), q'' = M^-1 (f - A^T lam), unrolled for small m and
-    differentiated implicitly (`_small.schur_solve`); otherwise `forward_dynamics`."""
-    if Minv is None:
-        return forward_dynamics(model, q, qd, t, u, alpha=alpha, beta=beta, method=method, f_ext=f_ext)
-    u = jnp.asarray(u, q.dtype)
-    terms = dynamics_terms(model, q, qd, t, alpha, beta)
-    f = _small.matmul(terms.H, u) - terms.C  # unrolled: fuses across the batch (DESIGN 6)
-    if f_ext is not None:
-        f = f + f_ext
-    return _small.schur_solve(Minv, terms.phi.jac, f, terms.b)
-
-
-def rk4(accel: Callable, q: Array, qd: Array, t, dt) -> tuple[Array, Array, Any]:
-    """One classical RK4 step of q'' = a(q, q', t) over [t, t + dt].
-
-    Arguments:
-        accel: ``accel(q, qd, t) -> (qdd, aux)``; aux of the first stage (at (q, qd, t)) is returned.
-
-    Returns:
-        (q_next, qd_next, aux_of_first_stage).
+    With a constant M and a Schur-capable formulation (`Formulation.schur`), M^-1 is computed once
+    here (outside the loop) and each evaluation solves the Schur complement P = A M^-1 A^T,
+    lam = P^-1 (A M^-1 f - b), q'' = M^-1 (f - A^T lam), unrolled for small m and differentiated
+    implicitly (`_small.schur_solve`; docs/theory.md, section 6); otherwise `forward_dynamics`.
     """
-    k1v, aux = accel(q, qd, t)
-    k1q = qd
-    k2q, k2v = qd + 0.5 * dt * k1v, accel(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v, t + 0.5 * dt)[0]
-    k3q, k3v = qd + 0.5 * dt * k2v, accel(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v, t + 0.5 * dt)[0]
-    k4q, k4v = qd + dt * k3v, accel(q + dt * k3q, qd + dt * k3v, t + dt)[0]
-    qn = q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
-    qdn = qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-    return qn, qdn, aux
+    form = formulation(method)
+    Minv = None
+    if form.schur and model.constant_mass:
+        m = jax.eval_shape(lambda q_: model.phi(q_, jnp.zeros((), q_.dtype)), q0).shape[0]
+        if 0 < m <= _small.UNROLL_MAX:
+            Minv = mass_inverse(model.M(q0))
 
+    def accel(q, qd, t, u, f_ext=None):
+        if Minv is None:
+            return forward_dynamics(model, q, qd, t, u, alpha=alpha, beta=beta, method=form, f_ext=f_ext)
+        terms = dynamics_terms(model, q, qd, t, alpha, beta)
+        f = _small.matmul(terms.H, jnp.asarray(u, q.dtype)) - terms.C  # unrolled: fuses across a batch
+        if f_ext is not None:
+            f = f + f_ext
+        return _small.schur_solve(Minv, terms.phi.jac, f, terms.b)
 
-def _rk4(model, Minv, q, qd, t, dt, u_of, alpha, beta, method, force):
-    """RK4 of `rk4_step`; also returns the multipliers of the first stage (at (q, qd, t))."""
-
-    def deriv(q_, qd_, t_):
-        f = None if force is None else force(t_)
-        return _plant_accel(model, Minv, q_, qd_, t_, u_of(t_), alpha, beta, method, f)
-
-    return rk4(deriv, q, qd, t, dt)
+    return accel
 
 
 def simulate(
@@ -226,9 +211,9 @@ def simulate(
     *,
     alpha=DEFAULT_ALPHA,
     beta=DEFAULT_BETA,
-    method: str = "hypermatrix",
+    method: Union[str, Formulation] = "hypermatrix",
     substeps: int = 1,
-    throw: bool = False,
+    throw: bool = True,
 ) -> Trajectory:
     """Integrate the plant (3.28) with RK4 inside `lax.scan` for a given input history.
 
@@ -240,23 +225,21 @@ def simulate(
             constant, or a callable u(t) -> (l,) evaluated at every RK stage.
         alpha, beta: Baumgarte gains (3.27); alpha = beta = 0 integrates the unstabilised
             index-1 form, whose constraint drift grows with time.
-        method: forward-dynamics formulation, see `forward_dynamics`.
+        method: forward-dynamics formulation (a `Formulation` or its name), see `forward_dynamics`.
         substeps: RK4 steps per grid interval.
-        throw: raise `SolverError` if a state became non-finite.
+        throw: raise `SolverError` if a state became non-finite (`jaxctc.jit` under jit).
 
     Returns:
         `Trajectory` with q, qd, u, lam on the grid and a per-step status (NONFINITE once the state
         stops being finite).
     """
-    if method not in METHODS:
-        raise ValueError(f"simulate: method must be one of {METHODS}, got {method!r}")
+    method = formulation(method, "simulate")
     q0, qd0 = checks.state(model, q0, qd0, "simulate")
     ts = checks.time_grid(ts, "simulate", dtype=q0.dtype)
     dims = model.dims(q0)
     N = ts.shape[0]
     if callable(u):
-        u_of = u
-        us = None
+        u_of, us = u, None
     else:
         u = jnp.asarray(u, q0.dtype)
         if u.shape == (dims.l,):
@@ -269,29 +252,17 @@ def simulate(
                 f"or ({dims.l},) (constant), got {u.shape}"
             )
     substeps = checks.positive_int(substeps, "substeps", "simulate")
+    plant = plant_field(model, q0, alpha, beta, method)
+    ok = jnp.asarray(Status.SUCCESS, jnp.int32)
 
-    def u_at(k, t):
-        return u_of(t) if us is None else us[k]
+    def sample(k, t, dt, q, qd, carry):
+        uk = u_of(t) if us is None else us[k]
+        return Sample(q, qd, uk if us is not None else (), carry, ok, uk)
 
-    def step(carry, k):
-        q, qd = carry
-        t = ts[k]
-        uk = u_at(k, t)
-        _, lam = forward_dynamics(model, q, qd, t, uk, alpha=alpha, beta=beta, method=method)
-        t_next = ts[jnp.minimum(k + 1, N - 1)]
-        h = (t_next - t) / substeps
-        uin = u_of if us is None else uk
+    def accel(q, qd, t, hold):
+        return plant(q, qd, t, u_of(t) if us is None else hold)
 
-        def sub(c, j):
-            qq, vv = c
-            return rk4_step(model, qq, vv, t + j * h, h, uin, alpha=alpha, beta=beta, method=method), None
-
-        (qn, qdn), _ = jax.lax.scan(sub, (q, qd), jnp.arange(substeps, dtype=q0.dtype))
-        finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
-        st = jnp.where(finite, Status.SUCCESS, Status.NONFINITE).astype(jnp.int32)
-        return (qn, qdn), (q, qd, uk, lam, st)
-
-    _, (q, qd, uu, lam, st) = jax.lax.scan(step, (q0, qd0), jnp.arange(N))
+    q, qd, uu, lam, st = time_loop(ts, q0, qd0, (), sample, accel, substeps=substeps)
     traj = Trajectory(ts, q, qd, uu, lam, st)
     if throw:
         raise_on_failure(st, "simulate")
@@ -299,7 +270,7 @@ def simulate(
 
 
 # ------------------------------------------------------------------------------------------------
-# Closed loop (DESIGN section 5)
+# Closed loop (docs/theory.md, section 5)
 
 
 @jax.tree_util.register_dataclass
@@ -311,13 +282,22 @@ class Plant:
     Arguments:
         model: the plant `Model` (e.g. ``controller_model.replace(params=mismatched)``).
         alpha, beta: Baumgarte gains of the plant's stabilised index-1 form (3.28).
-        method: forward-dynamics formulation (static).
+        method: forward-dynamics formulation, a `Formulation` or its name (static).
     """
 
     model: Model
     alpha: Any = DEFAULT_ALPHA
     beta: Any = DEFAULT_BETA
-    method: str = dataclasses.field(default="hypermatrix", metadata=dict(static=True))
+    method: Union[str, Formulation] = dataclasses.field(default="hypermatrix", metadata=dict(static=True))
+
+    @classmethod
+    def of(cls, plant: Union["Plant", Model], where: str) -> "Plant":
+        """`plant` itself, or a `Model` wrapped with the default gains; TypeError otherwise."""
+        if isinstance(plant, Model):
+            return cls(plant)
+        if not isinstance(plant, cls):
+            raise TypeError(f"{where}: argument 'plant' must be a jaxctc.Plant or Model, got {type(plant).__name__}")
+        return plant
 
 
 @jax.tree_util.register_dataclass
@@ -345,7 +325,7 @@ class Rollout:
 
 def closed_loop(
     plant: Union[Plant, Model],
-    controller: Any,
+    controller: Controller,
     q0: Array,
     qd0: Array,
     ts: Array,
@@ -355,19 +335,20 @@ def closed_loop(
     disturbance_std=0.0,
     noise_std=0.0,
     key: Array | None = None,
-    throw: bool = False,
+    throw: bool = True,
     checkpoint: bool = False,
     unroll: int = 1,
 ) -> Rollout:
     """Run a controller against a plant as one `lax.scan` (jit-, vmap- and grad-able).
 
     At each control time t[k] the controller sees the (optionally noisy) plant state and returns
-    u[k], held constant (zero-order hold) while the plant integrates `substeps` RK4 steps to t[k+1].
+    u[k], held constant (zero-order hold) while the plant integrates `substeps` RK4 steps to t[k+1]
+    (`time_loop`; docs/theory.md, section 5).
 
     Arguments:
         plant: a `Plant` or a `Model` (then default Baumgarte gains).
-        controller: an object with ``init(q0, qd0, t0) -> state`` and
-            ``step(state, q, qd, t, dt) -> (u, state, status)``: `LagrangeCTC`, `DiscretizationCTC`.
+        controller: a `jaxctc.Controller` (`LagrangeCTC`, `DiscretizationCTC`,
+            `DerivativeArrayCTC`, or your own subclass).
         q0, qd0: (n,) initial plant state (consistent with the plant's constraints).
         ts: (N,) increasing control sample times.
         substeps: plant RK4 steps per control interval.
@@ -376,26 +357,24 @@ def closed_loop(
             held (seeded by `key`); scalar or (n,).
         noise_std: standard deviation of measurement noise on q and qd (seeded by `key`).
         key: `jax.random` key for the random disturbance and noise (required if either is nonzero).
-        throw: raise `SolverError` if any step failed (concrete results only).
+        throw: raise `SolverError` if any step failed (`jaxctc.jit` under jit; batch paths such
+            as `evaluate` and `tune` pass False and read the status).
         checkpoint: wrap the scan body in `jax.checkpoint` (rematerialisation): reverse-mode
             gradients then store only the carry (q, qd, controller state) per step and recompute
             each step's internals, so gradient memory grows with the horizon by the carry size
             only.  Results are identical; forward cost is unchanged, the backward pass recomputes.
         unroll: control steps per iteration of the scan's loop (`jax.lax.scan(unroll=...)`):
-            2 lets XLA fuse across two steps (W1 bench: ~10 % more throughput on a CPU) at about
-            twice the compile time; same results.
+            more lets XLA fuse across steps at a longer compile time (bench/RESULTS.md); same
+            results.
 
     Returns:
         `Rollout`.
     """
-    if isinstance(plant, Model):
-        plant = Plant(plant)
-    if not isinstance(plant, Plant):
-        raise TypeError(f"closed_loop: argument 'plant' must be a jaxctc.Plant or Model, got {type(plant).__name__}")
-    if not (hasattr(controller, "init") and hasattr(controller, "step")):
+    plant = Plant.of(plant, "closed_loop")
+    if not isinstance(controller, Controller):
         raise TypeError(
-            "closed_loop: argument 'controller' must have init(q0, qd0, t0) and step(state, q, qd, t, dt) "
-            f"(e.g. jaxctc.LagrangeCTC), got {type(controller).__name__}"
+            "closed_loop: argument 'controller' must be a jaxctc.Controller (init, step, servo, check; "
+            f"e.g. jaxctc.LagrangeCTC), got {type(controller).__name__}"
         )
     model = plant.model
     q0, qd0 = checks.state(model, q0, qd0, "closed_loop")
@@ -406,18 +385,20 @@ def closed_loop(
     random = not (_is_zero(disturbance_std) and _is_zero(noise_std))
     if random and key is None:
         raise ValueError("closed_loop: a nonzero 'disturbance_std' or 'noise_std' needs a jax.random 'key'")
-    if hasattr(controller, "check"):
-        controller.check(q0)
+    dt0 = ts[1] - ts[0]
+    controller.check(q0, qd0, ts[0], dt0)
     N, n = ts.shape[0], q0.shape[0]
     keys = jax.random.split(key, N) if random else jnp.zeros((N, 2), jnp.uint32)
     servo = controller.servo
-    Minv = _plant_minv(model, q0, plant.method)  # constant M: factored once per rollout
+    use_force = disturbance is not None or random
 
-    def step(carry, k):
-        q, qd, cstate = carry
-        t = ts[k]
-        t_next = ts[jnp.minimum(k + 1, N - 1)]
-        dt = t_next - t
+    def force(t, f_rand):
+        f = jnp.zeros((n,), q0.dtype) if disturbance is None else disturbance(t)
+        return f if f_rand is None else f + f_rand
+
+    plant_accel = plant_field(model, q0, plant.alpha, plant.beta, plant.method)
+
+    def sample(k, t, dt, q, qd, cstate):
         if random:
             kn, kd = jax.random.split(keys[k])
             qm = q + noise_std * jax.random.normal(kn, (n,), q.dtype)
@@ -425,34 +406,18 @@ def closed_loop(
             f_rand = disturbance_std * jax.random.normal(kd, (n,), q.dtype)
         else:
             qm, qdm, f_rand = q, qd, None
-        u, cstate, cstatus = controller.step(cstate, qm, qdm, t, dt)
+        out = controller.step(cstate, qm, qdm, t, dt)
+        record = (out.u, servo(q, t), model.phi(q, t))
+        return Sample(q, qd, (out.u, f_rand), out.state, out.status, record)
 
-        def force(tt):
-            f = jnp.zeros((n,), q.dtype) if disturbance is None else disturbance(tt)
-            return f if f_rand is None else f + f_rand
-
-        use_force = disturbance is not None or f_rand is not None
-        h = dt / substeps
-        fc = force if use_force else None
-        u_of = lambda _t: u  # noqa: E731  zero-order hold
-        # the first substep's first RK4 stage is at (q, qd, t, u): its multipliers are the output
-        qn, qdn, lam = _rk4(model, Minv, q, qd, t, h, u_of, plant.alpha, plant.beta, plant.method, fc)
-        if substeps > 1:
-
-            def sub(c, j):
-                qq, vv = c
-                qq, vv, _ = _rk4(model, Minv, qq, vv, t + j * h, h, u_of, plant.alpha, plant.beta, plant.method, fc)
-                return (qq, vv), None
-
-            (qn, qdn), _ = jax.lax.scan(sub, (qn, qdn), jnp.arange(1, substeps, dtype=q0.dtype))
-        finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd)) & jnp.all(jnp.isfinite(u))
-        st = jnp.where(finite, cstatus, Status.NONFINITE).astype(jnp.int32)
-        out = (q, qd, u, lam, servo(q, t), model.phi(q, t), st)
-        return (qn, qdn, cstate), out
+    def accel(q, qd, t, hold):
+        u, f_rand = hold
+        return plant_accel(q, qd, t, u, force(t, f_rand) if use_force else None)
 
     c0 = controller.init(q0, qd0, ts[0])
-    body = jax.checkpoint(step, prevent_cse=False) if checkpoint else step
-    _, (q, qd, u, lam, se, ce, st) = jax.lax.scan(body, (q0, qd0, c0), jnp.arange(N), unroll=unroll)
+    q, qd, (u, se, ce), lam, st = time_loop(
+        ts, q0, qd0, c0, sample, accel, substeps=substeps, checkpoint=checkpoint, unroll=unroll
+    )
     roll = Rollout(ts, q, qd, u, lam, se, ce, st)
     if throw:
         raise_on_failure(st, "closed_loop")

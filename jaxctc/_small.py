@@ -1,4 +1,4 @@
-"""Unrolled linear algebra for tiny fixed-size matrices (DESIGN 6, private).
+"""Unrolled linear algebra for tiny fixed-size matrices (docs/theory.md, section 6, private).
 
 On CPU a batch (under `jax.vmap`) of tiny LAPACK calls (getrf/gesdd on 4 x 4) costs microseconds
 per member; written entry by entry with jnp ops the same arithmetic becomes a few elementwise

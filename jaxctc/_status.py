@@ -2,34 +2,38 @@
 
 Inside `jax.jit` no Python `if` may look at a traced value, so every solver returns an integer
 status array alongside its result.  `raise_on_failure` turns a failed status into a Python
-exception: directly when the status is concrete, and through `jax.debug.callback` (which raises
-at run time with the same message) when it is traced.
+exception: directly when the status is concrete, and through `jax.debug.callback` when it is
+traced.  XLA wraps an exception raised in a callback into `jax.errors.JaxRuntimeError`;
+`jaxctc.jit` (a drop-in for `jax.jit`) re-raises it as the original `SolverError`, so
+``throw=True`` gives the same exception, with the same step and cause, eagerly and under jit.
 """
 
 from __future__ import annotations
 
 import enum
-from typing import Sequence
+import functools
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Status", "SolverError", "raise_on_failure", "worst_status"]
+__all__ = ["Status", "SolverError", "raise_on_failure", "jit"]
 
 
 class Status(enum.IntEnum):
     """Per-step / per-trajectory solver outcome.  0 is success; larger is worse.
 
-    The order matters: when several steps are combined (`worst_status`), the largest code wins.
+    Codes are ordered by severity: combining several steps with ``max`` gives the worst.
     """
 
     SUCCESS = 0
     NOT_CONVERGED = 1  # Newton hit its iteration bound before the scaled residual tolerance
     SINGULAR = 2  # a linear system was (numerically) singular: redundant constraints, bad guess
-    TANGENTIAL = 3  # acceleration-level CTC impossible: sigma_q N H singular (DESIGN 4A)
+    TANGENTIAL = 3  # acceleration-level CTC impossible: sigma_q N H singular (docs/theory.md, section 4A)
     INCONSISTENT = 4  # initial conditions could not be projected onto phi = 0, phi' = 0
     NONFINITE = 5  # NaN or inf appeared in the state, the input or the residual
+    ACCURACY_LOST = 6  # the estimated round-off-induced input error exceeds rtol (section 4B)
 
     @property
     def explanation(self) -> str:
@@ -48,13 +52,18 @@ _EXPLANATIONS = {
     ),
     Status.TANGENTIAL: (
         "the coupling matrix sigma_q N H is singular (tangential realisation): the "
-        "acceleration-level method cannot produce the input; use method='discretization' "
-        "(or DiscretizationCTC)"
+        "acceleration-level method cannot produce the input; use method='derivative_array' "
+        "(DerivativeArrayCTC) or method='discretization' (DiscretizationCTC)"
     ),
     Status.INCONSISTENT: (
         "the state could not be projected onto the geometric constraints phi = 0, phi' = 0"
     ),
     Status.NONFINITE: "a NaN or inf appeared in the state, input or residual",
+    Status.ACCURACY_LOST: (
+        "the estimated error of the inputs caused by round-off in the sampled task (amplified "
+        "about 2^r / h^r by the discretisation, docs/theory.md section 4B) exceeds rtol; use a "
+        "larger step, a smoother task function, or method='derivative_array'"
+    ),
 }
 
 
@@ -65,11 +74,6 @@ class SolverError(RuntimeError):
         super().__init__(message)
         self.status = status
         self.index = index
-
-
-def worst_status(status: jax.Array, axis: int | Sequence[int] | None = None) -> jax.Array:
-    """Combine per-step statuses into one (the most severe code wins)."""
-    return jnp.max(jnp.asarray(status), axis=axis)
 
 
 def _message(status: np.ndarray, what: str, axis_names: Sequence[str]) -> tuple[str, Status, tuple]:
@@ -106,6 +110,60 @@ def raise_on_failure(status: jax.Array, what: str, axis_names: Sequence[str] = (
             raise SolverError(msg, code, idx)
 
     if isinstance(status, jax.core.Tracer):
-        jax.debug.callback(check, status)
+
+        def check_traced(s):
+            try:
+                check(s)
+            except SolverError as e:
+                _PENDING.error = e  # picked up by `jit` once XLA has unwound
+                raise
+
+        jax.debug.callback(check_traced, status)
     else:
         check(status)
+
+
+class _Pending:
+    """The last `SolverError` raised in a host callback (callbacks may run on an XLA thread, so
+    this is process-wide, not thread-local)."""
+
+    error: "SolverError | None" = None
+
+
+_PENDING = _Pending()
+
+
+def jit(fun: Callable | None = None, **jit_kwargs) -> Callable:
+    """`jax.jit` that re-raises a solver failure inside the compiled call as `SolverError`.
+
+    Under plain `jax.jit`, a ``throw=True`` failure detected at run time surfaces as
+    `jax.errors.JaxRuntimeError` (XLA wraps exceptions raised in host callbacks); its message
+    contains the `SolverError` message.  Calls through this wrapper raise the `SolverError`
+    itself (same message, `status` and `index`), as the eager call does.
+
+    Arguments:
+        fun: the function to compile (or None, to use ``@jaxctc.jit(static_argnums=...)``).
+        **jit_kwargs: passed to `jax.jit`.
+
+    Returns:
+        The compiled function.
+    """
+    if fun is None:
+        return functools.partial(jit, **jit_kwargs)
+    compiled = jax.jit(fun, **jit_kwargs)
+
+    @functools.wraps(fun)
+    def wrapper(*args, **kwargs):
+        _PENDING.error = None
+        try:
+            return jax.block_until_ready(compiled(*args, **kwargs))
+        except jax.errors.JaxRuntimeError as e:
+            err = getattr(_PENDING, "error", None)
+            if err is None:
+                raise
+            raise err from None
+        finally:
+            _PENDING.error = None
+
+    wrapper.lower = compiled.lower
+    return wrapper

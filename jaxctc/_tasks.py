@@ -1,4 +1,4 @@
-"""Task sets: batches of closed-loop tasks with a leading task axis (DESIGN section 5).
+"""Task sets: batches of closed-loop tasks with a leading task axis (docs/theory.md, section 5).
 
 A `TaskSet` holds, per task, everything that distinguishes one closed-loop run of
 `jaxctc.closed_loop` from another, as arrays with a leading batch axis of length B:

@@ -2,14 +2,15 @@
 
 Every function builds a `matplotlib.figure.Figure` with the object-oriented API (an Agg canvas,
 no pyplot, no display needed, never ``plt.show()``) and returns it; in a notebook the returned
-figure displays itself, elsewhere call ``fig.savefig(path)``.  matplotlib is imported lazily, on
-the first call, so ``import jaxctc`` does not pay for it.
+figure displays itself, elsewhere call ``fig.savefig(path)``.  `figure` gives such an empty
+Figure for your own plots.  matplotlib is imported lazily, on the first call, so
+``import jaxctc`` does not pay for it.
 
 - time histories: `plot_trajectory` (q, q', u, lam of a `Trajectory` or `Rollout`, labelled with
   the model's coordinate, input and constraint names), `plot_errors` (servo error sigma (3.3) and
   constraint error phi (3.2) of a `Rollout`, log scale);
 - batch views of a `jaxctc.BatchResult`: `plot_error_distribution`, `plot_status_counts`,
-  `plot_error_vs_parameter`; of a `jaxctc.tune.TuneResult`: `plot_tuning`;
+  `plot_error_vs_parameter`; of a `jaxctc.TuneResult` (`jaxctc.tune`): `plot_tuning`;
 - mechanism drawings of natural-coordinate models (`jaxctc.natural.Drawing`, from
   ``example.mechanism.drawing()``): `draw_mechanism`, `plot_snapshots`, `animate` (GIF).
 """
@@ -22,6 +23,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 __all__ = [
+    "figure",
     "plot_trajectory",
     "plot_errors",
     "plot_error_distribution",
@@ -47,8 +49,10 @@ _TITLES = {
 }
 
 
-def _figure(figsize=(7.0, 4.0), **kwargs):
-    """A Figure with an Agg canvas attached (savefig, animation and notebook display all work)."""
+def figure(figsize=(7.0, 4.0), **kwargs):
+    """An empty `matplotlib.figure.Figure` with an Agg canvas attached, without pyplot: savefig,
+    animation and notebook display all work.  Keyword arguments go to `Figure`; add axes with
+    ``fig.subplots()``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -138,7 +142,7 @@ def plot_trajectory(traj, model=None, *, which: Sequence[str] = ("q", "u", "lam"
             panels.append((w, y))
     if not panels:
         raise ValueError(f"plot_trajectory: nothing to plot for which={which}")
-    fig = _figure(figsize or (7.5, 2.3 * len(panels) + 0.6))
+    fig = figure(figsize or (7.5, 2.3 * len(panels) + 0.6))
     axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
     status = getattr(traj, "status", None)
     for ax, (w, y) in zip(axes, panels):
@@ -169,7 +173,7 @@ def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.
     t = _np(rollout.t)
     se = np.abs(_np(rollout.servo_error)).reshape(t.shape[0], -1)
     ce = np.abs(_np(rollout.constraint_error)).reshape(t.shape[0], -1)
-    fig = _figure(figsize)
+    fig = figure(figsize)
     axes = fig.subplots(2, 1, sharex=True)
     status = getattr(rollout, "status", None)
     for ax, e, w, long in ((axes[0], se, "servo_error", "|σ| servo error"),
@@ -229,7 +233,7 @@ def plot_error_distribution(result, *, metrics: Sequence[str] = ("servo_rms", "s
     ok = np.asarray(result.ok)
     values = [np.asarray(result.metrics[m], np.float64)[ok] for m in metrics]
     edges = _log_bins(np.concatenate(values) if values else np.zeros(0), bins)
-    fig = _figure(figsize)
+    fig = figure(figsize)
     ax = fig.subplots()
     for m, v in zip(metrics, values):
         v = np.maximum(v[np.isfinite(v)], ERROR_FLOOR)
@@ -258,7 +262,7 @@ def plot_status_counts(result, *, title: Optional[str] = None, figsize=(7.0, 3.2
     status = np.asarray(result.status if hasattr(result, "status") else result)
     names = [s.name for s in Status]
     counts = [int(np.sum(status == int(s))) for s in Status]
-    fig = _figure(figsize)
+    fig = figure(figsize)
     ax = fig.subplots()
     colors = ["tab:green" if s == Status.SUCCESS else "tab:red" for s in Status]
     bars = ax.bar(range(len(names)), counts, color=colors)
@@ -296,7 +300,7 @@ def plot_error_vs_parameter(result, values, name: str, *, metric: str = "servo_r
         raise ValueError(f"plot_error_vs_parameter: {x.shape[0]} values for {y.shape[0]} tasks")
     ok = np.asarray(result.ok) & np.isfinite(y)
     two = values2 is not None
-    fig = _figure(figsize or ((11.0, 4.0) if two else (6.5, 4.0)))
+    fig = figure(figsize or ((11.0, 4.0) if two else (6.5, 4.0)))
     axes = fig.subplots(1, 2 if two else 1, squeeze=False)[0]
     ax = axes[0]
     yy = np.maximum(y, ERROR_FLOOR)
@@ -335,14 +339,14 @@ def plot_error_vs_parameter(result, values, name: str, *, metric: str = "servo_r
 
 
 def plot_tuning(result, *, title: Optional[str] = None, figsize=(7.0, 3.6)):
-    """Loss curves of a `jaxctc.tune.TuneResult`: train loss per step and validation loss.
+    """Loss curves of a `jaxctc.TuneResult` (`jaxctc.tune`): train loss per step and validation loss.
 
     Arguments:
         result: a `TuneResult` (loss_history, val_steps, val_history, gains, initial_gains).
     Returns:
         the Figure (log y axis; the title lists the initial and tuned gains).
     """
-    fig = _figure(figsize)
+    fig = figure(figsize)
     ax = fig.subplots()
     lh = np.asarray(result.loss_history, np.float64)
     ax.semilogy(np.arange(lh.size), np.maximum(lh, ERROR_FLOOR), "o-", ms=3, label="train (batch mean)")
@@ -412,7 +416,7 @@ def draw_mechanism(ax, drawing, q, params, *, u=None, force_scale: Optional[floa
         the Figure holding ax.
     """
     if ax is None:
-        fig = _figure((5.0, 5.0))
+        fig = figure((5.0, 5.0))
         ax = fig.subplots()
     q = np.asarray(q, np.float64)
     pos = _positions(drawing, q, params)
@@ -512,7 +516,7 @@ def plot_snapshots(drawing, traj, params, n: int = 6, *, labels: bool = False, s
         umax = np.nanmax(np.abs(u))
         span = max(lim[0][1] - lim[0][0], lim[1][1] - lim[1][0])
         fs = 0.25 * span / umax if np.isfinite(umax) and umax > 0 else None
-    fig = _figure(figsize or (2.4 * len(idx), 2.9))
+    fig = figure(figsize or (2.4 * len(idx), 2.9))
     axes = fig.subplots(1, len(idx), squeeze=False, sharey=True)[0]
     for j, (ax, k) in enumerate(zip(axes, idx)):
         draw_mechanism(ax, drawing, q[k], params, u=None if u is None else u[k], force_scale=fs, labels=labels,
@@ -555,7 +559,7 @@ def animate(drawing, traj, params, path, *, fps: int = 20, max_frames: int = 120
         umax = np.nanmax(np.abs(u))
         span = max(lim[0][1] - lim[0][0], lim[1][1] - lim[1][0])
         fs = 0.25 * span / umax if np.isfinite(umax) and umax > 0 else None
-    fig = _figure(figsize)
+    fig = figure(figsize)
     ax = fig.subplots()
 
     def frame(j):

@@ -334,7 +334,7 @@ for r in rows:
     print(f"{r[0]:8.4f} {r[1]:15.3e} {r[2]:15.3e} {r[3]:16.2e} {r[4]:9.1f}")
 '''),
 ("code", r'''
-fig = plot._figure((6.0, 3.8))
+fig = plot.figure((6.0, 3.8))
 ax = fig.subplots()
 H_ = np.array([r[0] for r in rows])
 ax.loglog(H_, [r[1] for r in rows], "o-", label="F (relative degree 4)")
@@ -405,7 +405,7 @@ tr64 = jaxctc.inverse_dynamics(tc.model, tc.servo, jnp.asarray(ts32), tc.q0, tc.
 ue = np.asarray(exact(jnp.asarray(ts32), tc.model.params, tc.servo.params))
 print(f"max |F - F_exact|: float64 {np.abs(np.asarray(tr64.u)[:, 0] - ue[:, 0]).max():.3e} N, "
       f"float32 {np.abs(u32[:, 0] - ue[:, 0]).max():.3e} N")
-fig = plot._figure((7.0, 3.5)); ax = fig.subplots()
+fig = plot.figure((7.0, 3.5)); ax = fig.subplots()
 ax.plot(ts32, u32[:, 0], lw=0.8, color="tab:red", label="F, float32")
 ax.plot(ts32, np.asarray(tr64.u)[:, 0], lw=1.5, label="F, float64")
 ax.plot(ts32, ue[:, 0], "k--", lw=1, label="F exact")
@@ -539,7 +539,7 @@ gains $K_\alpha, K_\beta$ of (3.31) to the designer. Since a jaxctc closed loop 
 the batch-mean loss over a set of training tasks, watching a held-out validation set. Gains stay positive by a
 log parametrisation.
 
-Two tuning problems ship with `jaxctc.tune`:
+Two tuning problems ship with the example models (`jaxctc.models`):
 1. `baumgarte_problem()`: the plant integrator's $\alpha, \beta$ (3.27) at a coarse step (20 ms, one RK4 step),
    minimising the drift of the bar-length constraint (3.14);
 2. `crane_servo_problem()`: `LagrangeCTC`'s $K_\alpha, K_\beta$ (3.31) under a ±20 % mass mismatch, a push and a
@@ -547,8 +547,7 @@ Two tuning problems ship with `jaxctc.tune`:
 '''),
 ("code", COMMON),
 ("code", r'''
-# jaxctc.tune is the function `tune`; the shipped problems live in the module jaxctc.tune
-from jaxctc._tune import baumgarte_problem, crane_servo_problem
+from jaxctc.models import baumgarte_problem, crane_servo_problem
 size = dict(n_train=2, n_val=2, t_final=0.5) if SMALL else {}
 steps_b, steps_s = (6, 4) if SMALL else (30, 30)
 '''),
@@ -557,7 +556,7 @@ steps_b, steps_s = (6, 4) if SMALL else (30, 30)
 '''),
 ("code", r'''
 prob_b = baumgarte_problem(**size)
-print(prob_b.description, "| train tasks:", np.shape(prob_b.train_tasks["q0"])[0], "| samples:", prob_b.ts.size)
+print(prob_b.description, "| train tasks:", len(prob_b.train_tasks), "| samples:", prob_b.ts.size)
 res_b = prob_b.run(steps=steps_b)
 print(f"tuned in {res_b.wall_time:.1f} s: {res_b.initial_gains} -> { {k: float(v) for k, v in res_b.gains.items()} }")
 print(f"validation loss {res_b.val_initial:.3e} -> {res_b.val_final:.3e} (x{res_b.val_factor:.1f} lower)")
@@ -594,7 +593,7 @@ def rollout(ctrl):
 import dataclasses
 before = rollout(dataclasses.replace(prob_s.controller, servo=prob_s.controller.servo.replace(params=task["servo_params"])))
 after = rollout(dataclasses.replace(res_s.controller, servo=res_s.controller.servo.replace(params=task["servo_params"])))
-fig = plot._figure((7.0, 3.6)); ax = fig.subplots()
+fig = plot.figure((7.0, 3.6)); ax = fig.subplots()
 for r, lab in ((before, "initial gains"), (after, "tuned gains")):
     e = np.sqrt(np.sum(np.asarray(r.servo_error) ** 2, axis=1))
     ax.semilogy(np.asarray(r.t), np.maximum(e, 1e-16), label=f"{lab}: RMS {np.sqrt(np.mean(e**2)):.2e}")

@@ -51,3 +51,70 @@ def free_masses():
         forces=lambda q, qd, t, p: jnp.concatenate([k * (q[:2] - q[2:]), k * (q[2:] - q[:2])]) + jnp.array([0, G, 0, 2 * G]),
         inputs=jnp.eye(4)[:, :2],
     )
+
+
+def smoothstep13_coefficients():
+    """Monomial coefficients c_0..c_13 of the degree-13 rest-to-rest polynomial s(tau): s(0) = 0,
+    s(1) = 1, derivatives 1..6 zero at both ends (C^6), the exact integers of the generalised
+    smoothstep c_{7+k} = (-1)^k C(6 + k, k) C(13, 6 - k), k = 0..6."""
+    import math
+
+    import numpy as np
+
+    c = np.zeros(14)
+    for k in range(7):
+        c[7 + k] = (-1) ** k * math.comb(6 + k, k) * math.comb(13, 6 - k)
+    return c
+
+
+def mass_chain(masses=(1.0, 2.0, 1.5), springs=(40.0, 60.0), amplitude=1.0, t0=1.0, T=3.0):
+    """Three masses on a line joined by springs k1 (1-2), k2 (2-3), force u on the LAST mass;
+    task: the FIRST mass follows y(t) = amplitude s((t - t0) / T) (degree-13 rest-to-rest on
+    [t0, t0 + T]), written in MONOMIAL form sum_k a_k t^k (large, cancelling coefficients).
+
+    Unconstrained (m = 0), linear, flat: relative degree 6.  Exact input by hand from the chain
+    equations m1 x1'' = k1 (x2 - x1), m2 x2'' = -k1 (x2 - x1) + k2 (x3 - x2), m3 x3'' = -k2 (x3 - x2) + u:
+
+        x2 = y + m1 y'' / k1,   x3 = x2 + (m1 y'' + m2 x2'') / k2,   u = m1 y'' + m2 x2'' + m3 x3'',
+
+    evaluated with numpy polynomials in tau = (t - t0) / T (no autodiff, no monomial round-off).
+
+    Returns:
+        (model, servo, exact) with exact(t) -> dict(q=(3,), qd=(3,), u=(1,)) (numpy).
+    """
+    import numpy as np
+    from numpy.polynomial import Polynomial
+
+    m1, m2, m3 = masses
+    k1, k2 = springs
+    c = smoothstep13_coefficients()
+    y_tau = amplitude * Polynomial(c)
+    a = np.asarray(y_tau(Polynomial([-t0 / T, 1.0 / T])).coef, dtype=float)  # powers of t
+    K = jnp.array([[k1, -k1, 0.0], [-k1, k1 + k2, -k2], [0.0, -k2, k2]])
+    model = jaxctc.Model(
+        mass=jnp.diag(jnp.array([m1, m2, m3])),
+        forces=lambda q, qd, t, p: K @ q,
+        inputs=jnp.array([[0.0], [0.0], [1.0]]),
+    )
+
+    def sigma(q, t, p):
+        terms = [p["a"][k] * t**k for k in range(p["a"].shape[0])]
+        return jnp.stack([q[0] - sum(terms[1:], terms[0])])
+
+    servo = jaxctc.ServoConstraint(sigma, {"a": jnp.asarray(a)})
+
+    def d(P, k):  # k-th time derivative of a polynomial in tau
+        return P.deriv(k) / T**k if k else P
+
+    x1 = y_tau
+    x2 = x1 + (m1 / k1) * d(x1, 2)
+    x3 = x2 + (m1 * d(x1, 2) + m2 * d(x2, 2)) / k2
+    u = m1 * d(x1, 2) + m2 * d(x2, 2) + m3 * d(x3, 2)
+
+    def exact(t):
+        tau = (np.asarray(t, dtype=float) - t0) / T
+        q = np.stack([x1(tau), x2(tau), x3(tau)], axis=-1)
+        qd = np.stack([d(x, 1)(tau) for x in (x1, x2, x3)], axis=-1)
+        return dict(q=q, qd=qd, u=np.asarray(u(tau))[..., None])
+
+    return model, servo, exact

@@ -153,6 +153,8 @@ def test_killed_and_resumed_equals_uninterrupted(setup, clean, tmp_path):
     with pytest.raises(Killed):
         run(setup, setup[3], checkpoint=ck, on_chunk=kill_after_3)
     assert sorted(f for f in os.listdir(ck) if f.startswith("chunk_")) == [f"chunk_{i:05d}.npz" for i in range(4)]
+    with np.load(ck / "chunk_00000.npz") as z:  # kept tasks under the keys of a result file
+        assert z["kept"].tolist() == KEEP and z["trajectory/q"].shape[0] == len(KEEP)
     ran = []
     resumed = run(setup, setup[3], checkpoint=ck, resume=True, on_chunk=lambda i, n: ran.append(i))
     assert ran == list(range(4, 13))
@@ -165,6 +167,10 @@ def test_killed_and_resumed_equals_uninterrupted(setup, clean, tmp_path):
     assert strip(a.meta) == strip(b.meta)
     with pytest.raises(ValueError, match="different evaluation"):
         run(setup, setup[3][:50], checkpoint=ck, resume=True)
+    with np.load(ck / "chunk_00000.npz") as z:  # a chunk without its kept trajectories (another version)
+        np.savez(ck / "chunk_00000.npz", **{k: z[k] for k in z.files if k != "kept"})
+    with pytest.raises(ValueError, match="do not hold the kept trajectories"):
+        run(setup, setup[3], checkpoint=ck, resume=True)
 
 
 def test_bad_arguments(setup):

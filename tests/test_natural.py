@@ -238,6 +238,24 @@ def test_params_are_differentiable_and_vmappable():
     np.testing.assert_allclose(jax.vmap(m00)(jnp.array([1.0, 2.0, 3.0])), [1.0, 2.0, 3.0])
 
 
+def test_centre_of_mass_and_damper_keys():
+    """A bar's centre-of-mass fraction is params["com_<bar>"] (also the default application point
+    of a thruster on it), a damper's coefficient params["c_<damper>"]; M follows com_ overrides."""
+    mech = Mechanism(g=0.0)
+    mech.point("A")
+    mech.point("B")
+    mech.bar("A", "B", mass=2.0, length=0.5, com=0.3, inertia=0.1, name="bar")
+    mech.damper("A", "B", c=1.5, name="d")
+    mech.thruster("bar", name="F")
+    p = mech.params
+    assert "c_bar" not in p and float(p["com_bar"]) == 0.3 and float(p["s_F"]) == 0.3 and float(p["c_d"]) == 1.5
+    model = mech.build(params={"com_bar": 0.6})
+    B = np.asarray(bar_mass_block(2.0, 0.5, 0.6, 0.1))
+    np.testing.assert_allclose(model.M(jnp.zeros(4)), np.kron(B, np.eye(2)), rtol=1e-14)
+    with pytest.raises(ValueError, match="Drawing: unknown point 'Z'; known points: \\['A', 'B'\\]"):
+        mech.drawing().position("Z", jnp.zeros(4), p)
+
+
 def test_builder_errors_are_clear():
     mech = Mechanism()
     mech.point("A", fixed=(0.0, 0.0))
@@ -248,6 +266,10 @@ def test_builder_errors_are_clear():
         mech.cable("Q", "B")
     with pytest.raises(ValueError, match="bar 'AB' must have positive length, got length 0"):
         mech.bar("A", "B", 1.0, 0.0, name="AB")
+    with pytest.raises(ValueError, match="distance 'AB' must have positive length, got length -1"):
+        mech.distance("A", "B", -1.0, name="AB")
+    with pytest.raises(ValueError, match="direction of 'F' must be non-zero"):
+        mech.thruster("B", (0.0, 0.0), name="F")
     with pytest.raises(ValueError, match="point 'A' is fixed"):
         mech.point_mass("A", 1.0)
     with pytest.raises(ValueError, match="duplicate name 'B'"):

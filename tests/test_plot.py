@@ -167,3 +167,13 @@ def test_plot_tuning(tmp_path):
     fig = plot.plot_tuning(R())
     assert fig.axes[0].get_yscale() == "log"
     _check_saves(fig, tmp_path, "tuning")
+
+
+def test_public_figure(tmp_path):
+    """`plot.figure`: an empty Figure with an Agg canvas, no pyplot figure manager (the helper the
+    notebooks use for their own plots)."""
+    fig = plot.figure((3.0, 2.0), dpi=50)
+    assert tuple(fig.get_size_inches()) == (3.0, 2.0) and fig.dpi == 50
+    assert type(fig.canvas).__name__ == "FigureCanvasAgg" and fig.canvas.manager is None
+    fig.subplots().plot([0, 1], [1, 0])
+    _check_saves(fig, tmp_path, "figure")

@@ -80,8 +80,8 @@ def test_time_grid_errors(crane):
 def test_float32_warning(crane):
     ts = jnp.linspace(0, 0.02, 3)
     with pytest.warns(RuntimeWarning, match="float32 data.*float32 gives wrong inputs.*converted to float64"):
-        tr = jaxctc.inverse_dynamics(
-            crane.model, crane.servo, ts, crane.q0.astype(jnp.float32), crane.qd0.astype(jnp.float32)
+        tr = jaxctc.inverse_dynamics(  # 3 samples: too few for the accuracy monitor, hence throw=False
+            crane.model, crane.servo, ts, crane.q0.astype(jnp.float32), crane.qd0.astype(jnp.float32), throw=False
         )
     assert tr.u.dtype == jnp.float64
 

@@ -1,8 +1,13 @@
 """Gradient tuning (jaxctc.tune): FD-checked gradients through the closed loop (both controllers,
-incl. DiscretizationCTC's Newton solves by implicit differentiation), positivity, masking,
-checkpointed memory, and tuning problem 2's validation factor."""
+incl. DiscretizationCTC's Newton solves by implicit differentiation), positivity, masking, one
+gradient evaluation per step, TaskSet-only tasks, float32, checkpointed memory, the command line
+and tuning problem 2's validation factor."""
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -11,10 +16,8 @@ import optax
 import pytest
 
 import jaxctc
-from jaxctc import models
-import importlib
-
-T = importlib.import_module("jaxctc._tune")  # the module (jaxctc.tune is the function)
+from jaxctc import _tune as T  # the module (jaxctc.tune is the function)
+from jaxctc import constraint_drift_loss, input_rate_loss, models, tracking_loss, weighted
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +34,7 @@ def _tasks(ex, n, speed=0.05, seed=0):
         qd0.append(np.asarray(ps.qd))
     pp = {k: jnp.stack([v * (1.0 + 0.05 * i) if k.startswith(("m_", "J_")) else v for i in range(n)])
           for k, v in ex.model.params.items()}
-    return dict(q0=q0, qd0=np.stack(qd0), plant_params=pp)
+    return jaxctc.TaskSet(jnp.asarray(q0), jnp.asarray(np.stack(qd0)), plant_params=pp)
 
 
 # (controller, tuned names, gradient mode): the FD test checks reverse mode on LagrangeCTC and
@@ -55,7 +58,7 @@ def test_gradient_matches_finite_differences(crane, name):
     ts = jnp.arange(0.0, 0.12 + 1e-9, 0.02)
     gmap, theta0, vg, bl, data = T.tuning_objective(
         jaxctc.Plant(crane.model), make(crane), _tasks(crane, 2, speed=0.5), ts, params_to_tune=names,
-        loss=T.weighted((1e4, T.tracking_loss), (1e10, T.constraint_drift_loss), (1e-4, T.input_rate_loss)),
+        loss=weighted((1e4, tracking_loss), (1e10, constraint_drift_loss), (1e-4, input_rate_loss)),
         gradient=mode)
     vg = jax.jit(vg)
     mean, grad, _, ok = vg(theta0, data)
@@ -80,7 +83,7 @@ def test_forward_and_reverse_mode_agree(crane):
     for mode in ("forward", "reverse"):
         _, theta0, vg, _, data = T.tuning_objective(
             jaxctc.Plant(crane.model), make(crane), _tasks(crane, 2, speed=0.5), ts, params_to_tune=names,
-            loss=T.weighted((1e4, T.tracking_loss), (1e10, T.constraint_drift_loss)), gradient=mode)
+            loss=weighted((1e4, tracking_loss), (1e10, constraint_drift_loss)), gradient=mode)
         out[mode] = jax.jit(vg)(theta0, data)
     (mf, gf, vf, okf), (mr, gr, vr, okr) = out["forward"], out["reverse"]
     assert bool(np.all(okf)) and bool(np.all(okr))
@@ -117,17 +120,94 @@ def test_positive_parametrisation():
 def test_masking_one_nonfinite_task(crane):
     """One task with a NaN initial velocity: masked (count 1), the update stays finite."""
     tasks = _tasks(crane, 3)
-    tasks["qd0"] = tasks["qd0"].copy()
-    tasks["qd0"][1, 0] = np.nan
+    tasks = tasks.replace(qd0=tasks.qd0.at[1, 0].set(np.nan))
     ts = jnp.arange(0.0, 0.05 + 1e-9, 0.01)
     res = T.tune(jaxctc.Plant(crane.model), jaxctc.LagrangeCTC(crane.model, crane.servo), tasks, ts,
                  params_to_tune=("controller.k_alpha", "controller.k_beta"),
-                 loss=T.weighted((1e4, T.tracking_loss)), optimizer=optax.adam(0.1), steps=2)
+                 loss=weighted((1e4, tracking_loss)), optimizer=optax.adam(0.1), steps=2)
     assert res.masked.tolist() == [1, 1]
     assert np.all(np.isfinite(res.loss_history)) and np.isfinite(res.final_loss)
     for k, v in res.gains.items():
         assert np.all(np.isfinite(v)) and np.all(v > 0)
         assert not np.allclose(v, res.initial_gains[k])  # the good tasks still moved the gains
+
+
+def test_one_gradient_evaluation_per_step(crane):
+    """tune(steps=K) evaluates the loss and gradient exactly K times; the validation losses (at
+    steps 0, 1, ..., K) and the final train loss are forward passes only (`evaluation_counts`).
+    With the train set as validation set, the forward pass at step k equals the step's own loss
+    value and the last one is `final_loss`: the loss at the final gains."""
+    tasks = _tasks(crane, 2)
+    ts = jnp.arange(0.0, 0.04 + 1e-9, 0.01)
+    before = T.evaluation_counts()
+    res = jaxctc.tune(jaxctc.Plant(crane.model), jaxctc.LagrangeCTC(crane.model, crane.servo), tasks, ts,
+                      params_to_tune=("controller.k_beta",), loss=weighted((1e4, tracking_loss)),
+                      optimizer=optax.adam(0.1), steps=3, val_tasks=tasks, val_every=1)
+    after = T.evaluation_counts()
+    assert after["value_and_grad"] - before["value_and_grad"] == 3
+    assert after["forward"] - before["forward"] == 4 + 1  # validation at steps 0..3, final train loss
+    assert res.val_steps.tolist() == [0, 1, 2, 3] and res.loss_history.shape == (3,)
+    np.testing.assert_allclose(res.val_history[:3], res.loss_history, rtol=1e-12)
+    assert res.final_loss == res.val_history[-1] and res.final_loss < res.loss_history[0]
+    assert res.theta["controller.k_beta"].dtype == jnp.result_type(float)
+
+
+def test_tasks_must_be_a_taskset(crane):
+    """Dicts are not task sets: a TypeError that names the argument and says to build a TaskSet."""
+    plant, ctrl = jaxctc.Plant(crane.model), jaxctc.LagrangeCTC(crane.model, crane.servo)
+    ts = jnp.arange(0.0, 0.02 + 1e-9, 0.01)
+    good = _tasks(crane, 1)
+    as_dict = dict(q0=good.q0, qd0=good.qd0)
+    for kwargs, name in ((dict(train_tasks=as_dict), "train_tasks"),
+                         (dict(train_tasks=good, val_tasks=as_dict), "val_tasks")):
+        with pytest.raises(TypeError, match=f"'{name}' must be a jaxctc.TaskSet.*build one"):
+            jaxctc.tune(plant, ctrl, ts=ts, params_to_tune=("controller.k_beta",), steps=1, **kwargs)
+    with pytest.raises(TypeError, match="'tasks' must be a jaxctc.TaskSet"):
+        T.tuning_objective(plant, ctrl, as_dict, ts, params_to_tune=("controller.k_beta",))
+
+
+_FLOAT32_SCRIPT = """
+import json, warnings
+import jax.numpy as jnp, optax, jaxctc
+from jaxctc import models
+with warnings.catch_warnings(record=True) as caught:  # jax warns on every float64 request under float32
+    warnings.simplefilter("always")
+    ex = models.get("crane")
+    tasks = jaxctc.TaskSet.from_example(ex, 1)
+    res = jaxctc.tune(jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, ex.servo), tasks, jnp.arange(3) * 0.01,
+                      params_to_tune=("controller.k_beta",), steps=1, val_tasks=tasks, optimizer=optax.adam(0.1))
+print(json.dumps(dict(x64=jaxctc.X64, theta=str(res.theta["controller.k_beta"].dtype),
+                      gain=str(res.gains["controller.k_beta"].dtype), final=res.final_loss,
+                      float64=[f"{w.filename}:{w.lineno}" for w in caught if "float64" in str(w.message)])))
+"""
+
+
+@pytest.mark.slow
+def test_float32_when_x64_is_disabled():
+    """With JAXCTC_DISABLE_X64=1 tune works in float32: nothing in it asks for float64."""
+    env = dict(os.environ, JAXCTC_DISABLE_X64="1", JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", _FLOAT32_SCRIPT], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["x64"] is False and out["theta"] == "float32" and out["gain"] == "float32"
+    assert out["float64"] == [], out["float64"]
+    assert np.isfinite(out["final"])
+
+
+@pytest.mark.slow
+def test_cli_tune(tmp_path):
+    """``jaxctc tune`` (in process): gains, history and the loss plot are written."""
+    from jaxctc._cli import main
+
+    out = tmp_path / "tune"
+    assert main(["tune", "--tasks", "1", "--steps", "2", "--t-final", "0.05", "--out", str(out)]) == 0
+    gains = json.loads((out / "gains.json").read_text())
+    assert set(gains["gains"]) == {"controller.k_alpha", "controller.k_beta"}
+    hist = json.loads((out / "history.json").read_text())
+    assert len(hist["loss_history"]) == 2 and hist["val_steps"] == [0, 1, 2]
+    assert (out / "history.csv").read_text().count("\n") == 3
+    assert (out / "loss.png").stat().st_size > 1000
 
 
 @pytest.mark.slow
@@ -140,7 +220,7 @@ def test_checkpoint_bounds_gradient_memory(crane):
         def f(kb, q0, qd0, ck=ck):
             c = dataclasses.replace(ctrl, k_beta=kb)
             r = jaxctc.closed_loop(crane.model, c, q0, qd0, ts, checkpoint=ck)
-            return T.tracking_loss(r)
+            return tracking_loss(r)
 
         mem = jax.jit(jax.grad(f)).lower(100.0, crane.q0, crane.qd0).compile().memory_analysis()
         out[ck] = mem.temp_size_in_bytes
@@ -151,7 +231,7 @@ def test_checkpoint_bounds_gradient_memory(crane):
 
 @pytest.fixture(scope="module")
 def servo_result():
-    prob = T.crane_servo_problem(n_train=3, n_val=3, t_final=0.6, param_spread=0.1)
+    prob = models.crane_servo_problem(n_train=3, n_val=3, t_final=0.6, param_spread=0.1)
     return prob.run(steps=10, optimizer=optax.adam(0.25))
 
 

@@ -8,6 +8,9 @@
 Each model lives in a module of the same name (``jaxctc.models.crane``) holding a function of
 the same name (``jaxctc.models.crane.crane(**overrides)``) whose docstring is the model's figure:
 coordinates, constraints, inputs, parameter values and where they come from.
+
+Shipped gain-tuning problems on these models (`jaxctc.tune`): `baumgarte_problem`,
+`servo_problem`, `crane_servo_problem`, each a `TuningProblem` (``problem.run(steps=...)``).
 """
 
 from __future__ import annotations
@@ -16,8 +19,10 @@ from typing import Callable
 
 from ._base import Example, circle_intersection, rest_to_rest, smoothstep9
 from . import cartpole, crane, fivebar, planar_arm, trolley_crane
+from ._tuning import TuningProblem, baumgarte_problem, crane_servo_problem, servo_problem
 
-__all__ = ["Example", "available", "get", "rest_to_rest", "smoothstep9", "circle_intersection"]
+__all__ = ["Example", "available", "get", "rest_to_rest", "smoothstep9", "circle_intersection",
+           "TuningProblem", "baumgarte_problem", "servo_problem", "crane_servo_problem"]
 
 _REGISTRY: dict[str, Callable[..., Example]] = {
     "cartpole": cartpole.cartpole,

@@ -1,0 +1,764 @@
+"""Derivative arrays: inverse dynamics and computed torque control from EXACT time derivatives of
+the task, the constraints and the dynamics (docs/theory.md, section 4D (derivative arrays)).
+
+Direct discretization differentiates the sampled task r times numerically (r the relative
+degree), so its round-off grows like 2^r / h^r.  Here every derivative comes from Taylor-mode
+autodiff (`_taylor.taylor_derivatives`) and the equations are solved pointwise, independent of h.
+
+The derivative array of order r at time t has the unknowns z = (q^(0..r), lam^(0..r-2),
+u^(0..r-2)) (derivatives at t) and the equations
+
+    sigma^(j)(t) = 0, j = 0..r     (3.3)      phi^(j)(t) = 0, j = 0..r     (3.2)
+    g^(j)(t) = 0, j = 0..r-2,  g = M(q) q'' + C(q, q', t) + phi_q(q, t)^T lam - H(q) u   (3.1)
+
+It is underdetermined: 2 (n - m - l) more unknowns than equations (the top coefficients of u
+that reach no equation, and, for tasks with internal dynamics, directions of (q, q')).  It is
+solved by minimum-norm Gauss-Newton on the equilibrated Jacobian (`_solve`): from a predictor
+(the Taylor shift of the previous solution) this is a projection onto the solution manifold that
+keeps the free directions at their predicted values.  Implicit derivatives (`_solve_jvp`) use
+the same convention: tangent = min-norm solution of the linearised equations + the predictor's
+tangent projected onto the null space (free directions held at the prediction).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import warnings
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._model import Model, ServoConstraint
+from ._newton import equilibrate
+from ._status import Status
+from ._taylor import taylor_derivatives, taylor_shift, time_series
+
+__all__ = [
+    "TaskStructure",
+    "task_structure",
+    "relative_degree",
+    "derivative_array_inverse_dynamics",
+    "DerivativeArrayCTC",
+    "DerivativeArrayState",
+    "RELATIVE_DEGREE_RTOL",
+    "NULL_RCOND",
+    "DETERMINED_TOL",
+]
+
+Array = jax.Array
+
+#: sigma_i^(j) "depends on u^(0)" when |d sigma_i^(j) / du0| > this x its path magnitude
+#: sum_k |d sigma_i^(j) / dq^(k)| |dq^(k) / du0| (the size of the terms whose sum it is: exact
+#: cancellation in autodiff leaves ~1e-16 of it).
+RELATIVE_DEGREE_RTOL = 1e-9
+#: singular values of the equilibrated Jacobian below this x the largest span its null space.
+NULL_RCOND = 1e-8
+#: u^(0) is "not determined" (status SINGULAR) when the u^(0) block of an orthonormal basis of the
+#: (scaled) null space with (q, q') fixed has a Frobenius norm above this.
+DETERMINED_TOL = 1e-6
+_STEP_RCOND = 1e-10  # truncation of the min-norm (pseudo-inverse) Gauss-Newton step
+_XTOL = 1e-13
+
+
+# ------------------------------------------------------------------------------------------------
+# Series of phi, sigma and the dynamics residual (all orders from one Taylor pass each)
+
+
+def _phi_series(model, Q, t, K, mode):
+    y, ys = taylor_derivatives(model.phi, (Q[0], t), (list(Q[1 : K + 1]), time_series(t, K)), mode=mode)
+    return jnp.stack([y] + ys)  # (K + 1, m)
+
+
+def _sigma_series(servo, Q, t, K, mode):
+    y, ys = taylor_derivatives(servo, (Q[0], t), (list(Q[1 : K + 1]), time_series(t, K)), mode=mode)
+    return jnp.stack([y] + ys)  # (K + 1, l)
+
+
+def _dyn_series(model, Q, Lam, U, t, J, mode):
+    """[g^(0), ..., g^(J)] (J + 1, n) of the residual of (3.1); needs Q[0..J+2], Lam[0..J], U[0..J]."""
+    with_lam = len(Lam) > 0 and Lam[0].shape[0] > 0
+
+    def g(q, qd, qdd, u, t, *lam):
+        f = model.M(q) @ qdd + model.C(q, qd, t) - model.H(q) @ u
+        if with_lam:  # phi_q^T lam as one vector-Jacobian product
+            f = f + jax.vjp(lambda q_: model.phi(q_, t), q)[1](lam[0])[0]
+        return f
+
+    prim = (Q[0], Q[1], Q[2], U[0], t) + ((Lam[0],) if with_lam else ())
+    ser = (Q[1 : J + 1], Q[2 : J + 2], Q[3 : J + 3], U[1 : J + 1], time_series(t, J))
+    ser = ser + ((Lam[1 : J + 1],) if with_lam else ())
+    y, ys = taylor_derivatives(g, prim, [list(s) for s in ser], mode=mode)
+    return jnp.stack([y] + ys)
+
+
+class _Layout(NamedTuple):
+    """Sizes and the flat layout of the unknowns: Q = q^(q0..r) (or q^(2..r) when `fixed`, the
+    controller's array with the measured (q, q')), Lam = lam^(0..r-2), U = u^(0..r-2)."""
+
+    n: int
+    m: int
+    l: int
+    r: int
+    fixed: bool = False
+
+    @property
+    def nq(self):
+        return self.r - 1 if self.fixed else self.r + 1
+
+    def split(self, z):
+        n, m, l, c = self.n, self.m, self.l, self.r - 1
+        a, b = self.nq * n, self.nq * n + c * m
+        return z[:a].reshape(self.nq, n), z[a:b].reshape(c, m), z[b:].reshape(c, l)
+
+    def join(self, Q, Lam, U):
+        return jnp.concatenate([jnp.ravel(Q), jnp.ravel(Lam), jnp.ravel(U)])
+
+    def shift(self, z, h):
+        return self.join(*(taylor_shift(x, h) for x in self.split(z)))
+
+    @property
+    def u_cols(self):
+        s = self.nq * self.n + (self.r - 1) * self.m
+        return (s, s + self.l)
+
+    @property
+    def state_cols(self):  # columns of (q, q') among the unknowns (none for the controller)
+        return None if self.fixed else (0, 2 * self.n)
+
+
+def _array_residual(lay: _Layout, mode: str):
+    """z -> [sigma^(0..r); phi^(0..r); g^(0..r-2)] of the inverse-dynamics array; args = (model,
+    servo, t)."""
+
+    def F(z, args):
+        model, servo, t = args
+        Q, Lam, U = lay.split(z)
+        parts = [_sigma_series(servo, Q, t, lay.r, mode).ravel()]
+        if lay.m:
+            parts.append(_phi_series(model, Q, t, lay.r, mode).ravel())
+        parts.append(_dyn_series(model, Q, Lam, U, t, lay.r - 2, mode).ravel())
+        return jnp.concatenate(parts)
+
+    return F
+
+
+# ------------------------------------------------------------------------------------------------
+# Minimum-norm Gauss-Newton with frozen equilibration, status, and implicit derivatives
+
+
+class _Opts(NamedTuple):
+    tol: float
+    max_iter: int
+    u_cols: tuple
+    state_cols: Optional[tuple]
+
+
+class _Solution(NamedTuple):
+    z: Array
+    status: Array
+    iterations: Array
+    residual: Array
+    cond: Array
+    undetermined: Array
+    internal: Array
+
+
+def _svd(Js):
+    """Full SVD (U, s, Vt) of a scaled Jacobian (non-finite entries zeroed), the singular values
+    padded with zeros to one per column."""
+    Js = jnp.where(jnp.isfinite(Js), Js, 0.0)
+    U, s, Vt = jnp.linalg.svd(Js, full_matrices=True)
+    k = Js.shape[1]
+    return U, jnp.concatenate([s, jnp.zeros(max(0, k - s.shape[0]), s.dtype)])[:k], Vt
+
+
+def _null_mask(s):
+    return s <= NULL_RCOND * jnp.maximum(s[0], jnp.finfo(s.dtype).tiny)
+
+
+def _diagnostics(Js, opts: _Opts, svd=None):
+    """(cond, undetermined, internal) of a scaled Jacobian Js: the condition number over its
+    numerical rank; the Frobenius norm of the u^(0) block of an orthonormal basis of the null
+    space with (q, q') fixed (0 when u^(0) is determined); and the dimension of the null space's
+    projection on (q, q') (free directions of the state = null(Js) - null(Js without (q, q')))."""
+    _, s, Vt = _svd(Js) if svd is None else svd
+    null = _null_mask(s)
+    cond = s[0] / jnp.min(jnp.where(null, jnp.inf, s))
+    k = Js.shape[1]
+    if opts.state_cols is None:
+        rest, Vr, null_r = np.arange(k), Vt, null
+    else:
+        a, b = opts.state_cols
+        rest = np.concatenate([np.arange(0, a), np.arange(b, k)])
+        _, sr, Vr = _svd(Js[:, rest])
+        null_r = _null_mask(sr)
+    u_idx = np.searchsorted(rest, np.arange(*opts.u_cols))
+    und = jnp.sqrt(jnp.sum(jnp.where(null_r[:, None], Vr[:, u_idx] ** 2, 0.0)))
+    return cond, und, jnp.sum(null) - jnp.sum(null_r)
+
+
+def _value_and_jac(f):
+    def both(z):
+        y = f(z)
+        return y, y
+
+    def fj(z):
+        J, y = jax.jacfwd(both, has_aux=True)(z)
+        return y, J
+
+    return fj
+
+
+def _pinv_apply(U, s, Vt, b):
+    """Min-norm least-squares solution V S^+ U^T b from the SVD of Js (truncated at _STEP_RCOND)."""
+    mn = min(U.shape[0], Vt.shape[0])
+    keep = s > _STEP_RCOND * s[0]
+    sinv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)[:mn]
+    return Vt[:mn].T @ (sinv * (U.T @ b)[:mn]), keep
+
+
+def _solve_impl(F, args, z0, opts: _Opts):
+    """Min-norm Gauss-Newton.  One residual-and-Jacobian evaluation per loop pass (traced once):
+    evaluate at z, freeze the equilibration at the first pass, stop when the scaled residual is
+    <= tol and the last step reached round-off (tiny, or no longer shrinking), else step."""
+    fj = _value_and_jac(lambda z: F(z, args))
+    p = jax.eval_shape(lambda z: F(z, args), z0).shape[0]
+    k = z0.shape[0]
+    dt = z0.dtype
+
+    def body(st):
+        z, r, c, it, _, prev, prev2 = st[:7]
+        Fz, J = fj(z)
+        J = jnp.where(jnp.isfinite(J), J, 0.0)
+        r0, c0 = equilibrate(J)
+        r, c = jnp.where(it == 0, r0, r), jnp.where(it == 0, c0, c)
+        Js = r[:, None] * J * c[None, :]
+        U, s, Vt = _svd(Js)
+        res = jnp.max(jnp.abs(r * Fz))
+        bad = ~(jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz)))
+        polished = (prev <= _XTOL * (1.0 + jnp.max(jnp.abs(z / c)))) | (prev > 0.5 * prev2)
+        done = bad | ((res <= opts.tol) & polished) | (it >= opts.max_iter)
+        dy = _pinv_apply(U, s, Vt, -r * Fz)[0]
+        step = jnp.max(jnp.abs(dy))
+        return (jnp.where(done, z, z + c * dy), r, c, it + jnp.where(done, 0, 1), done, jnp.where(done, prev, step),
+                jnp.where(done, prev2, prev), Fz, Js, U, s, Vt)
+
+    one = jnp.ones((), dt)
+    init = (z0, jnp.ones(p, dt), jnp.ones(k, dt), jnp.asarray(0), jnp.asarray(False), jnp.inf * one, jnp.inf * one,
+            jnp.zeros(p, dt), jnp.zeros((p, k), dt), jnp.zeros((p, p), dt), jnp.zeros(k, dt), jnp.zeros((k, k), dt))
+    z, r, c, it, _, _, _, Fz, Js, U, s, Vt = jax.lax.while_loop(lambda st: ~st[4], body, init)
+    resid = jnp.max(jnp.abs(r * Fz))
+    cond, und, internal = _diagnostics(Js, opts, (U, s, Vt))
+    finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz))
+    status = jnp.where(
+        ~finite,
+        Status.NONFINITE,
+        jnp.where(und > DETERMINED_TOL, Status.SINGULAR, jnp.where(resid <= opts.tol, Status.SUCCESS, Status.NOT_CONVERGED)),
+    )
+    info = jnp.stack([status.astype(dt), it.astype(dt), resid, cond, und, internal.astype(dt)])
+    return z, info, r, c
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 3))
+def _solve_cj(F, args, z0, opts):
+    return _solve_impl(F, args, z0, opts)
+
+
+@_solve_cj.defjvp
+def _solve_jvp(F, opts, primals, tangents):
+    """Implicit tangent at the root z: dz = c (Js^+ (-r dF) + (I - Js^+ Js) dz0 / c), Js the
+    equilibrated Jacobian at z, dF the tangent of F in the arguments: the min-norm solution of the
+    linearised equations plus the predictor's tangent projected onto the null space (the free
+    directions are held at their predicted values; for a flat task they do not reach u^(0))."""
+    args, z0 = primals
+    dargs, dz0 = tangents
+    z, info, r, c = _solve_cj(F, args, z0, opts)
+    Js = r[:, None] * jax.jacfwd(lambda z_: F(z_, args))(z) * c[None, :]
+    U, s, Vt = _svd(Js)
+    dF = jax.jvp(lambda a: F(z, a), (args,), (dargs,))[1]
+    y1, keep = _pinv_apply(U, s, Vt, -r * dF)
+    w = dz0 / c
+    y2 = w - Vt.T @ jnp.where(keep, Vt @ w, 0.0)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, (info, r, c))
+    return (z, info, r, c), (c * (y1 + y2),) + zeros
+
+
+def _solve(F, args, z0, opts: _Opts) -> _Solution:
+    z, info, _, _ = _solve_cj(F, args, z0, opts)
+    info = jax.lax.stop_gradient(info)
+    return _Solution(z, info[0].astype(jnp.int32), info[1].astype(jnp.int32), info[2], info[3], info[4],
+                     info[5].astype(jnp.int32))
+
+
+# ------------------------------------------------------------------------------------------------
+# Constrained motion series, relative degree and task structure
+
+
+def _static_guess(model, q, qd, t):
+    """Least-squares (lam, u) of [phi_q^T, -H] [lam; u] = -C (q'' = 0): the first guess."""
+    A = jax.jacfwd(model.phi)(q, t).reshape(-1, q.shape[0])
+    y = jnp.linalg.lstsq(jnp.concatenate([A.T, -model.H(q)], axis=1), -model.C(q, qd, t))[0]
+    return y[: A.shape[0]], y[A.shape[0] :]
+
+
+def _state_series(model, q, qd, t, U, K, mode):
+    """q^(0..K+2), lam^(0..K) of the constrained motion (3.1) with the exact (unstabilised)
+    acceleration-level constraints phi^(j+2) = 0 for inputs with derivatives U[0..K].  The j-th
+    derivative of (3.1) and phi^(j+2) are affine in their top coefficients (q^(j+2), lam^(j)) with
+    the hyper-matrix [[M, A^T], [A, 0]] of q, so each order costs one Taylor pass and one solve."""
+    n = q.shape[0]
+    A = jax.jacfwd(model.phi)(q, t).reshape(-1, n)
+    m = A.shape[0]
+    KKT = jnp.block([[model.M(q), A.T], [A, jnp.zeros((m, m), q.dtype)]])
+    lu = jax.scipy.linalg.lu_factor(KKT)
+    Q, Lam = [q, qd], []
+    for j in range(K + 1):
+        Qz, Lz = Q + [jnp.zeros_like(q)], Lam + [jnp.zeros((m,), q.dtype)]
+        rhs = [_dyn_series(model, Qz, Lz, U, t, j, mode)[j]]
+        if m:
+            rhs.append(_phi_series(model, Qz, t, j + 2, mode)[j + 2])
+        x = jax.scipy.linalg.lu_solve(lu, -jnp.concatenate(rhs))
+        Q.append(x[:n])
+        Lam.append(x[n:])
+    return Q, Lam
+
+
+def _cold_guess(model, q, qd, t, lay: _Layout, mode):
+    """Guess for the array at (q, qd, t): the motion under the static inputs held constant."""
+    lam0, u0 = _static_guess(model, q, qd, t)
+    U = [u0] + [jnp.zeros_like(u0)] * (lay.r - 2)
+    Q, Lam = _state_series(model, q, qd, t, U, lay.r - 2, mode)
+    Qs = jnp.stack(Q[2:] if lay.fixed else Q)
+    return lay.join(Qs, jnp.stack(Lam).reshape(lay.r - 1, lay.m), jnp.stack(U))
+
+
+@functools.partial(jax.jit, static_argnames=("K", "mode"))
+def _input_sensitivity(model, servo, q, qd, t, u0, K, mode):
+    """d sigma^(j) / du0 (K+1, l, l) along the constrained motion, and its path magnitudes."""
+    l = u0.shape[0]
+
+    def states(u0):
+        return jnp.stack(_state_series(model, q, qd, t, [u0] + [jnp.zeros_like(u0)] * (K - 2), K - 2, mode)[0])
+
+    Qs, dQ = states(u0), jax.jacfwd(states)(u0)  # (K+1, n), (K+1, n, l)
+    dS = jax.jacfwd(lambda Qs: _sigma_series(servo, list(Qs), t, K, mode))(Qs)  # (K+1, l, K+1, n)
+    D = jnp.einsum("jikn,knl->jil", dS, dQ)
+    scale = jnp.einsum("jik,k->ji", jnp.linalg.norm(dS, axis=3), jnp.linalg.norm(dQ.reshape(K + 1, -1), axis=1))
+    return D.reshape(K + 1, -1, l), scale
+
+
+def _concrete(*xs):
+    return all(not isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
+
+
+def _prepare(q, qd, t):
+    q = jnp.asarray(q)
+    q = q if jnp.issubdtype(q.dtype, jnp.floating) else q.astype(float)
+    return q, jnp.asarray(qd, q.dtype), jnp.asarray(t, q.dtype)
+
+
+def _sensitivities(model, servo, q, qd, t, max_order, u, mode):
+    q, qd, t = _prepare(q, qd, t)
+    if not _concrete(q, qd, t, u):
+        raise ValueError("relative_degree / task_structure need concrete (not traced) q, qd, t")
+    u0 = _static_guess(model, q, qd, t)[1] if u is None else jnp.asarray(u, q.dtype)
+    # orders 4, 6, 8, ...: the low orders do not depend on the truncation, so stop at the first
+    # truncation that shows every output its input (compile time grows quickly with the order)
+    mo = int(max_order)
+    for K in sorted({min(k, mo) for k in (*range(4, mo + 2, 2), mo)}):
+        D, scale = (np.asarray(x) for x in _input_sensitivity(model, servo, q, qd, t, u0, K=K, mode=mode))
+        if np.all(_first_appearance(D, scale) >= 0):
+            break
+    return D, scale
+
+
+def _first_appearance(D, scale):
+    mag = np.linalg.norm(D, axis=2)  # (K+1, l)
+    hit = (mag > RELATIVE_DEGREE_RTOL * scale) & (scale > 0)
+    return np.array([int(np.argmax(hit[:, i])) if hit[:, i].any() else -1 for i in range(D.shape[1])])
+
+
+def relative_degree(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_order: int = 8, u=None,
+                    mode: str = "jet") -> np.ndarray:
+    """Relative degree of each servo-constraint by autodiff (docs/theory.md, section 4D; (3.1)-(3.3)).
+
+    For each sigma_i, the smallest j such that sigma_i^(j), computed along the constrained motion
+    (q'' and lam from the hyper-matrix [[M, phi_q^T], [phi_q, 0]] with the exact, unstabilised
+    acceleration-level constraints), depends on u^(0): the Taylor series of the motion comes from
+    `_state_series` with u(s) = u0 + 0 s + ..., the dependence from `jax.jacfwd` in u0.  "Depends"
+    means |d sigma_i^(j)/du0| > RELATIVE_DEGREE_RTOL (1e-9) x sum_k |d sigma_i^(j)/dq^(k)|
+    |dq^(k)/du0| (chain-rule path magnitude: an exact cancellation leaves ~1e-16 of it, a
+    physical coupling does not).  This is the first appearance per output, a property of the
+    state: e.g. the trolley crane's load x_p has relative degree 4 with the cable vertical (the
+    default start) but 2 with the cable inclined (then the decoupling matrix is singular; see
+    `task_structure`).
+
+    Arguments:
+        model, servo: the `Model` (3.1)-(3.2) and the task (3.3); q, qd, t: a concrete state.
+        max_order: highest derivative examined.
+        u: the inputs at which the coupling is evaluated (default: the least-squares static
+            inputs; the coupling can vanish at u = 0, e.g. a force acting through a tension).
+        mode: "jet" or "jvp" (see `taylor_derivatives`).
+
+    Returns:
+        (l,) int array; -1 for an output that no input reaches up to max_order.
+    """
+    return _first_appearance(*_sensitivities(model, servo, q, qd, t, max_order, u, mode))
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskStructure:
+    """Structure of a task at one state (`task_structure`; docs/theory.md, section 4D).
+
+    Fields:
+        relative_degree: first-appearance relative degree per output (`relative_degree`).
+        decoupling_rank: rank of the decoupling matrix (rows d sigma_i^(r_i) / du0, scaled).
+        regular: decoupling_rank == l: the relative-degree vector is well defined.
+        order: the smallest r for which the derivative array determines u^(0) from (q, q') (the
+            null-space test of `_diagnostics`); = max r_i when regular.
+        internal_dimension: dimension of the free (q, q') directions of the order-`order` array
+            (internal / zero dynamics); = 2 (n - m) - sum r_i when regular.
+        realisation: "orthogonal" (all r_i = 2 and regular: acceleration-level CTC applies),
+            "tangential" (all r_i > 2), else "mixed".
+        dims: (n, m, l).
+    """
+
+    relative_degree: tuple
+    decoupling_rank: int
+    regular: bool
+    order: int
+    internal_dimension: int
+    realisation: str
+    dims: tuple
+
+    def __str__(self):
+        n, m, l = self.dims
+        return (
+            f"TaskStructure(n={n}, m={m}, l={l}): relative degrees {self.relative_degree} "
+            f"({'regular' if self.regular else f'decoupling matrix singular, rank {self.decoupling_rank} of {l}'}), "
+            f"{self.realisation} realisation, derivative-array order {self.order}, "
+            f"internal dimension {self.internal_dimension}"
+        )
+
+
+@functools.partial(jax.jit, static_argnames=("lay", "mode"))
+def _array_diagnostics(model, servo, q, qd, t, lay, mode):
+    z = _cold_guess(model, q, qd, t, lay, mode)
+    F = _array_residual(lay, mode)
+    J = jax.jacfwd(lambda z: F(z, (model, servo, t)))(z)
+    r, c = equilibrate(J)
+    return _diagnostics(r[:, None] * J * c[None, :], _Opts(0.0, 0, lay.u_cols, lay.state_cols))
+
+
+def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_order: int = 8,
+                   mode: str = "jet") -> TaskStructure:
+    """Relative degrees, decoupling, derivative-array order and internal dimension at a state
+    (eager, concrete values; docs/theory.md, section 4D; (3.1)-(3.3)).
+
+    Raises:
+        ValueError naming the servo-constraint that no input reaches up to `max_order`, or when
+        no array of order <= max_order determines u^(0).
+    """
+    q, qd, t = _prepare(q, qd, t)
+    D, scale = _sensitivities(model, servo, q, qd, t, max_order, None, mode)
+    rd = _first_appearance(D, scale)
+    if np.any(rd < 0):
+        bad = [int(i) for i in np.flatnonzero(rd < 0)]
+        raise ValueError(f"task_structure: servo-constraint(s) {bad} see no input up to order {max_order}")
+    l = rd.shape[0]
+    Dm = np.stack([D[rd[i], i] / scale[rd[i], i] for i in range(l)])
+    sv = np.linalg.svd(Dm, compute_uv=False)
+    rank = int(np.sum(sv > RELATIVE_DEGREE_RTOL * max(sv[0], 1e-300)))
+    dims = model.dims(q)
+    for r in range(max(2, int(rd.max())), max_order + 1):
+        lay = _Layout(dims.n, dims.m, dims.l, r)
+        _, und, internal = _array_diagnostics(model, servo, q, qd, t, lay, mode)
+        if float(und) <= DETERMINED_TOL:
+            break
+    else:
+        raise ValueError(f"task_structure: no derivative array of order <= {max_order} determines u^(0) "
+                         f"(relative degrees {tuple(int(x) for x in rd)})")
+    real = "orthogonal" if (np.all(rd == 2) and rank == l) else ("tangential" if np.all(rd > 2) else "mixed")
+    return TaskStructure(tuple(int(x) for x in rd), rank, rank == l, r, int(internal), real, (dims.n, dims.m, dims.l))
+
+
+# ------------------------------------------------------------------------------------------------
+# Inverse dynamics along a time grid
+
+
+@functools.partial(jax.jit, static_argnames=("lay", "integrate", "tol", "max_iter", "mode"))
+def _inverse_scan(model, servo, ts, q0, qd0, lay, integrate, tol, max_iter, mode):
+    F = _array_residual(lay, mode)
+    a, b = lay.u_cols
+    opts = _Opts(tol, max_iter, (a, b), lay.state_cols)
+    n = lay.n
+
+    def solve(z, t):
+        return _solve(F, (model, servo, t), z, opts)
+
+    def with_state(z, q, qd):
+        Q, Lam, U = lay.split(z)
+        return lay.join(Q.at[0].set(q).at[1].set(qd), Lam, U)
+
+    def out(sol):
+        Q, Lam, U = lay.split(sol.z)
+        return (Q[0], Q[1], U[0], Lam[0], sol.status, sol.iterations, sol.residual, sol.cond, sol.undetermined,
+                sol.internal)
+
+    z0 = _cold_guess(model, q0, qd0, ts[0], lay, mode)
+    t_prev = jnp.concatenate([ts[:1], ts[:-1]])  # the first solve projects the cold guess (h = 0)
+
+    if not integrate:  # flat: pointwise solves from the Taylor-shifted previous solution
+
+        def step(z, tt):
+            t0, t1 = tt
+            sol = solve(lay.shift(z, t1 - t0), t1)
+            return sol.z, out(sol)
+
+        return jax.lax.scan(step, z0, (t_prev, ts))[1]
+
+    # internal dynamics: RK4 on the projected state; the 3 inner stages and the final projection
+    # are 4 passes of one inner scan (one traced solve): stage i solves at the state
+    # (q, q') + a_i k_i, the last at the RK4 combination
+    frac = jnp.asarray([0.5, 0.5, 1.0, 1.0], q0.dtype)  # stage time offsets / h
+    shift = jnp.asarray([0.5, 0.0, 0.5, 0.0], q0.dtype)  # predictor shifts / h
+    weight = jnp.asarray([2.0, 2.0, 1.0, 0.0], q0.dtype)
+
+    def step(z, tt):
+        t0, t1 = tt
+        h = t1 - t0
+        Q = lay.split(z)[0]
+        q, qd = Q[0], Q[1]
+
+        def stage(carry, i):
+            zs, kq, kv, sq, sv, worst = carry
+            last = i == 3
+            qs = jnp.where(last, q + h / 6.0 * sq, q + frac[i] * h * kq)
+            vs = jnp.where(last, qd + h / 6.0 * sv, qd + frac[i] * h * kv)
+            sol = solve(with_state(lay.shift(zs, shift[i] * h), qs, vs), t0 + frac[i] * h)
+            Qs = lay.split(sol.z)[0]
+            worst = jnp.maximum(worst, sol.status)
+            return (sol.z, Qs[1], Qs[2], sq + weight[i] * Qs[1], sv + weight[i] * Qs[2], worst), sol
+
+        init = (z, Q[1], Q[2], Q[1], Q[2], jnp.zeros((), jnp.int32))
+        (zn, _, _, _, _, worst), sols = jax.lax.scan(stage, init, jnp.arange(4))
+        sol = jax.tree_util.tree_map(lambda x: x[-1], sols)
+        return zn, out(sol._replace(status=worst))
+
+    return jax.lax.scan(step, z0, (t_prev, ts))[1]
+
+
+def derivative_array_inverse_dynamics(
+    model: Model,
+    servo: ServoConstraint,
+    ts,
+    q0,
+    qd0,
+    *,
+    order: Optional[int] = None,
+    integrate: Optional[bool] = None,
+    tol: float = 1e-10,
+    max_iter: int = 8,
+    mode: str = "jet",
+):
+    """Inputs that realise sigma(q, t) = 0 (3.3) along a grid, from the derivative array solved
+    pointwise (docs/theory.md, section 4D (derivative arrays); (3.1)-(3.3)).
+
+    At each ts[k] the array of order r (sigma^(0..r) = 0, phi^(0..r) = 0 and the dynamics (3.1)
+    differentiated 0..r-2 times, unknowns q^(0..r), lam^(0..r-2), u^(0..r-2)) is solved by
+    minimum-norm Gauss-Newton from the Taylor shift of the previous solution (the first from
+    (q0, qd0), the motion under the least-squares static inputs).  u[k] = u(ts[k]) exactly, with
+    no lag and no numerical differentiation, so the error does not grow as h shrinks.
+      - Flat tasks (no free (q, q') directions: internal dimension 0, e.g. the trolley crane's
+        load): the pointwise solution is exact, independent of h.
+      - Tasks with internal dynamics (e.g. the crane of Fig. 3.1, internal dimension 2): the
+        free directions are integrated by RK4 with the vector field (q', q'') of the PROJECTED
+        state (the array solved at each stage, warm-started by Taylor shift), and the new state
+        is projected again; the error converges like h^4.
+
+    Arguments:
+        model, servo: the `Model` (3.1)-(3.2) and the task (3.3).
+        ts: (N,) increasing times; q0, qd0: (n,) state at ts[0], consistent with phi and sigma.
+        order: the array order r; default `task_structure(...).order` at (q0, qd0, ts[0])
+            (needs concrete arguments; pass `order` and `integrate` to use it under jit).
+        integrate: RK4 on the free directions (default: when the internal dimension is > 0;
+            True is always safe, only slower).
+        tol: tolerance on the max scaled residual; max_iter: Gauss-Newton iterations per solve.
+        mode: Taylor mode, "jet" or "jvp" (`taylor_derivatives`).
+
+    Returns:
+        (q, qd, u, lam, status, stats): (N, n), (N, n), (N, l), (N, m) arrays on the grid, status
+        (N,) int32 `Status` (SUCCESS, NOT_CONVERGED, SINGULAR when the array does not determine
+        u^(0) from (q, q'), NONFINITE), and stats: dict of (N,) "iterations", "residual" (scaled),
+        "cond" (equilibrated condition number), "undetermined" (the null-space measure of u^(0)),
+        "free_state" (free (q, q') directions), and the ints "order", "internal_dimension" (None
+        when not computed).
+    """
+    q0, qd0, t0 = _prepare(q0, qd0, jnp.asarray(ts)[0])
+    ts = jnp.asarray(ts, q0.dtype)
+    dims = model.dims(q0)
+    internal = None
+    if order is None or integrate is None:
+        if not _concrete(q0, qd0, ts, model, servo):
+            raise ValueError("derivative_array_inverse_dynamics: pass 'order' and 'integrate' when tracing "
+                             "(the task structure is found from concrete values)")
+        ts_ = task_structure(model, servo, q0, qd0, t0, mode=mode)
+        internal = ts_.internal_dimension
+        order = ts_.order if order is None else int(order)
+        integrate = internal > 0 if integrate is None else bool(integrate)
+    lay = _Layout(dims.n, dims.m, dims.l, int(order))
+    q, qd, u, lam, st, it, res, cond, und, free = _inverse_scan(
+        model, servo, ts, q0, qd0, lay=lay, integrate=bool(integrate), tol=float(tol), max_iter=int(max_iter), mode=mode)
+    stats = dict(iterations=it, residual=res, cond=cond, undetermined=und, free_state=free, order=int(order),
+                 internal_dimension=internal)
+    return q, qd, u, lam, st, stats
+
+
+# ------------------------------------------------------------------------------------------------
+# Feedback control
+
+
+def _ctc_residual(lay: _Layout, rdeg: tuple, mode: str):
+    """y = (q^(2..r), lam^(0..r-2), u^(0..r-2)) -> residual of the controller's array at the
+    measured (q, q'): (3.1) differentiated 0..r-2 times; phi^(j) + 2 alpha phi^(j-1) + beta^2
+    phi^(j-2) = 0, j = 2..r (the derivatives of (3.27)); per output i the stabilised
+    servo-constraint L_i = sigma_i^(r_i) + sum_p K_ip sigma_i^(p) (the order-r_i form of (3.31))
+    and its derivatives up to order r - r_i."""
+
+    def F(y, args):
+        model, servo, q, qd, t, gains, alpha, beta = args
+        Q2, Lam, U = lay.split(y)
+        Q = [q, qd] + list(Q2)
+        parts = [_dyn_series(model, Q, Lam, U, t, lay.r - 2, mode).ravel()]
+        if lay.m:
+            P = _phi_series(model, Q, t, lay.r, mode)
+            parts.append((P[2:] + 2.0 * alpha * P[1:-1] + beta**2 * P[:-2]).ravel())
+        S = _sigma_series(servo, Q, t, lay.r, mode)
+        for i, ri in enumerate(rdeg):
+            for k in range(lay.r - ri + 1):
+                parts.append((S[ri + k, i] + sum(gains[i][p] * S[p + k, i] for p in range(ri)))[None])
+        return jnp.concatenate(parts)
+
+    return F
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DerivativeArrayState:
+    """State of `DerivativeArrayCTC`: the last solution y = (q^(2..r), lam^(0..r-2), u^(0..r-2))
+    at time t (the warm start, Taylor-shifted to the next sample), and the relative degrees
+    (static)."""
+
+    y: Array
+    t: Array
+    relative_degree: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+
+
+def _default_gains(rdeg, bandwidth, dtype):
+    bw = jnp.asarray(bandwidth, dtype)
+    return [jnp.stack([math.comb(r, p) * bw ** (r - p) for p in range(r)]) for r in rdeg]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DerivativeArrayCTC:
+    """Computed torque control of any relative degree from the derivative array (docs/theory.md,
+    section 4D (derivative arrays); (3.1), (3.2), (3.27), (3.31)): never differentiates samples.
+
+    At each sample, with the measured (q, q') FIXED, solves for (q^(2..r), lam^(0..r-2),
+    u^(0..r-2)) (min-norm Gauss-Newton from the previous solution shifted in time):
+      - the dynamics (3.1) differentiated 0..r-2 times;
+      - the Baumgarte-stabilised constraints (3.27) and their derivatives:
+        phi^(j) + 2 alpha phi^(j-1) + beta^2 phi^(j-2) = 0, j = 2..r;
+      - per output i, with its relative degree r_i, the stabilised servo-constraint
+        sigma_i^(r_i) + K_{i,r_i-1} sigma_i^(r_i-1) + ... + K_{i,0} sigma_i = 0 (for r_i = 2 this is
+        (3.31) with K_alpha = K_i1, K_beta = K_i0), and, when r_i < r = max r_i, the same equation
+        differentiated up to order r (so the error obeys the same law and the extra derivatives
+        of u that the other outputs need are determined: e.g. the trolley crane, r = (4, 2)).
+    and applies u = u^(0).  With an exact model the servo error obeys the linear law above (up to
+    the zero-order hold).  For r_i = 2 for all outputs it is `LagrangeCTC`.
+
+    Arguments:
+        model, servo: the controller's model and the task.
+        bandwidth: default gains: the coefficients of (s + bandwidth)^r_i (r_i poles at
+            -bandwidth rad/s).
+        gains: explicit gains: a sequence with, per output, the r_i coefficients K_{i,0..r_i-1},
+            or an (l, r) array (row i: K_{i,0..r_i-1} in its first r_i entries).
+        alpha, beta: Baumgarte gains of (3.27).
+        tol, max_iter: Gauss-Newton tolerance (scaled residual) and iteration bound (static).
+        relative_degree: the r_i as a tuple of ints (static); None: found by `relative_degree`
+            at the first state in `init` (needs concrete values; `for_task` does it up front).
+        mode: Taylor mode (static), "jet" or "jvp".
+    """
+
+    model: Model
+    servo: ServoConstraint
+    bandwidth: Any = 20.0
+    gains: Any = None
+    alpha: Any = 10.0
+    beta: Any = 10.0
+    tol: float = dataclasses.field(default=1e-10, metadata=dict(static=True))
+    max_iter: int = dataclasses.field(default=8, metadata=dict(static=True))
+    relative_degree: Optional[tuple] = dataclasses.field(default=None, metadata=dict(static=True))
+    mode: str = dataclasses.field(default="jet", metadata=dict(static=True))
+
+    @classmethod
+    def for_task(cls, model, servo, q0, qd0, t0=0.0, **kwargs) -> "DerivativeArrayCTC":
+        """A controller with the relative degrees found at the concrete state (q0, qd0, t0)."""
+        return cls(model, servo, relative_degree=cls._degrees_at(model, servo, q0, qd0, t0, kwargs.get("mode", "jet")),
+                   **kwargs)
+
+    @staticmethod
+    def _degrees_at(model, servo, q0, qd0, t0, mode):
+        with jax.ensure_compile_time_eval():
+            if not _concrete(q0, qd0, t0):
+                raise ValueError("DerivativeArrayCTC: the relative degrees are found from a concrete first state; "
+                                 "pass relative_degree=(...) or use DerivativeArrayCTC.for_task(...) outside jit")
+            rd = relative_degree(model, servo, q0, qd0, t0, mode=mode)
+        if np.any(rd < 0):
+            raise ValueError(f"DerivativeArrayCTC: servo-constraint(s) {np.flatnonzero(rd < 0).tolist()} see no input")
+        return tuple(int(x) for x in rd)
+
+    def _layout(self, q, rdeg):
+        d = self.model.dims(q)
+        return _Layout(d.n, d.m, d.l, max(rdeg), fixed=True)
+
+    def _gains(self, rdeg, dtype):
+        if self.gains is None:
+            return _default_gains(rdeg, self.bandwidth, dtype)
+        if hasattr(self.gains, "ndim") and getattr(self.gains, "ndim") == 2:
+            return [jnp.asarray(self.gains, dtype)[i, :r] for i, r in enumerate(rdeg)]
+        return [jnp.asarray(k, dtype) for k in self.gains]
+
+    def init(self, q0, qd0, t0) -> DerivativeArrayState:
+        """Warm-start coefficients at (q0, qd0, t0): the motion under the static inputs."""
+        q0, qd0, t0 = _prepare(q0, qd0, t0)
+        rdeg = self.relative_degree or self._degrees_at(self.model, self.servo, q0, qd0, t0, self.mode)
+        y = _cold_guess(self.model, q0, qd0, t0, self._layout(q0, rdeg), self.mode)
+        return DerivativeArrayState(y, t0, tuple(rdeg))
+
+    def step(self, state: DerivativeArrayState, q, qd, t, dt):
+        """(u, new_state, status) for the coming sample from the measured (q, qd) at time t."""
+        q, qd, t = _prepare(q, qd, t)
+        rdeg = tuple(self.relative_degree or state.relative_degree)
+        lay = self._layout(q, rdeg)
+        F = _ctc_residual(lay, rdeg, self.mode)
+        args = (self.model, self.servo, q, qd, t, self._gains(rdeg, q.dtype), jnp.asarray(self.alpha, q.dtype),
+                jnp.asarray(self.beta, q.dtype))
+        sol = _solve(F, args, lay.shift(state.y, t - state.t), _Opts(self.tol, self.max_iter, lay.u_cols, None))
+        u = lay.split(sol.z)[2][0]
+        return u, DerivativeArrayState(sol.z, t, rdeg), sol.status
+
+    def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
+        """Eager checks: float64 data and, when the relative degrees are given, the gain shapes."""
+        if jnp.asarray(q0).dtype != jnp.float64:
+            warnings.warn("DerivativeArrayCTC: float32 state; the derivative array needs float64", stacklevel=2)
+        if self.relative_degree is not None and self.gains is not None and not hasattr(self.gains, "ndim"):
+            lens = tuple(len(k) for k in self.gains)
+            if lens != tuple(self.relative_degree):
+                raise ValueError(f"DerivativeArrayCTC: gains per output must have r_i = {self.relative_degree} "
+                                 f"entries, got {lens}")

@@ -1,0 +1,329 @@
+"""Direct discretization of the DAE with the servo-constraints (docs/theory.md, section 4B).
+
+At every new time t_{k+1} the discretised dynamics (3.1), the geometric constraints (3.2) and the
+servo-constraints (3.3) (or their PD-modified form) are solved by the scaled Newton of `newton`
+for (v_{k+1}, lam_{k+1}, u_{k+1}), warm-started from the previous step, the first guess of
+(lam, u) from a least-squares static solve.  Schemes: backward Euler (order 1) and BDF2 in
+position form (order 2; its first step is backward Euler).
+
+Imposing sigma = 0 on sampled values differentiates the task numerically r times (r the relative
+degree): round-off in sigma is amplified about 2^r / h^r, so below some step the inputs get worse
+as h shrinks.  An accuracy monitor estimates the input error (truncation, from the differences of
+u, plus the round-off noise, from the high-frequency content of u) and reports
+`Status.ACCURACY_LOST` where it exceeds `rtol` times the input's peak.  `DerivativeArray`
+(section 4D) has no such floor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks as checks
+from ._controller import ControlOutput, Controller
+from ._inverse import InverseDynamicsMethod
+from ._kinematics import constraint_levels, servo_levels
+from ._model import Model, ServoConstraint
+from ._newton import _newton
+from ._simulate import Trajectory
+from ._status import Status
+
+__all__ = ["Discretization", "DiscretizationCTC", "static_inputs", "implicit_step", "SCHEMES"]
+
+Array = jax.Array
+
+#: The implicit schemes of `Discretization`.
+SCHEMES = ("be", "bdf2")
+
+
+def static_inputs(model: Model, q: Array, qd: Array, t) -> tuple[Array, Array]:
+    """Least-squares static guess for (lam, u): [A^T, -H] [lam; u] = -C (q'' = 0).
+
+    The first Newton solve of direct discretization needs consistent multipliers and inputs:
+    with lam = 0, u = 0 the Jacobian can be exactly singular (docs/theory.md, section 4B).
+    """
+    A = constraint_levels(model, q, qd, t).jac
+    K = jnp.concatenate([A.T, -model.H(q)], axis=1)
+    y = jnp.linalg.lstsq(K, -model.C(q, qd, t))[0]
+    m = A.shape[0]
+    return y[:m], y[m:]
+
+
+def _residual(model: Model, servo_fn, qa, va, t_next, c, dims):
+    """Residual of the implicit one-step discretisation of (3.1), (3.2), (3.3) at t_{k+1} for
+    z = (v_{k+1}, lam, u):  q_{k+1} = qa + c v_{k+1},  M (v_{k+1} - va) + c (C + A^T lam - H u) = 0,
+    phi(q_{k+1}) = 0, servo_fn(q_{k+1}) = 0.  Backward Euler: qa = q_k, va = v_k, c = h; BDF2:
+    qa = (4 q_k - q_{k-1}) / 3, va = (4 v_k - v_{k-1}) / 3, c = 2 h / 3 (docs/theory.md, 4B)."""
+    n, m = dims.n, dims.m
+
+    def F(z):
+        v1, lam, u = z[:n], z[n : n + m], z[n + m :]
+        q1 = qa + c * v1
+        A = constraint_levels(model, q1, v1, t_next).jac
+        dyn = model.M(q1) @ (v1 - va) + c * (model.C(q1, v1, t_next) + A.T @ lam - model.H(q1) @ u)
+        return jnp.concatenate([dyn, model.phi(q1, t_next), servo_fn(q1, t_next)])
+
+    return F
+
+
+def _value_and_jac(model: Model, servo_fn, qa, va, t_next, c, dims):
+    """z -> (F(z), dF/dz) for the residual F of `_residual`, using its structure: (lam, u) enter
+    only the dynamics rows, linearly, through c (A(q1)^T lam - H(q1) u), so their Jacobian columns
+    are [c A(q1)^T; 0; 0] and [-c H(q1); 0; 0] (q1 does not depend on them); only the n columns of
+    v1 take a forward-mode pass (`jax.jacfwd`), which also returns F(z), A(q1) and H(q1).  Same
+    residual and Jacobian as ``jax.jacfwd(F)`` (to round-off), with n instead of n + m + l
+    tangent directions."""
+    n, m = dims.n, dims.m
+    F = _residual(model, servo_fn, qa, va, t_next, c, dims)
+
+    def fj(z):
+        lam, u = z[n : n + m], z[n + m :]
+
+        def of_v(v1):
+            q1 = qa + c * v1
+            y = F(jnp.concatenate([v1, lam, u]))
+            return y, (y, constraint_levels(model, q1, v1, t_next).jac, model.H(q1))
+
+        J_v, (y, A, H) = jax.jacfwd(of_v, has_aux=True)(z[:n])
+        rest = jnp.zeros((y.shape[0] - n, m + H.shape[1]), y.dtype)
+        J_lu = jnp.concatenate([jnp.concatenate([c * A.T, -c * H], axis=1), rest], axis=0)
+        return y, jnp.concatenate([J_v, J_lu], axis=1)
+
+    return F, fj
+
+
+def implicit_step(model, servo_fn, qa, va, z_guess, t_next, c, dims, tol, max_iter):
+    """One implicit step (`_residual`) by the scaled Newton of `newton` (Jacobian by
+    `_value_and_jac`); returns (q_{k+1}, NewtonSolution)."""
+    F, fj = _value_and_jac(model, servo_fn, qa, va, t_next, c, dims)
+    sol = _newton(F, fj, z_guess, tol=tol, max_iter=max_iter)
+    return qa + c * sol.z[: dims.n], sol
+
+
+def _history(scheme: str, k, q, v, qp, vp, h):
+    """(qa, va, c) of `_residual` for step k -> k+1: BDF2 from the second step on, else BE."""
+    if scheme == "be":
+        return q, v, h
+    bdf2 = k >= 1
+    qa = jnp.where(bdf2, (4.0 * q - qp) / 3.0, q)
+    va = jnp.where(bdf2, (4.0 * v - vp) / 3.0, v)
+    return qa, va, jnp.where(bdf2, 2.0 * h / 3.0, h)
+
+
+def _stencil(u: Array, weights) -> Array:
+    """sum_i w_i u[k - c + i] along axis 0 (c the centre of the stencil), edge-padded to len(u)."""
+    c = (len(weights) - 1) // 2
+    up = jnp.pad(u, [(c, len(weights) - 1 - c)] + [(0, 0)] * (u.ndim - 1), mode="edge")
+    N = u.shape[0]
+    return sum(w * up[i : i + N] for i, w in enumerate(weights))
+
+
+def input_error_estimate(u: Array, scheme: str) -> tuple[Array, Array]:
+    """Estimated error of sampled inputs u (N, l): (truncation, noise), each (N, l).
+
+    Truncation, the leading error term of the scheme from the differences of u:
+    |u_{k+1} - u_{k-1}| / 2 (about h |u'|, the lag uncertainty of an aligned input) for backward
+    Euler (order 1); |u_{k+1} - 2 u_k + u_{k-1}| (about h^2 |u''|) for BDF2 (order 2).  Noise,
+    the high-frequency content |D4 u| / 16 (4th difference): O(h^4) for a smooth u, about the
+    standard deviation of round-off noise in u (docs/theory.md, section 4B).
+    """
+    trunc = _stencil(u, (-0.5, 0.0, 0.5) if scheme == "be" else (1.0, -2.0, 1.0))
+    noise = _stencil(u, (1.0, -4.0, 6.0, -4.0, 1.0)) / 16.0
+    return jnp.abs(trunc), jnp.abs(noise)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Discretization(InverseDynamicsMethod):
+    """Inverse dynamics by direct discretization (docs/theory.md, section 4B): one scaled Newton
+    solve of the discretised DAE with phi = 0 and sigma = 0 at every new time.
+
+    Arguments:
+        scheme: "be" (backward Euler, order 1) or "bdf2" (BDF2 in position form, order 2).
+        tol, max_iter: Newton tolerance on the scaled residual and iteration bound.
+        align: report each input at the time it acts.  Backward Euler lags a quantity that
+            reaches sigma through r time derivatives by r/2 samples, so the forces (lam) are
+            shifted by one sample and each input u_j by r_j / 2 samples, r_j its relative degree
+            (the lowest derivative of sigma in which u_j appears: 2 when it acts at acceleration
+            level, 4 for a tangential force).  BDF2 has no lag: nothing is shifted.
+        rtol: the accuracy monitor's tolerance: a step whose estimated input error (truncation +
+            round-off noise, `input_error_estimate`) exceeds rtol times the input's peak over the
+            grid gets `Status.ACCURACY_LOST` (None: no monitor).
+
+    Needs a uniform grid.  The stats hold the Newton iterations, the scaled pivot ratio and the
+    estimated input errors per step (`error_truncation`, `error_noise`, (N, l)).
+    """
+
+    name: ClassVar[str] = "discretization"
+    uniform_grid: ClassVar[bool] = True
+    float64_required: ClassVar[bool] = True
+
+    scheme: str = dataclasses.field(default="be", metadata=dict(static=True))
+    tol: float = dataclasses.field(default=1e-10, metadata=dict(static=True))
+    max_iter: int = dataclasses.field(default=20, metadata=dict(static=True))
+    align: bool = dataclasses.field(default=True, metadata=dict(static=True))
+    rtol: Any = 0.01
+
+    def check(self, model, servo, ts, q0, qd0, dims) -> None:
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"Discretization: 'scheme' must be one of {SCHEMES}, got {self.scheme!r}")
+        checks.positive_int(self.max_iter, "max_iter", "Discretization")
+        checks.positive_tol(self.tol, "tol", "Discretization")
+        if self.rtol is not None:
+            checks.positive_tol(self.rtol, "rtol", "Discretization")
+
+    def solve(self, model, servo, ts, q0, qd0):
+        dims = model.dims(q0)
+        n, m = dims.n, dims.m
+        h_all = jnp.diff(ts)
+        lam0, u0 = static_inputs(model, q0, qd0, ts[0])
+        z0 = jnp.concatenate([qd0, lam0, u0])
+
+        def step(carry, k):
+            q, v, qp, vp, z = carry
+            qa, va, c = _history(self.scheme, k, q, v, qp, vp, h_all[k])
+            q1, sol = implicit_step(model, servo, qa, va, z, ts[k + 1], c, dims, self.tol, self.max_iter)
+            v1 = sol.z[:n]
+            return (q1, v1, q, v, sol.z), (q1, sol.z, sol.status, sol.iterations, sol.rcond)
+
+        _, (qs, zs, st, iters, rcond) = jax.lax.scan(step, (q0, qd0, q0, qd0, z0), jnp.arange(ts.shape[0] - 1))
+        q = jnp.concatenate([q0[None], qs])
+        qd = jnp.concatenate([qd0[None], zs[:, :n]])
+        lam = jnp.concatenate([lam0[None], zs[:, n : n + m]])
+        u = jnp.concatenate([u0[None], zs[:, n + m :]])
+        status = jnp.concatenate([jnp.zeros((1,), jnp.int32), st])
+        if self.align and self.scheme == "be":
+            lam = _shift(lam, 1)
+            u = _shift(u, input_shifts(model, servo, q0, qd0, ts[0]))
+        trunc, noise = input_error_estimate(u, self.scheme)
+        stats = dict(
+            iterations=jnp.concatenate([jnp.zeros((1,), iters.dtype), iters]),
+            rcond=jnp.concatenate([jnp.ones((1,), rcond.dtype), rcond]),
+            error_truncation=trunc,
+            error_noise=noise,
+        )
+        if self.rtol is not None:
+            # the estimates are meaningful only where every solve in their stencil succeeded
+            solved = _stencil((status == Status.SUCCESS).astype(u.dtype)[:, None], (1.0,) * 5)[:, 0] == 5.0
+            peak = jnp.max(jnp.where(solved[:, None], jnp.abs(u), 0.0), axis=0)
+            lost = jnp.any((trunc + noise > self.rtol * peak[None, :]) & (peak[None, :] > 0), axis=1) & solved
+            status = jnp.where(lost, Status.ACCURACY_LOST, status).astype(jnp.int32)
+        return Trajectory(ts, q, qd, u, lam, status), stats
+
+
+def input_shifts(model: Model, servo: ServoConstraint, q0, qd0, t0) -> Array:
+    """(l,) samples by which backward Euler lags each input: r_j / 2 for an input of relative
+    degree r_j (`input_relative_degree`: the lowest derivative of sigma in which u_j appears),
+    at least one.  Traceable (an int array)."""
+    from ._multipliers import coupling
+
+    r = jnp.where(coupling(model, servo, q0, t0).column_coupled, 2, 4)  # TODO: relative degree by autodiff
+    return jnp.maximum(1, r // 2)
+
+
+def _shift(x: Array, s) -> Array:
+    """x[k] <- x[k + s] along axis 0, holding the last value at the end; s >= 0 an int or, for
+    x of shape (N, l), an (l,) int array (one shift per column; may be traced)."""
+    N = x.shape[0]
+    k = jnp.arange(N)
+    if x.ndim == 1:
+        return x[jnp.minimum(k + s, N - 1)]
+    idx = jnp.minimum(k[:, None] + jnp.broadcast_to(jnp.asarray(s), x.shape[1:2])[None, :], N - 1)
+    return jnp.take_along_axis(x, idx, axis=0)
+
+
+class _CTCState(NamedTuple):
+    """DiscretizationCTC state: Newton warm start z = (v, lam, u), the last four inputs, the
+    running input peak and the number of samples so far (for the accuracy monitor)."""
+
+    z: Array
+    u_hist: Array
+    peak: Array
+    count: Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DiscretizationCTC(Controller):
+    """Direct-discretization computed torque control with PD-modified servo-constraints
+    (docs/theory.md, section 4B).
+
+    At each sample, from the measured state (q, q') at t, one backward-Euler step over the sample
+    time dt is solved by Newton for (v, lam, u) such that the servo-constraints at t + dt equal the
+    servo error prescribed by the PD law  e'' + K_D e' + K_P e = 0  (discretised by backward Euler
+    from the measured e = sigma, e' = sigma'), i.e. q_c'' = q_c^d'' + K_D (q_c^d' - q_c') +
+    K_P (q_c^d - q_c) for the coordinate form.  Works for tangential problems, where `LagrangeCTC`
+    cannot, but differentiates the task numerically: below a few ms the input is dominated by
+    amplified round-off; the accuracy monitor then reports `Status.ACCURACY_LOST`
+    (`DerivativeArrayCTC` has no such floor).
+
+    Arguments:
+        model, servo: the controller's model and the task.
+        dt: discretisation step; None (default) uses the sample time that `closed_loop` passes.
+            When given, `check` raises if it differs from the sample time.
+        kp, kd: PD gains (scalars or (l,) vectors).
+        tol, max_iter: Newton settings.
+        rtol: accuracy monitor: ACCURACY_LOST when the high-frequency content of the input
+            (|D4 u| / 16 over the last five samples) exceeds rtol times its running peak (None: off).
+    """
+
+    model: Model
+    servo: ServoConstraint
+    dt: Any = None
+    kp: Any = 100.0
+    kd: Any = 20.0
+    tol: float = dataclasses.field(default=1e-10, metadata=dict(static=True))
+    max_iter: int = dataclasses.field(default=20, metadata=dict(static=True))
+    rtol: Any = 0.01
+
+    def init(self, q0: Array, qd0: Array, t0) -> _CTCState:
+        """Warm start (v, lam, u) from the least-squares static solve; empty monitor history."""
+        lam0, u0 = static_inputs(self.model, q0, qd0, t0)
+        l = u0.shape[0]
+        return _CTCState(
+            jnp.concatenate([qd0, lam0, u0]), jnp.zeros((4, l), q0.dtype), jnp.zeros((l,), q0.dtype), jnp.asarray(0)
+        )
+
+    def target_error(self, q, qd, t, dt):
+        """Servo error at t + dt prescribed by backward Euler on e'' + K_D e' + K_P e = 0."""
+        lv = servo_levels(self.servo, q, qd, t)
+        h, kp, kd = dt, jnp.asarray(self.kp, q.dtype), jnp.asarray(self.kd, q.dtype)
+        # [1, -h; h kp, 1 + h kd] [e1; ed1] = [e; ed]
+        det = (1 + h * kd) + h * h * kp
+        return ((1 + h * kd) * lv.value + h * lv.vel) / det
+
+    def step(self, state: _CTCState, q: Array, qd: Array, t, dt) -> ControlOutput:
+        """Input for the coming sample from the measured state (q, qd) at time t."""
+        h = dt if self.dt is None else jnp.asarray(self.dt, q.dtype)
+        dims = self.model.dims(q)
+        e1 = self.target_error(q, qd, t, h)
+        servo = self.servo
+
+        def servo_fn(q1, t1):
+            return servo(q1, t1) - e1
+
+        _, sol = implicit_step(self.model, servo_fn, q, qd, state.z, t + h, h, dims, self.tol, self.max_iter)
+        u = sol.z[dims.n + dims.m :]
+        hist = jnp.concatenate([state.u_hist[1:], u[None]], axis=0)
+        peak = jnp.maximum(state.peak, jnp.abs(u))
+        status = sol.status
+        if self.rtol is not None:
+            window = jnp.concatenate([state.u_hist, u[None]], axis=0)
+            noise = jnp.abs(window[0] - 4 * window[1] + 6 * window[2] - 4 * window[3] + window[4]) / 16.0
+            lost = (state.count >= 4) & jnp.any((noise > self.rtol * peak) & (peak > 0))
+            status = jnp.where((status == Status.SUCCESS) & lost, Status.ACCURACY_LOST, status).astype(jnp.int32)
+        return ControlOutput(u, _CTCState(sol.z, hist, peak, state.count + 1), status)
+
+    def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
+        """Raise if a given `dt` differs from the sample time; warn on float32 data."""
+        if self.dt is not None and dt is not None and checks.is_concrete(dt) and checks.is_concrete(self.dt):
+            if not np.isclose(float(self.dt), float(dt), rtol=1e-9, atol=0.0):
+                raise ValueError(
+                    f"DiscretizationCTC: 'dt' = {float(self.dt):g} s differs from the sample time "
+                    f"{float(dt):g} s of the time grid; leave dt=None to use the sample time"
+                )
+        checks.warn_float32((q0,), "DiscretizationCTC")

@@ -1,0 +1,371 @@
+"""Acceleration-level inverse dynamics and CTC with multipliers (docs/theory.md, section 4A).
+
+The extended hyper-matrix of (3.1), (3.27), (3.31)
+
+    [[M,       phi_q^T, -H],   [q''; lam; u] = [-C; b_phi; b_sigma]
+     [phi_q,   0,        0],
+     [sigma_q, 0,        0]]
+
+is solved through the Schur complement of M (constant for natural coordinates): one (m+l) x (m+l)
+solve.  It is solvable iff the coupling matrix sigma_q N H is nonsingular ("orthogonal
+realisation"); when it is singular ("tangential") the status says TANGENTIAL and points to the
+derivative-array or direct-discretization methods.  `Multipliers` integrates it along a task
+(`inverse_dynamics`), `LagrangeCTC` is the feedback controller.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import _small, _checks as checks
+from ._controller import ControlOutput, Controller
+from ._dynamics import dynamics_terms, mass_inverse
+from ._inverse import InverseDynamicsMethod
+from ._kinematics import baumgarte_rhs, constraint_levels, servo_levels
+from ._model import Model, ServoConstraint
+from ._simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory
+from ._status import Status
+from ._stepping import Sample, time_loop
+
+__all__ = [
+    "Coupling",
+    "coupling",
+    "CTCSolution",
+    "ctc_accelerations",
+    "Multipliers",
+    "LagrangeCTC",
+    "TANGENTIAL_RCOND",
+]
+
+Array = jax.Array
+
+#: A scaled coupling matrix sigma_q N H whose reciprocal condition number is below this is
+#: treated as singular (tangential realisation).
+TANGENTIAL_RCOND = 1e-9
+
+
+class Coupling(NamedTuple):
+    """Solvability of acceleration-level CTC at one state (docs/theory.md, section 4A).
+
+    Fields:
+        matrix: the l x l coupling matrix sigma_q N H, N = M^-1 - M^-1 A^T (A M^-1 A^T)^-1 A M^-1.
+        singular_values: its singular values, largest first, after scaling each column by
+            |sigma_q| |M^-1| |H_i| (so they are dimensionless and comparable across inputs).
+        rcond: smallest / largest scaled singular value.
+        rank: numerical rank (scaled singular values above TANGENTIAL_RCOND times the largest,
+            and above TANGENTIAL_RCOND absolutely).
+        column_coupled: (l,) bool, whether input i reaches the servo-constraints at acceleration
+            level (its scaled column is not negligible).
+        tangential: True when the matrix is singular: acceleration-level CTC is impossible.
+    """
+
+    matrix: Array
+    singular_values: Array
+    rcond: Array
+    rank: Array
+    column_coupled: Array
+    tangential: Array
+
+    @property
+    def realisation(self) -> str:
+        """'orthogonal' or 'tangential' (concrete values only)."""
+        return "tangential" if bool(self.tangential) else "orthogonal"
+
+
+def _coupling_from(M_solve, A, S, H):
+    """sigma_q N H from a solve with M (callable), A = phi_q, S = sigma_q."""
+    Minv_H = M_solve(H)
+    if A.shape[0] > 0:
+        Minv_At = M_solve(A.T)
+        P = A @ Minv_At
+        NH = Minv_H - Minv_At @ jnp.linalg.solve(P, A @ Minv_H)
+    else:
+        NH = Minv_H
+    G = S @ NH
+    Minv_norm = jnp.linalg.norm(M_solve(jnp.eye(A.shape[1], dtype=A.dtype)), 2)
+    scale = jnp.linalg.norm(S, 2) * Minv_norm * jnp.linalg.norm(H, axis=0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    Gs = G / scale[None, :]
+    sv = jnp.linalg.svd(Gs, compute_uv=False)
+    smax = jnp.maximum(sv[0], jnp.finfo(G.dtype).tiny)
+    rcond = sv[-1] / smax
+    good = (sv > TANGENTIAL_RCOND * smax) & (sv > TANGENTIAL_RCOND)
+    rank = jnp.sum(good)
+    coupled = jnp.linalg.norm(Gs, axis=0) > TANGENTIAL_RCOND
+    tangential = ~(rank == G.shape[0]) | ~jnp.isfinite(rcond)
+    return Coupling(G, sv, rcond, rank, coupled, tangential)
+
+
+def _m_solver(M):
+    cf = jax.scipy.linalg.cho_factor(M)
+    return lambda B: jax.scipy.linalg.cho_solve(cf, B)
+
+
+def coupling(model: Model, servo: ServoConstraint, q: Array, t=0.0) -> Coupling:
+    """Tell whether acceleration-level CTC (method="multipliers", `LagrangeCTC`) applies at q.
+
+    Computes the l x l coupling matrix sigma_q N H of docs/theory.md, section 4A, its scaled singular values, rank
+    and condition: nonsingular = orthogonal realisation (strong inertial coupling), singular =
+    tangential realisation (e.g. a non-collocated output of relative degree 4), where only
+    direct discretization (method="discretization", `DiscretizationCTC`) works.
+
+    Arguments:
+        model, servo: the plant model and the task.
+        q: (n,) configuration; t: time.
+
+    Returns:
+        `Coupling`.
+    """
+    q = jnp.asarray(q)
+    t = jnp.asarray(t, q.dtype)
+    z = jnp.zeros_like(q)
+    A = constraint_levels(model, q, z, t).jac
+    S = servo_levels(servo, q, z, t).jac
+    return _coupling_from(_m_solver(model.M(q)), A, S, model.H(q))
+
+
+class CTCSolution(NamedTuple):
+    """One solve of the extended hyper-matrix: q'' (n,), lam (m,), u (l,), status, coupling rcond."""
+
+    qdd: Array
+    lam: Array
+    u: Array
+    status: Array
+    rcond: Array
+
+
+def ctc_accelerations(
+    model: Model,
+    servo: ServoConstraint,
+    q: Array,
+    qd: Array,
+    t,
+    *,
+    k_alpha=20.0,
+    k_beta=100.0,
+    alpha=DEFAULT_ALPHA,
+    beta=DEFAULT_BETA,
+) -> CTCSolution:
+    """Solve the extended hyper-matrix of docs/theory.md, section 4A at one state for (q'', lam, u).
+
+    Eliminates q'' = M^-1 (H u - C - A^T lam) (Schur complement of M) and solves
+
+        [B M^-1 A^T, -B M^-1 H] [lam; u] = -B M^-1 C - [b_phi; b_sigma],  B = [phi_q; sigma_q],
+
+    with b_phi from (3.27) (gains alpha, beta) and b_sigma from (3.31) (gains K_alpha, K_beta,
+    scalars or l x l matrices).
+
+    Returns:
+        `CTCSolution`; status TANGENTIAL when sigma_q N H is singular (then u is not meaningful),
+        SINGULAR when A M^-1 A^T is, NONFINITE on NaN/inf.  For m, l <= 8 the status is decided
+        from the scaled pivots of the eliminations (cheap), rcond is always the scaled
+        singular-value ratio of `coupling`.
+    """
+    terms = dynamics_terms(model, q, qd, t, alpha, beta)
+    sl = servo_levels(servo, q, qd, t)
+    b_sigma = baumgarte_rhs(sl, k_alpha, k_beta)
+    A, S, H, M = terms.phi.jac, sl.jac, terms.H, terms.M
+    m, l = A.shape[0], H.shape[1]
+    if max(m, l) > _small.UNROLL_MAX:
+        return _ctc_accelerations_lapack(terms, sl, b_sigma)
+    # Performance path (docs/theory.md, section 6): M^-1 once (unbatched and loop-invariant for constant M), block
+    # elimination of lam with P = A M^-1 A^T (m x m), so that the l x l system left for u is
+    # exactly -(sigma_q N H) u = ..., the coupling matrix itself; tiny solves and singular values
+    # unrolled (`_small`) so they vectorise across a batch.  Same results as the LAPACK path
+    # (`_ctc_accelerations_lapack`) to round-off.
+    Minv = mass_inverse(M)
+    mm = functools.partial(_small.matmul, unroll=False)  # XLA dots, tangents without batched dots
+    Minv_At, Minv_H, Minv_C = mm(Minv, A.T), mm(Minv, H), mm(Minv, terms.C)
+    r1 = -mm(A, Minv_C) - terms.b
+    r2 = -mm(S, Minv_C) - b_sigma
+    if m > 0:
+        P = mm(A, Minv_At)
+        X, piv_P = _small.solve_pivots(P, jnp.concatenate([mm(A, Minv_H), r1[:, None]], axis=1))
+        Pinv_AMH, Pinv_r1 = X[:, :l], X[:, l]
+        NH = Minv_H - mm(Minv_At, Pinv_AMH)
+        G = mm(S, NH)
+        u, piv_G = _small.solve_pivots(G, mm(S, mm(Minv_At, Pinv_r1)) - r2)
+        lam = Pinv_r1 + mm(Pinv_AMH, u)
+        singular_P = _small.pivots_singular(piv_P, 1e-13)
+    else:
+        G = mm(S, Minv_H)
+        u, piv_G = _small.solve_pivots(G, -r2)
+        lam = jnp.zeros((0,), q.dtype)
+        singular_P = jnp.asarray(False)
+    qdd = mm(Minv_H, u) - Minv_C - mm(Minv_At, lam)
+    # status from the pivots of the eliminations just done (a few comparisons); the returned
+    # rcond keeps its singular-value definition and is dead code (removed by XLA) where, as in
+    # `LagrangeCTC.step`, only u and the status are used.
+    tangential = _pivot_tangential(piv_G, S, H, Minv, model.constant_mass)
+    rcond = _coupling_rcond(G, S, H, Minv, model.constant_mass)
+    y = jnp.concatenate([lam, u])
+    finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(qdd))
+    status = jnp.where(
+        singular_P, Status.SINGULAR,
+        jnp.where(tangential, Status.TANGENTIAL, jnp.where(finite, Status.SUCCESS, Status.NONFINITE)),
+    ).astype(jnp.int32)
+    return CTCSolution(qdd, lam, u, status, rcond)
+
+
+def _min(xs):
+    out = xs[0]
+    for x in xs[1:]:
+        out = jnp.minimum(out, x)
+    return out
+
+
+def _max(xs):
+    out = xs[0]
+    for x in xs[1:]:
+        out = jnp.maximum(out, x)
+    return out
+
+
+def _pivot_tangential(piv_G, S, H, Minv, constant_mass):
+    """Tangential decision of the performance path from the pivots U_jj of the LU of the coupling
+    matrix G = sigma_q N H (`_small.solve_pivots`), with the column scaling of `_coupling_from`:
+    the scaled pivots U_jj / (|sigma_q| |M^-1| |H_j|), singular when the smallest is below
+    TANGENTIAL_RCOND times the largest or absolutely.  |sigma_q| is the Frobenius norm here
+    (within sqrt(l) of the 2-norm; it only moves the absolute threshold), which avoids a Jacobi
+    SVD of sigma_q per call.  Agrees with the singular-value rank of `coupling` away from the
+    threshold (exactly singular or well conditioned coupling); the diagnostic keeps the SVD."""
+    Minv_norm = jnp.linalg.norm(Minv, 2) if constant_mass else jnp.sqrt(jnp.sum(Minv * Minv))
+    scale = jnp.sqrt(jnp.sum(S * S)) * Minv_norm * jnp.linalg.norm(H, axis=0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    return _small.pivots_singular([p / scale[j] for j, p in enumerate(piv_G)], TANGENTIAL_RCOND, TANGENTIAL_RCOND)
+
+
+def _coupling_rcond(G, S, H, Minv, constant_mass):
+    """rcond of `_coupling_from` (same scaling), unrolled."""
+    Minv_norm = jnp.linalg.norm(Minv, 2) if constant_mass else _small.norm2(Minv)
+    scale = _small.norm2(S) * Minv_norm * jnp.linalg.norm(H, axis=0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    sv = _small.singular_values(G / scale[None, :])
+    smax = jnp.maximum(_max(sv), jnp.finfo(G.dtype).tiny)
+    return _min(sv) / smax
+
+
+def _ctc_accelerations_lapack(terms, sl, b_sigma) -> CTCSolution:
+    """The general path (LAPACK solves, as originally written) for large m or l."""
+    A, S, H, M = terms.phi.jac, sl.jac, terms.H, terms.M
+    m = A.shape[0]
+    M_solve = _m_solver(M)
+    B = jnp.concatenate([A, S], axis=0)
+    Minv_BT = M_solve(B.T)
+    Minv_H = M_solve(H)
+    Minv_C = M_solve(terms.C)
+    G = jnp.concatenate([B @ Minv_BT[:, :m], -B @ Minv_H], axis=1)
+    rhs = -B @ Minv_C - jnp.concatenate([terms.b, b_sigma])
+    y = jnp.linalg.solve(G, rhs)
+    lam, u = y[:m], y[m:]
+    qdd = Minv_H @ u - Minv_C - Minv_BT[:, :m] @ lam
+    cp = _coupling_from(M_solve, A, S, H)
+    finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(qdd))
+    if m > 0:
+        P = A @ Minv_BT[:, :m]
+        sv = jnp.linalg.svd(P, compute_uv=False)
+        singular_P = ~(sv[-1] > 1e-13 * sv[0])
+    else:
+        singular_P = jnp.asarray(False)
+    status = jnp.where(
+        singular_P, Status.SINGULAR,
+        jnp.where(cp.tangential, Status.TANGENTIAL, jnp.where(finite, Status.SUCCESS, Status.NONFINITE)),
+    ).astype(jnp.int32)
+    return CTCSolution(qdd, lam, u, status, cp.rcond)
+
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Multipliers(InverseDynamicsMethod):
+    """Inverse dynamics at acceleration level (docs/theory.md, section 4A): the extended
+    hyper-matrix of (3.1), (3.27), (3.31) solved at every RK4 stage, integrated along the task.
+
+    Fails (TANGENTIAL) when the coupling matrix sigma_q N H is singular; use `DerivativeArray`
+    there.
+
+    Arguments:
+        k_alpha, k_beta: servo gains of (3.31) (scalars or l x l positive definite matrices).
+        alpha, beta: Baumgarte gains of the geometric constraint (3.27).
+        substeps: RK4 steps per grid interval (static).
+    """
+
+    name: ClassVar[str] = "multipliers"
+
+    k_alpha: Any = 20.0
+    k_beta: Any = 100.0
+    alpha: Any = DEFAULT_ALPHA
+    beta: Any = DEFAULT_BETA
+    substeps: int = dataclasses.field(default=1, metadata=dict(static=True))
+
+    def check(self, model, servo, ts, q0, qd0, dims) -> None:
+        checks.positive_int(self.substeps, "substeps", "Multipliers")
+
+    def solve(self, model, servo, ts, q0, qd0):
+        ok = jnp.asarray(Status.SUCCESS, jnp.int32)
+
+        def sample(k, t, dt, q, qd, carry):
+            return Sample(q, qd, (), carry, ok, ())
+
+        def accel(q, qd, t, hold):
+            sol = ctc_accelerations(
+                model, servo, q, qd, t, k_alpha=self.k_alpha, k_beta=self.k_beta, alpha=self.alpha, beta=self.beta
+            )
+            return sol.qdd, sol
+
+        q, qd, _, sol, st = time_loop(
+            ts, q0, qd0, (), sample, accel, substeps=self.substeps, aux_status=lambda s: s.status
+        )
+        return Trajectory(ts, q, qd, sol.u, sol.lam, st), dict(coupling_rcond=sol.rcond)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LagrangeCTC(Controller):
+    """Acceleration-level computed torque control with the stabilised servo-constraint (3.31).
+
+    At each sample, at the measured state, solves the extended hyper-matrix (docs/theory.md, section 4A) with the
+    controller's own model for u, so that (with an exact model) the servo error obeys
+    sigma'' + K_alpha sigma' + K_beta sigma = 0.
+
+    Arguments:
+        model: the controller's model (may differ from the plant's).
+        servo: the task.
+        k_alpha, k_beta: servo gains of (3.31) (scalars or l x l positive definite matrices).
+        alpha, beta: Baumgarte gains of the controller's geometric constraint (3.27).
+    """
+
+    model: Model
+    servo: ServoConstraint
+    k_alpha: Any = 20.0
+    k_beta: Any = 100.0
+    alpha: Any = DEFAULT_ALPHA
+    beta: Any = DEFAULT_BETA
+
+    def init(self, q0: Array, qd0: Array, t0) -> Any:
+        """Controller state (none for LagrangeCTC)."""
+        return ()
+
+    def step(self, state, q: Array, qd: Array, t, dt) -> ControlOutput:
+        """Input for the coming sample from the measured state (q, qd) at time t."""
+        sol = ctc_accelerations(
+            self.model, self.servo, q, qd, t, k_alpha=self.k_alpha, k_beta=self.k_beta, alpha=self.alpha, beta=self.beta
+        )
+        return ControlOutput(sol.u, state, sol.status)
+
+    def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
+        """Raise if acceleration-level CTC is impossible at q0 (tangential realisation)."""
+        cp = coupling(self.model, self.servo, q0, t0)
+        if checks.is_concrete(cp.tangential) and bool(cp.tangential):
+            raise ValueError(
+                "LagrangeCTC: the coupling matrix sigma_q N H is singular at q0 (rank "
+                f"{int(cp.rank)} of {cp.matrix.shape[0]}, scaled rcond {float(cp.rcond):.2e}): tangential "
+                "realisation, acceleration-level CTC cannot produce the inputs. Use DerivativeArrayCTC or "
+                "DiscretizationCTC (inverse dynamics: method='derivative_array' or 'discretization')."
+            )
+
