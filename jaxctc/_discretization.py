@@ -129,11 +129,27 @@ def input_error_estimate(u: Array, scheme: str) -> tuple[Array, Array]:
     |u_{k+1} - u_{k-1}| / 2 (about h |u'|, the lag uncertainty of an aligned input) for backward
     Euler (order 1); |u_{k+1} - 2 u_k + u_{k-1}| (about h^2 |u''|) for BDF2 (order 2).  Noise,
     the high-frequency content |D4 u| / 16 (4th difference): O(h^4) for a smooth u, about the
-    standard deviation of round-off noise in u (docs/theory.md, section 4B).
+    standard deviation of round-off noise in u (docs/theory.md, section 4B).  Both are spread by
+    a sliding maximum over ``MONITOR_WINDOW`` samples each side.
     """
-    trunc = _stencil(u, (-0.5, 0.0, 0.5) if scheme == "be" else (1.0, -2.0, 1.0))
-    noise = _stencil(u, (1.0, -4.0, 6.0, -4.0, 1.0)) / 16.0
-    return jnp.abs(trunc), jnp.abs(noise)
+    trunc = jnp.abs(_stencil(u, (-0.5, 0.0, 0.5) if scheme == "be" else (1.0, -2.0, 1.0)))
+    noise = jnp.abs(_stencil(u, (1.0, -4.0, 6.0, -4.0, 1.0))) / 16.0
+    return _window_max(trunc, MONITOR_WINDOW), _window_max(noise, MONITOR_WINDOW)
+
+
+#: Half-width (samples) of the sliding maximum of the error estimates: the error of an input near
+#: a kink of the task or a burst of round-off spreads over a few samples, its estimate does not.
+MONITOR_WINDOW = 4
+
+
+def _window_max(x: Array, w: int) -> Array:
+    """max of x[k - w .. k + w] along axis 0 (edge-padded)."""
+    N = x.shape[0]
+    xp = jnp.pad(x, [(w, w)] + [(0, 0)] * (x.ndim - 1), mode="edge")
+    out = xp[:N]
+    for i in range(1, 2 * w + 1):
+        out = jnp.maximum(out, xp[i : i + N])
+    return out
 
 
 @jax.tree_util.register_dataclass
@@ -176,26 +192,48 @@ class Discretization(InverseDynamicsMethod):
         if self.rtol is not None:
             checks.positive_tol(self.rtol, "rtol", "Discretization")
 
-    def solve(self, model, servo, ts, q0, qd0):
+    def solve(self, model, servo, ts, q0, qd0):  # noqa: C901
         dims = model.dims(q0)
         n, m = dims.n, dims.m
         h_all = jnp.diff(ts)
         lam0, u0 = static_inputs(model, q0, qd0, ts[0])
         z0 = jnp.concatenate([qd0, lam0, u0])
 
+        def solve_step(qa, va, z, t_next, c):
+            return implicit_step(model, servo, qa, va, z, t_next, c, dims, self.tol, self.max_iter)
+
         def step(carry, k):
             q, v, qp, vp, z = carry
             qa, va, c = _history(self.scheme, k, q, v, qp, vp, h_all[k])
-            q1, sol = implicit_step(model, servo, qa, va, z, ts[k + 1], c, dims, self.tol, self.max_iter)
+            q1, sol = solve_step(qa, va, z, ts[k + 1], c)
             v1 = sol.z[:n]
             return (q1, v1, q, v, sol.z), (q1, sol.z, sol.status, sol.iterations, sol.rcond)
 
-        _, (qs, zs, st, iters, rcond) = jax.lax.scan(step, (q0, qd0, q0, qd0, z0), jnp.arange(ts.shape[0] - 1))
+        if self.scheme == "bdf2":
+            # second-order start: the first interval by backward Euler with steps h and h/2,
+            # Richardson-extrapolated (2 x fine - coarse), so BDF2's history is O(h^3) accurate
+            t1, h = ts[1], h_all[0]
+            qc, sc = solve_step(q0, qd0, z0, t1, h)
+            qm, sm = solve_step(q0, qd0, z0, ts[0] + 0.5 * h, 0.5 * h)
+            qf, sf = solve_step(qm, sm.z[:n], sm.z, t1, 0.5 * h)
+            q1, z1 = 2.0 * qf - qc, 2.0 * sf.z - sc.z
+            st1 = jnp.maximum(jnp.maximum(sc.status, sm.status), sf.status)
+            first = (q1, z1, st1, sc.iterations + sm.iterations + sf.iterations, jnp.minimum(sc.rcond, sf.rcond))
+            _, rest = jax.lax.scan(step, (q1, z1[:n], q0, qd0, z1), jnp.arange(1, ts.shape[0] - 1))
+            qs, zs, st, iters, rcond = (jnp.concatenate([a[None], b]) for a, b in zip(first, rest))
+        else:
+            _, (qs, zs, st, iters, rcond) = jax.lax.scan(step, (q0, qd0, q0, qd0, z0), jnp.arange(ts.shape[0] - 1))
         q = jnp.concatenate([q0[None], qs])
         qd = jnp.concatenate([qd0[None], zs[:, :n]])
         lam = jnp.concatenate([lam0[None], zs[:, n : n + m]])
         u = jnp.concatenate([u0[None], zs[:, n + m :]])
         status = jnp.concatenate([jnp.zeros((1,), jnp.int32), st])
+        if self.scheme == "bdf2":
+            # an input of relative degree r depends on r derivatives of the task, which the BDF2
+            # recursion resolves only from its (r + 1)-th sample on: the inputs (and forces) at
+            # the first r + 1 samples are quadratic extrapolations of the next three
+            r_max = jnp.max(input_relative_degree(model, servo, q0, qd0, ts[0]))
+            u, lam = (_extrapolate_start(x, r_max + 1) for x in (u, lam))
         if self.align and self.scheme == "be":
             lam = _shift(lam, 1)
             u = _shift(u, input_shifts(model, servo, q0, qd0, ts[0]))
@@ -215,14 +253,31 @@ class Discretization(InverseDynamicsMethod):
         return Trajectory(ts, q, qd, u, lam, status), stats
 
 
+def _extrapolate_start(x: Array, s) -> Array:
+    """x[k] for k < s replaced by the quadratic through x[s], x[s+1], x[s+2] (s may be traced;
+    nothing happens when the grid is too short)."""
+    N = x.shape[0]
+    s = jnp.minimum(s, N - 3)
+    k = jnp.arange(N, dtype=x.dtype)[:, None]
+    d = k - s
+    x0, x1, x2 = (jax.lax.dynamic_index_in_dim(x, s + i, keepdims=False)[None] for i in range(3))
+    ext = 0.5 * (d - 1) * (d - 2) * x0 - d * (d - 2) * x1 + 0.5 * d * (d - 1) * x2
+    return jnp.where((d < 0) & (s >= 0), ext, x) if x.ndim == 2 else x
+
+
+def input_relative_degree(model: Model, servo: ServoConstraint, q0, qd0, t0) -> Array:
+    """(l,) relative degree of each input (the lowest derivative of sigma in which it appears);
+    traceable."""
+    from ._multipliers import coupling
+
+    return jnp.where(coupling(model, servo, q0, t0).column_coupled, 2, 4)  # TODO: by autodiff
+
+
 def input_shifts(model: Model, servo: ServoConstraint, q0, qd0, t0) -> Array:
     """(l,) samples by which backward Euler lags each input: r_j / 2 for an input of relative
     degree r_j (`input_relative_degree`: the lowest derivative of sigma in which u_j appears),
     at least one.  Traceable (an int array)."""
-    from ._multipliers import coupling
-
-    r = jnp.where(coupling(model, servo, q0, t0).column_coupled, 2, 4)  # TODO: relative degree by autodiff
-    return jnp.maximum(1, r // 2)
+    return jnp.maximum(1, input_relative_degree(model, servo, q0, qd0, t0) // 2)
 
 
 def _shift(x: Array, s) -> Array:
