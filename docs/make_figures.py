@@ -54,7 +54,7 @@ def batch_errors(path):
 
 
 def tuning_loss(path):
-    from jaxctc._tune import baumgarte_problem
+    from jaxctc.models import baumgarte_problem
 
     res = baumgarte_problem().run(steps=30)
     fig = plot.plot_tuning(res, title="tuning the Baumgarte alpha, beta (3.27) by gradient: "

@@ -151,10 +151,14 @@ def _array_residual(lay: _Layout, mode: str):
 
 
 class _Opts(NamedTuple):
+    """Static solver options: tolerance, iteration bound, the columns of u^(0) and of (q, q')
+    (None: the controller's array), and `lex`: minimum norm of the (q, q') block first."""
+
     tol: float
     max_iter: int
     u_cols: tuple
     state_cols: Optional[tuple]
+    lex: bool = False
 
 
 class _Solution(NamedTuple):
@@ -176,27 +180,61 @@ def _svd(Js):
     return U, jnp.concatenate([s, jnp.zeros(max(0, k - s.shape[0]), s.dtype)])[:k], Vt
 
 
+def _cols(opts: _Opts, k: int):
+    if opts.state_cols is None:
+        return np.arange(0), np.arange(k)
+    a, b = opts.state_cols
+    return np.arange(a, b), np.concatenate([np.arange(0, a), np.arange(b, k)])
+
+
+def _min_norm(Js, b, w):
+    """x = Js^+ b + (I - Js^+ Js) w (SVD, truncated at _STEP_RCOND): the min-norm least-squares
+    solution plus the part of w in the null space; and Q b -> the residual projector."""
+    U, s, Vt = _svd(Js)
+    mn = min(Js.shape)
+    keep = s > _STEP_RCOND * jnp.maximum(s[0], jnp.finfo(s.dtype).tiny)
+    sinv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)[:mn]
+    x = Vt[:mn].T @ (sinv * (U.T @ b)[:mn]) + w - Vt.T @ jnp.where(keep, Vt @ w, 0.0)
+    Uk = jnp.where(keep[:mn][None, :], U[:, :mn], 0.0)
+    return x, lambda y: y - Uk @ (Uk.T @ y)
+
+
+def _step(Js, b, w, opts: _Opts):
+    """A solution dy of Js dy = b (least squares): with `lex`, the (q, q') block of minimum norm
+    among all solutions and then the rest of minimum norm (the free directions of the STATE stay
+    at the guess, whatever the guess of the other unknowns); else plain minimum norm.  The
+    components of w along the free directions are added (w = 0 in the iterations; the tangent
+    of the predictor in `_solve_jvp`)."""
+    if not opts.lex or opts.state_cols is None:
+        return _min_norm(Js, b, w)[0]
+    si, ri = _cols(opts, Js.shape[1])
+    Jr = Js[:, ri]
+    _, Q = _min_norm(Jr, b, jnp.zeros(ri.shape[0], b.dtype))
+    xs = _min_norm(Q(Js[:, si]), Q(b), w[si])[0]
+    xr = _min_norm(Jr, b - Js[:, si] @ xs, w[ri])[0]
+    return jnp.zeros_like(w).at[si].set(xs).at[ri].set(xr)
+
+
 def _null_mask(s):
     return s <= NULL_RCOND * jnp.maximum(s[0], jnp.finfo(s.dtype).tiny)
 
 
-def _diagnostics(Js, opts: _Opts, svd=None):
+def _diagnostics(Js, opts: _Opts):
     """(cond, undetermined, internal) of a scaled Jacobian Js: the condition number over its
     numerical rank; the Frobenius norm of the u^(0) block of an orthonormal basis of the null
-    space with (q, q') fixed (0 when u^(0) is determined); and the dimension of the null space's
-    projection on (q, q') (free directions of the state = null(Js) - null(Js without (q, q')))."""
-    _, s, Vt = _svd(Js) if svd is None else svd
+    space with (q, q') fixed (0 when u^(0) is determined by (q, q')); and the dimension of the
+    null space's projection on (q, q') (free directions of the state = null(Js) - null(Js
+    without the (q, q') columns))."""
+    _, s, Vt = _svd(Js)
     null = _null_mask(s)
     cond = s[0] / jnp.min(jnp.where(null, jnp.inf, s))
-    k = Js.shape[1]
-    if opts.state_cols is None:
-        rest, Vr, null_r = np.arange(k), Vt, null
-    else:
-        a, b = opts.state_cols
-        rest = np.concatenate([np.arange(0, a), np.arange(b, k)])
-        _, sr, Vr = _svd(Js[:, rest])
+    si, ri = _cols(opts, Js.shape[1])
+    if si.shape[0]:
+        _, sr, Vr = _svd(Js[:, ri])
         null_r = _null_mask(sr)
-    u_idx = np.searchsorted(rest, np.arange(*opts.u_cols))
+    else:
+        Vr, null_r = Vt, null
+    u_idx = np.searchsorted(ri, np.arange(*opts.u_cols))
     und = jnp.sqrt(jnp.sum(jnp.where(null_r[:, None], Vr[:, u_idx] ** 2, 0.0)))
     return cond, und, jnp.sum(null) - jnp.sum(null_r)
 
@@ -213,46 +251,37 @@ def _value_and_jac(f):
     return fj
 
 
-def _pinv_apply(U, s, Vt, b):
-    """Min-norm least-squares solution V S^+ U^T b from the SVD of Js (truncated at _STEP_RCOND)."""
-    mn = min(U.shape[0], Vt.shape[0])
-    keep = s > _STEP_RCOND * s[0]
-    sinv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)[:mn]
-    return Vt[:mn].T @ (sinv * (U.T @ b)[:mn]), keep
-
-
 def _solve_impl(F, args, z0, opts: _Opts):
-    """Min-norm Gauss-Newton.  One residual-and-Jacobian evaluation per loop pass (traced once):
-    evaluate at z, freeze the equilibration at the first pass, stop when the scaled residual is
-    <= tol and the last step reached round-off (tiny, or no longer shrinking), else step."""
+    """Min-norm Gauss-Newton (`_step`).  One residual-and-Jacobian evaluation per loop pass
+    (traced once): evaluate at z, freeze the equilibration at the first pass, stop when the
+    scaled residual is <= tol and the last step reached round-off (tiny, or no longer
+    shrinking), else step."""
     fj = _value_and_jac(lambda z: F(z, args))
     p = jax.eval_shape(lambda z: F(z, args), z0).shape[0]
-    k = z0.shape[0]
-    dt = z0.dtype
+    k, dt = z0.shape[0], z0.dtype
 
     def body(st):
-        z, r, c, it, _, prev, prev2 = st[:7]
+        z, r, c, it, _, prev, prev2, _, _ = st
         Fz, J = fj(z)
         J = jnp.where(jnp.isfinite(J), J, 0.0)
         r0, c0 = equilibrate(J)
         r, c = jnp.where(it == 0, r0, r), jnp.where(it == 0, c0, c)
         Js = r[:, None] * J * c[None, :]
-        U, s, Vt = _svd(Js)
         res = jnp.max(jnp.abs(r * Fz))
         bad = ~(jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz)))
         polished = (prev <= _XTOL * (1.0 + jnp.max(jnp.abs(z / c)))) | (prev > 0.5 * prev2)
         done = bad | ((res <= opts.tol) & polished) | (it >= opts.max_iter)
-        dy = _pinv_apply(U, s, Vt, -r * Fz)[0]
+        dy = _step(Js, -r * Fz, jnp.zeros_like(z), opts)
         step = jnp.max(jnp.abs(dy))
         return (jnp.where(done, z, z + c * dy), r, c, it + jnp.where(done, 0, 1), done, jnp.where(done, prev, step),
-                jnp.where(done, prev2, prev), Fz, Js, U, s, Vt)
+                jnp.where(done, prev2, prev), Fz, Js)
 
-    one = jnp.ones((), dt)
-    init = (z0, jnp.ones(p, dt), jnp.ones(k, dt), jnp.asarray(0), jnp.asarray(False), jnp.inf * one, jnp.inf * one,
-            jnp.zeros(p, dt), jnp.zeros((p, k), dt), jnp.zeros((p, p), dt), jnp.zeros(k, dt), jnp.zeros((k, k), dt))
-    z, r, c, it, _, _, _, Fz, Js, U, s, Vt = jax.lax.while_loop(lambda st: ~st[4], body, init)
+    inf = jnp.asarray(jnp.inf, dt)
+    init = (z0, jnp.ones(p, dt), jnp.ones(k, dt), jnp.asarray(0), jnp.asarray(False), inf, inf, jnp.zeros(p, dt),
+            jnp.zeros((p, k), dt))
+    z, r, c, it, _, _, _, Fz, Js = jax.lax.while_loop(lambda st: ~st[4], body, init)
     resid = jnp.max(jnp.abs(r * Fz))
-    cond, und, internal = _diagnostics(Js, opts, (U, s, Vt))
+    cond, und, internal = _diagnostics(Js, opts)
     finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz))
     status = jnp.where(
         ~finite,
@@ -270,21 +299,18 @@ def _solve_cj(F, args, z0, opts):
 
 @_solve_cj.defjvp
 def _solve_jvp(F, opts, primals, tangents):
-    """Implicit tangent at the root z: dz = c (Js^+ (-r dF) + (I - Js^+ Js) dz0 / c), Js the
-    equilibrated Jacobian at z, dF the tangent of F in the arguments: the min-norm solution of the
-    linearised equations plus the predictor's tangent projected onto the null space (the free
-    directions are held at their predicted values; for a flat task they do not reach u^(0))."""
+    """Implicit tangent at the root z: dz = c dy, dy = `_step`(Js, -r dF, dz0 / c), Js the
+    equilibrated Jacobian at z (scales r, c of the solve), dF the tangent of F in the arguments:
+    the (lexicographic) min-norm solution of the linearised equations plus the predictor's
+    tangent along the free directions (they are held at their predicted values; for a flat task
+    they do not reach u^(0)).  Linear in (dargs, dz0), so reverse mode transposes it."""
     args, z0 = primals
     dargs, dz0 = tangents
     z, info, r, c = _solve_cj(F, args, z0, opts)
     Js = r[:, None] * jax.jacfwd(lambda z_: F(z_, args))(z) * c[None, :]
-    U, s, Vt = _svd(Js)
     dF = jax.jvp(lambda a: F(z, a), (args,), (dargs,))[1]
-    y1, keep = _pinv_apply(U, s, Vt, -r * dF)
-    w = dz0 / c
-    y2 = w - Vt.T @ jnp.where(keep, Vt @ w, 0.0)
-    zeros = jax.tree_util.tree_map(jnp.zeros_like, (info, r, c))
-    return (z, info, r, c), (c * (y1 + y2),) + zeros
+    dz = c * _step(Js, -r * dF, dz0 / c, opts)
+    return (z, info, r, c), (dz,) + jax.tree_util.tree_map(jnp.zeros_like, (info, r, c))
 
 
 def _solve(F, args, z0, opts: _Opts) -> _Solution:
@@ -366,10 +392,10 @@ def _sensitivities(model, servo, q, qd, t, max_order, u, mode):
     if not _concrete(q, qd, t, u):
         raise ValueError("relative_degree / task_structure need concrete (not traced) q, qd, t")
     u0 = _static_guess(model, q, qd, t)[1] if u is None else jnp.asarray(u, q.dtype)
-    # orders 4, 6, 8, ...: the low orders do not depend on the truncation, so stop at the first
+    # orders 2, 4, 6, ...: the low orders do not depend on the truncation, so stop at the first
     # truncation that shows every output its input (compile time grows quickly with the order)
     mo = int(max_order)
-    for K in sorted({min(k, mo) for k in (*range(4, mo + 2, 2), mo)}):
+    for K in sorted({min(k, mo) for k in (*range(2, mo + 2, 2), mo)}):
         D, scale = (np.asarray(x) for x in _input_sensitivity(model, servo, q, qd, t, u0, K=K, mode=mode))
         if np.all(_first_appearance(D, scale) >= 0):
             break
@@ -494,7 +520,7 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
 def _inverse_scan(model, servo, ts, q0, qd0, lay, integrate, tol, max_iter, mode):
     F = _array_residual(lay, mode)
     a, b = lay.u_cols
-    opts = _Opts(tol, max_iter, (a, b), lay.state_cols)
+    opts = _Opts(tol, max_iter, (a, b), lay.state_cols, lex=bool(integrate))
     n = lay.n
 
     def solve(z, t):

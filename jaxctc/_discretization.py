@@ -258,11 +258,10 @@ def _extrapolate_start(x: Array, s) -> Array:
     nothing happens when the grid is too short)."""
     N = x.shape[0]
     s = jnp.minimum(s, N - 3)
-    k = jnp.arange(N, dtype=x.dtype)[:, None]
-    d = k - s
+    d = (jnp.arange(N) - s).astype(x.dtype)[:, None]
     x0, x1, x2 = (jax.lax.dynamic_index_in_dim(x, s + i, keepdims=False)[None] for i in range(3))
     ext = 0.5 * (d - 1) * (d - 2) * x0 - d * (d - 2) * x1 + 0.5 * d * (d - 1) * x2
-    return jnp.where((d < 0) & (s >= 0), ext, x) if x.ndim == 2 else x
+    return jnp.where((d < 0) & (s >= 0), ext, x)
 
 
 def input_relative_degree(model: Model, servo: ServoConstraint, q0, qd0, t0) -> Array:

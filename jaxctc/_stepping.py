@@ -82,7 +82,8 @@ def time_loop(
     """Run the sample-hold-integrate loop over the grid `ts` (see the module docstring).
 
     Arguments:
-        ts: (N,) increasing grid; the last point is sampled but not integrated past.
+        ts: (N,) increasing grid; the last point is sampled (with the last step size as its
+            dt) and the state integrated past it is discarded.
         q0, qd0: (n,) initial state.
         carry0: initial loop carry (controller state; ``()`` if none).
         sample: ``sample(k, t, dt, q, qd, carry) -> Sample``.
@@ -102,7 +103,8 @@ def time_loop(
     def step(state, k):
         q, qd, carry = state
         t = ts[k]
-        dt = ts[jnp.minimum(k + 1, N - 1)] - t
+        # the last sample is not integrated past; its controller still sees the last step size
+        dt = jnp.where(k < N - 1, ts[jnp.minimum(k + 1, N - 1)] - t, t - ts[jnp.maximum(k - 1, 0)])
         s = sample(k, t, dt, q, qd, carry)
         h = dt / substeps
 

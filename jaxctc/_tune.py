@@ -255,10 +255,6 @@ def _task_data(tasks, seed: int, argument: str = "tasks"):
     return q0, qd0, tasks.servo_params, tasks.plant_params, keys
 
 
-def _as_plant(plant):
-    return Plant(plant) if not isinstance(plant, Plant) and hasattr(plant, "phi") else plant
-
-
 def tuning_objective(
     plant: Plant,
     controller: Any,
@@ -290,7 +286,7 @@ def tuning_objective(
             pass only.  Neither is jitted; the task arrays are arguments, so one compilation
             serves every task set of the same shapes.
     """
-    plant = _as_plant(plant)
+    plant = Plant.of(plant, "tune")
     gmap = GainMap.create(plant, controller, params_to_tune, parametrization)
     theta0 = gmap.init()
     mode = gradient_mode(gradient, theta0, checkpoint)
@@ -302,7 +298,8 @@ def tuning_objective(
     def task_loss(theta, q0_i, qd0_i, sp_i, pp_i, key_i):
         pl, ct = gmap.apply(theta, *configure(plant, controller, sp_i, pp_i))
         roll = closed_loop(pl, ct, q0_i, qd0_i, ts, substeps=substeps, disturbance=disturbance,
-                           disturbance_std=disturbance_std, noise_std=noise_std, key=key_i, checkpoint=checkpoint)
+                           disturbance_std=disturbance_std, noise_std=noise_std, key=key_i, throw=False,
+                           checkpoint=checkpoint)  # failed tasks are masked, not raised
         value = jnp.asarray(loss(roll), dtype)
         if value.shape != ():
             raise ValueError(f"tune: the loss must return a scalar per task, got shape {value.shape}")
@@ -538,7 +535,7 @@ def tune(
     final = float(forward(theta, data)[0])  # train loss at the final gains
     gains = {n: np.asarray(v) for n, v in gmap.value(theta).items()}
     init_gains = {n: np.asarray(v) for n, v in gmap.value(gmap.init()).items()}
-    pl, ct = gmap.apply(theta, _as_plant(plant), controller)
+    pl, ct = gmap.apply(theta, Plant.of(plant, "tune"), controller)
     return TuneResult(
         gains=gains, initial_gains=init_gains, loss_history=np.asarray(losses, np.float64), final_loss=final,
         val_steps=np.asarray(val_steps, np.int64), val_history=np.asarray(val_hist, np.float64),

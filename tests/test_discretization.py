@@ -1,0 +1,127 @@
+"""Direct discretization (docs/theory.md, section 4B): BE and BDF2 convergence against the trolley
+crane's closed-form (flat) inputs, the accuracy monitor, and DiscretizationCTC's sample time.
+
+Expected values: `jaxctc.models.trolley_crane.exact_inputs`, derived by hand from differential
+flatness (the load position is a flat output), independent of any discretisation.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxctc
+from jaxctc import models
+
+HORIZON = 1.2  # the reference moves on [0, 1] s (T = 1) and rests after
+
+
+@pytest.fixture(scope="module")
+def trolley():
+    return models.get("trolley_crane", T=1.0, t_final=HORIZON)
+
+
+@pytest.fixture(scope="module")
+def runs(trolley):
+    """Inverse dynamics by BE and BDF2 at steps 16 ms ... 0.25 ms: (h, ts, u, exact u, status)."""
+    exact = jax.jit(jax.vmap(lambda t: trolley.extras["exact_inputs"](t, trolley.model.params, trolley.servo.params)))
+    out = {}
+    for scheme in ("be", "bdf2"):
+        f = jax.jit(lambda ts, m=jaxctc.Discretization(scheme=scheme): jaxctc.inverse_dynamics(
+            trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=m, throw=False))
+        for h in (16e-3, 8e-3, 4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4):
+            ts = jnp.arange(int(round(HORIZON / h)) + 1, dtype=float) * h
+            tr = f(ts)
+            out[scheme, h] = (np.asarray(ts), np.asarray(tr.u), np.asarray(exact(ts)), np.asarray(tr.status))
+    return out
+
+
+def _rel_error(u, ue):
+    return np.abs(u - ue) / np.max(np.abs(ue), axis=0)
+
+
+def _far_from_kinks(ts, width=0.05):
+    """Samples more than `width` from the reference's kinks at t = 0 and t = T = 1 s, where the
+    C^4 smoothstep's 5th derivative jumps (the input's derivative jumps there, and any scheme of
+    order > 1 is locally first order)."""
+    return (ts > width) & (np.abs(ts - 1.0) > width) & (ts < HORIZON - width)
+
+
+def test_be_first_order(runs):
+    """Aligned backward Euler: max input error over the whole grid falls like h (order >= 0.9)
+    from 16 ms to 2 ms, where round-off does not yet matter."""
+    errs = [np.max(_rel_error(*runs["be", h][1:3]), axis=0) for h in (16e-3, 8e-3, 4e-3, 2e-3)]
+    orders = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
+    print("BE errors (F, T):", errs, "orders:", orders)
+    assert np.all(orders >= 0.9)
+
+
+def test_bdf2_second_order(runs):
+    """BDF2: input error away from the reference's kinks falls like h^2 (order >= 1.8) from 16 ms
+    to 2 ms; near the kinks it is first order (measured, printed)."""
+    errs, near = [], []
+    for h in (16e-3, 8e-3, 4e-3, 2e-3):
+        ts, u, ue, _ = runs["bdf2", h]
+        e = _rel_error(u, ue)
+        errs.append(np.max(e[_far_from_kinks(ts)], axis=0))
+        near.append(np.max(e, axis=0))
+    orders = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
+    print("BDF2 errors away from kinks (F, T):", errs, "orders:", orders, "max incl. kinks:", near)
+    assert np.all(orders >= 1.8)
+
+
+def test_round_off_floor_and_monitor(runs):
+    """Below ~1 ms the sampled task's round-off is amplified ~2^r/h^r: the error grows as h
+    shrinks (measured here for BE from 0.5 to 0.25 ms), and the monitor says so."""
+    e_05 = np.max(_rel_error(*runs["be", 5e-4][1:3]))
+    e_025 = np.max(_rel_error(*runs["be", 2.5e-4][1:3]))
+    assert e_025 > 3 * e_05  # the floor: smaller step, larger error
+    for scheme in ("be", "bdf2"):
+        st = runs[scheme, 2.5e-4][3]
+        assert np.mean(st == jaxctc.Status.ACCURACY_LOST) > 0.2
+
+
+@pytest.mark.parametrize("scheme", ["be", "bdf2"])
+def test_no_success_with_error_above_rtol(runs, scheme):
+    """At every step from 16 ms to 0.25 ms, no sample reports SUCCESS with an input error above
+    rtol = 1 % of the input's peak (the monitor's default)."""
+    for h in (16e-3, 8e-3, 4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4):
+        ts, u, ue, st = runs[scheme, h]
+        bad = (np.max(_rel_error(u, ue), axis=1) > 0.01) & (st == jaxctc.Status.SUCCESS)
+        assert not np.any(bad), (scheme, h, ts[bad][:5])
+        assert np.all((st == 0) | (st == jaxctc.Status.ACCURACY_LOST))  # Newton itself never failed
+
+
+def test_monitor_off_and_success_band(runs):
+    """Where the error is well below rtol (BDF2 at 2 ms away from the kinks) most samples succeed."""
+    ts, u, ue, st = runs["bdf2", 2e-3]
+    assert np.mean(st[_far_from_kinks(ts)] == 0) > 0.9
+
+
+def test_throw_names_accuracy_lost(trolley):
+    ts = jnp.arange(4801, dtype=float) * 2.5e-4
+    with pytest.raises(jaxctc.SolverError, match="ACCURACY_LOST.*derivative_array"):
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="discretization")
+
+
+def test_bad_scheme_and_tol(trolley):
+    ts = jnp.linspace(0, 0.01, 3)
+    with pytest.raises(ValueError, match="'scheme' must be one of"):
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=jaxctc.Discretization(scheme="rk4"))
+    with pytest.raises(ValueError, match="'tol' must be a positive finite number, got nan"):
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="discretization", tol=float("nan"))
+    with pytest.raises(ValueError, match="'max_iter' must be a positive integer, got 0"):
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="discretization", max_iter=0)
+
+
+def test_ctc_uses_the_sample_time(trolley):
+    """DiscretizationCTC with dt=None discretises over the sample time closed_loop passes; a fixed
+    dt that differs from it is refused (it used to blow up silently: 1 ms model step at 10 ms
+    sampling)."""
+    ts = jnp.arange(31, dtype=float) * 1e-2
+    ctrl = jaxctc.DiscretizationCTC(trolley.model, trolley.servo, rtol=None)
+    r = jaxctc.closed_loop(trolley.model, ctrl, trolley.q0, trolley.qd0, ts, substeps=4, throw=False)
+    assert np.all(np.asarray(r.status) == 0)
+    assert float(jnp.max(jnp.abs(r.servo_error))) < 0.05  # PD gains 100, 20 at 10 ms on a 1 s move
+    with pytest.raises(ValueError, match="'dt' = 0.001 s differs from the sample time 0.01 s"):
+        jaxctc.closed_loop(trolley.model, ctrl.__class__(trolley.model, trolley.servo, dt=1e-3), trolley.q0, trolley.qd0, ts)

@@ -1,0 +1,145 @@
+"""The shape of the API (docs/theory.md, sections 4 and 5): method objects and controllers plug in
+without editing `inverse_dynamics` or `closed_loop`; `throw=True` raises `SolverError` eagerly and
+from a jitted call; old method strings stay shorthands for the default objects."""
+
+import dataclasses
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxctc
+from jaxctc import models
+
+from models_for_tests import pendulum
+
+
+@pytest.fixture(scope="module")
+def crane():
+    return models.get("crane")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class HoldStill(jaxctc.InverseDynamicsMethod):
+    """A toy method defined here: the static inputs of the model at q0, held along the grid."""
+
+    scale: float = 1.0
+    needs_consistent_start: ClassVar[bool] = False
+
+    def solve(self, model, servo, ts, q0, qd0):
+        A = jax.jacfwd(model.phi)(q0, ts[0])
+        K = jnp.concatenate([A.T, -model.H(q0)], axis=1)
+        y = jnp.linalg.lstsq(K, -model.C(q0, qd0, ts[0]))[0]
+        N, m = ts.shape[0], A.shape[0]
+        rep = lambda x: jnp.broadcast_to(x, (N,) + x.shape)  # noqa: E731
+        traj = jaxctc.Trajectory(ts, rep(q0), rep(qd0), self.scale * rep(y[m:]), rep(y[:m]), jnp.zeros(N, jnp.int32))
+        return traj, {"calls": jnp.ones(N)}
+
+
+def test_toy_method_plugs_in(crane):
+    """A method object defined in the test runs through inverse_dynamics (validation, stats, throw)."""
+    ts = jnp.linspace(0.0, 0.1, 5)
+    tr = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method=HoldStill(scale=2.0))
+    # independent check: static equilibrium of (3.1) with q'' = 0: A^T lam - H u = -C
+    A = jax.jacfwd(crane.model.phi)(crane.q0, 0.0)
+    resid = A.T @ tr.lam[0] - crane.model.H(crane.q0) @ (tr.u[0] / 2.0) + crane.model.C(crane.q0, crane.qd0, 0.0)
+    assert float(jnp.max(jnp.abs(resid))) < 1e-9
+    assert tr.stats["calls"].shape == (5,)
+    with pytest.raises(TypeError, match="given both as keywords and through the method object"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method=HoldStill(), tol=1.0)
+
+
+def test_method_strings_are_shorthands(crane):
+    """'multipliers' with keyword options is the same as the Multipliers object."""
+    ts = jnp.linspace(0.0, 0.05, 6)
+    a = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method="multipliers", k_alpha=5.0, substeps=2)
+    b = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method=jaxctc.Multipliers(k_alpha=5.0, substeps=2))
+    np.testing.assert_array_equal(np.asarray(a.u), np.asarray(b.u))
+    with pytest.raises(TypeError, match="method='multipliers' takes no option\\(s\\) \\['align'\\]"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method="multipliers", align=True)
+    with pytest.raises(ValueError, match="method must be one of"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method="euler")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PD(jaxctc.Controller):
+    """A toy controller defined here: u = -kp x - kd x' on the pendulum's horizontal coordinate
+    (the task sigma = x), with an integer sample counter as its state."""
+
+    servo: jaxctc.ServoConstraint
+    kp: float = 50.0
+    kd: float = 10.0
+
+    def init(self, q0, qd0, t0):
+        return jnp.asarray(0)
+
+    def step(self, state, q, qd, t, dt):
+        u = jnp.stack([-self.kp * q[0] - self.kd * qd[0]])
+        return jaxctc.ControlOutput(u, state + 1, jnp.asarray(0, jnp.int32))
+
+
+def test_toy_controller_plugs_in():
+    """A controller defined in the test runs in closed_loop; with u = -kp x - kd x' the pendulum
+    released at 0.1 rad settles (checked against the same law applied by hand through simulate)."""
+    model = pendulum(m=1.0, L=1.0)
+    q0 = jnp.array([jnp.sin(0.1), -jnp.cos(0.1)])
+    ctrl = PD(jaxctc.ServoConstraint(lambda q, t, p: q[:1]))
+    ts = jnp.linspace(0.0, 2.0, 201)
+    r = jaxctc.closed_loop(model, ctrl, q0, jnp.zeros(2), ts, substeps=2)
+    # the same zero-order-hold input sequence through simulate gives the same states
+    tr = jaxctc.simulate(model, q0, jnp.zeros(2), ts, r.u, substeps=2)
+    np.testing.assert_allclose(np.asarray(tr.q), np.asarray(r.q), atol=1e-12)
+    assert abs(float(r.q[-1, 0])) < 0.1 * float(q0[0])
+    with pytest.raises(TypeError, match="must be a jaxctc.Controller"):
+        jaxctc.closed_loop(model, object(), q0, jnp.zeros(2), ts)
+
+
+def test_solver_error_from_jit(crane):
+    """throw=True under jaxctc.jit raises SolverError (same step and cause as the eager call)."""
+    trolley = models.get("trolley_crane")
+    ts = jnp.linspace(0.0, 0.05, 6)
+
+    def run(q0):
+        return jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, q0, trolley.qd0, method="multipliers").u
+
+    with pytest.raises(jaxctc.SolverError) as eager:
+        run(trolley.q0)
+    with pytest.raises(jaxctc.SolverError) as jitted:
+        jaxctc.jit(run)(trolley.q0)
+    assert jitted.value.status == eager.value.status == jaxctc.Status.TANGENTIAL
+    assert jitted.value.index == eager.value.index == (0,)
+    # plain jax.jit: the same message inside JAX's runtime error
+    with pytest.raises(jax.errors.JaxRuntimeError, match="TANGENTIAL"):
+        jax.jit(run)(trolley.q0).block_until_ready()
+
+
+def test_formulation_objects(crane):
+    """Forward-dynamics formulations as objects or names give the same q''."""
+    q, qd = crane.q0, crane.qd0 + 0.1
+    u = jnp.ones(4)
+    for name, obj in [("hypermatrix", jaxctc.HyperMatrix()), ("projection", jaxctc.Projection()),
+                      ("weighted_projection", jaxctc.WeightedProjection()), ("multipliers", jaxctc.ClosedFormMultipliers())]:
+        a = jaxctc.forward_dynamics(crane.model, q, qd, 0.0, u, method=name)[0]
+        b = jaxctc.forward_dynamics(crane.model, q, qd, 0.0, u, method=obj)[0]
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_public_modules_not_shadowed():
+    """Implementation modules are private; the public names are functions, the public submodules
+    are models, natural and plot."""
+    import importlib
+    import types
+
+    assert callable(jaxctc.tune) and callable(jaxctc.evaluate) and callable(jaxctc.simulate)
+    for name in ("models", "natural", "plot"):
+        assert isinstance(getattr(jaxctc, name), types.ModuleType)
+    for name in jaxctc.__all__:
+        assert not name.startswith("_")
+        obj = getattr(jaxctc, name)
+        if isinstance(obj, types.ModuleType):
+            assert name in ("models", "natural", "plot")
+    assert importlib.import_module("jaxctc._tune").tune is jaxctc.tune
