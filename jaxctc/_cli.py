@@ -123,7 +123,6 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     if args.distributed:
         jax.distributed.initialize()
     import jax.numpy as jnp
-    import numpy as np
 
     import jaxctc
     import jaxctc.models

@@ -15,7 +15,6 @@ import functools
 from typing import Callable, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["Status", "SolverError", "raise_on_failure", "jit"]
@@ -157,7 +156,7 @@ def jit(fun: Callable | None = None, **jit_kwargs) -> Callable:
         _PENDING.error = None
         try:
             return jax.block_until_ready(compiled(*args, **kwargs))
-        except jax.errors.JaxRuntimeError as e:
+        except jax.errors.JaxRuntimeError:
             err = getattr(_PENDING, "error", None)
             if err is None:
                 raise
