@@ -48,6 +48,18 @@ def model_sx(exm, servo):
         t, tg = ca.SX.sym("t"), ca.SX.sym("tg", 1)
         ref = r["start"] + (tg - r["start"]) * _smooth(t / float(r["T"]))
         sig = q[2] - ref[0]
+    elif exm.name == "trolley_crane":
+        n, m, l = 4, 1, 2
+        q = ca.SX.sym("q", n)
+        V = float(p["m_trolley"]) * g * q[1] + float(p["m_load"]) * g * q[3]
+        d = p["d_F"] / np.linalg.norm(p["d_F"])
+        H = ca.horzcat(ca.vertcat(d[0], d[1], 0.0, 0.0), -ca.gradient(_norm(q[2:4] - q[0:2]), q))
+        ax = p["axis_rail"] / np.linalg.norm(p["axis_rail"])
+        nrm = np.array([-ax[1], ax[0]])
+        phi = ca.dot(ca.DM(nrm), q[0:2] - ca.DM(p["origin_rail"]))
+        t, tg = ca.SX.sym("t"), ca.SX.sym("tg", 2)
+        ref = r["start"] + (tg - r["start"]) * _smooth(t / float(r["T"]))
+        sig = q[2:4] - ref
     else:
         raise ValueError(exm.name)
     fns = dict(

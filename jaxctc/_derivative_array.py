@@ -289,7 +289,7 @@ def _solve_impl(F, args, z0, opts: _Opts):
         jnp.where(und > DETERMINED_TOL, Status.SINGULAR, jnp.where(resid <= opts.tol, Status.SUCCESS, Status.NOT_CONVERGED)),
     )
     info = jnp.stack([status.astype(dt), it.astype(dt), resid, cond, und, internal.astype(dt)])
-    return z, info, r, c
+    return z, info, r, c, Js
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 3))
@@ -300,21 +300,22 @@ def _solve_cj(F, args, z0, opts):
 @_solve_cj.defjvp
 def _solve_jvp(F, opts, primals, tangents):
     """Implicit tangent at the root z: dz = c dy, dy = `_step`(Js, -r dF, dz0 / c), Js the
-    equilibrated Jacobian at z (scales r, c of the solve), dF the tangent of F in the arguments:
+    equilibrated Jacobian at z (returned by the solve, scales r, c), dF the tangent of F in the
+    arguments (one JVP):
     the (lexicographic) min-norm solution of the linearised equations plus the predictor's
     tangent along the free directions (they are held at their predicted values; for a flat task
     they do not reach u^(0)).  Linear in (dargs, dz0), so reverse mode transposes it."""
     args, z0 = primals
     dargs, dz0 = tangents
-    z, info, r, c = _solve_cj(F, args, z0, opts)
-    Js = r[:, None] * jax.jacfwd(lambda z_: F(z_, args))(z) * c[None, :]
+    out = _solve_cj(F, args, z0, opts)
+    z, r, c, Js = out[0], out[2], out[3], out[4]  # Js: the equilibrated Jacobian at z
     dF = jax.jvp(lambda a: F(z, a), (args,), (dargs,))[1]
     dz = c * _step(Js, -r * dF, dz0 / c, opts)
-    return (z, info, r, c), (dz,) + jax.tree_util.tree_map(jnp.zeros_like, (info, r, c))
+    return out, (dz,) + jax.tree_util.tree_map(jnp.zeros_like, out[1:])
 
 
 def _solve(F, args, z0, opts: _Opts) -> _Solution:
-    z, info, _, _ = _solve_cj(F, args, z0, opts)
+    z, info = _solve_cj(F, args, z0, opts)[:2]
     info = jax.lax.stop_gradient(info)
     return _Solution(z, info[0].astype(jnp.int32), info[1].astype(jnp.int32), info[2], info[3], info[4],
                      info[5].astype(jnp.int32))
@@ -324,6 +325,7 @@ def _solve(F, args, z0, opts: _Opts) -> _Solution:
 # Constrained motion series, relative degree and task structure
 
 
+@jax.jit
 def _static_guess(model, q, qd, t):
     """Least-squares (lam, u) of [phi_q^T, -H] [lam; u] = -C (q'' = 0): the first guess."""
     A = jax.jacfwd(model.phi)(q, t).reshape(-1, q.shape[0])
@@ -353,6 +355,7 @@ def _state_series(model, q, qd, t, U, K, mode):
     return Q, Lam
 
 
+@functools.partial(jax.jit, static_argnames=("lay", "mode"))
 def _cold_guess(model, q, qd, t, lay: _Layout, mode):
     """Guess for the array at (q, qd, t): the motion under the static inputs held constant."""
     lam0, u0 = _static_guess(model, q, qd, t)

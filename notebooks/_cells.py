@@ -20,7 +20,7 @@ NB1 = [
 # 1. The crane of Fig. 3.1, step by step
 
 This notebook follows the source text (the thesis chapter *Computed torque control of systems with
-redundant coordinates*, `seed/000_1b8a829e4ac58b6d.txt`) through its worked example: the crane-like
+redundant coordinates*, section 3.1; its equations are restated in `docs/theory.md`) through its worked example: the crane-like
 robot of Fig. 3.1 (a planar Acroboter). We build the model, write its task in the three forms of the text,
 count degrees of freedom and inputs, check that acceleration-level computed torque control (CTC) is
 possible, compute the inverse dynamics, close the loop with a mismatched plant, and watch the mechanism move.
@@ -127,8 +127,8 @@ All three forms are of full rank 4: the task is realisable at acceleration level
 ## Inverse dynamics along the task
 
 Before closing the loop, the feed-forward inputs: `inverse_dynamics` solves the DAE (3.1)-(3.3) for $q(t)$,
-$\lambda(t)$ and $u(t)$. Here with direct discretization (backward Euler, one Newton solve per step, DESIGN 4B);
-`method="multipliers"` (the hyper-matrix of DESIGN 4A) gives the same inputs to first order in the step.
+$\lambda(t)$ and $u(t)$. Here with direct discretization (backward Euler, one Newton solve per step, docs/theory.md section 4B);
+`method="multipliers"` (the hyper-matrix of docs/theory.md section 4A) gives the same inputs to first order in the step.
 The plot is labelled with the model's names: $F_{12}$ carries the weight of the whole crane,
 $F_{23} \approx F_{24}$ hold the payload, the thrust $F_T$ accelerates it sideways.
 '''),
@@ -215,7 +215,7 @@ The acceleration-level method of the source text stacks (3.1), (3.27) and (3.31)
 $(\ddot q, \lambda, u)$. That works only when the inputs reach the servo-constraints at acceleration level:
 the $l\times l$ coupling matrix $\sigma_q N H$ must be nonsingular. For a **collocated** task (the controlled
 coordinates are actuated) it is; for a **non-collocated** one (controlled coordinates passive) it can be
-exactly singular, the "tangential" case. Direct discretization (section 3.2.1 of the text; DESIGN 4B) solves
+exactly singular, the "tangential" case. Direct discretization (section 3.2.1 of the text; docs/theory.md section 4B) solves
 the discretised DAE (3.1)-(3.3) for the next state, $\lambda$ and $u$ by Newton instead, and works in both cases.
 
 This notebook: cart-pole, collocated vs non-collocated; then the accuracy of direct discretization against
@@ -284,7 +284,7 @@ fig
 
 As a feedback controller, direct discretization computes at every sample one backward-Euler step from the
 *measured* state, with the servo-constraint replaced by the PD law
-$\ddot e + K_D\dot e + K_P e = 0$ on the servo error (DESIGN 4B). Plant: tip mass 10 % heavier than the
+$\ddot e + K_D\dot e + K_P e = 0$ on the servo error (docs/theory.md section 4B). Plant: tip mass 10 % heavier than the
 controller's model.
 '''),
 ("code", r'''

@@ -253,7 +253,7 @@ def test_cartpole_mismatch_stable(cartpole_runs, case):
 
 
 def test_fully_actuated_newton_matches_multipliers(invdyn):
-    """planar_arm (n = m + l): method='newton' (DESIGN 4C) and the hyper-matrix method agree."""
+    """planar_arm (n = m + l): method='newton' (docs/theory.md, section 4C) and the hyper-matrix method agree."""
     arm = models.get("planar_arm")
     ts = jnp.linspace(0.0, 1.0, 101)
     a = invdyn["newton"](arm.model, arm.servo, ts, arm.q0, arm.qd0)

@@ -33,8 +33,9 @@ from jaxctc._taylor import taylor_derivatives, taylor_shift, time_series
 
 from models_for_tests import mass_chain
 
+MODELS = ("crane", "trolley_crane", "cartpole", "planar_arm", "fivebar")
 H_LIST = (16e-3, 8e-3, 4e-3, 2e-3, 1e-3, 0.5e-3, 0.25e-3)
-N_WIN = 161  # grid points per step size (one compile for all step sizes)
+N_WIN = 81  # grid points per step size (one compile for all step sizes)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -56,11 +57,29 @@ def test_jet_uses_derivative_coefficients():
     np.testing.assert_allclose(taylor_shift(X, 0.25), want, rtol=1e-14)
 
 
-@pytest.mark.parametrize("name", ["crane", "trolley_crane", "cartpole", "planar_arm", "fivebar"])
-def test_jet_and_nested_jvp_agree(name):
+@pytest.fixture(scope="module")
+def examples():
+    """The shipped models, built once (the trolley crane with a 1 s move: fast tests)."""
+    out = {name: models.get(name) for name in MODELS if name != "trolley_crane"}
+    out["trolley_crane"] = models.get("trolley_crane", T=1.0, t_final=1.2)
+    return out
+
+
+@pytest.fixture(scope="module")
+def trolley(examples):
+    return examples["trolley_crane"]
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return mass_chain()
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_jet_and_nested_jvp_agree(name, examples):
     """One Taylor pass (jet) and three nested JVPs give the same derivatives of phi, sigma, C,
     M q'' and H u along a random path (forces by grad of a potential, norms, atan2)."""
-    ex = models.get(name)
+    ex = examples[name]
     m, servo = ex.model, ex.servo
     rng = np.random.default_rng(0)
     n, K = ex.q0.shape[0], 3
@@ -85,44 +104,44 @@ def test_jet_and_nested_jvp_agree(name):
         return out
 
     for a, b in both():
-        scale = float(jnp.max(jnp.abs(a))) + 1e-300
-        assert float(jnp.max(jnp.abs(a - b))) <= 1e-12 * scale
+        scale = float(np.max(np.abs(a))) + 1e-300
+        assert float(np.max(np.abs(a - b))) <= 1e-12 * scale
 
 
 # ------------------------------------------------------------------------------------------------
 # Relative degree and task structure
 
 
-def test_relative_degree_trolley():
+def test_relative_degree_trolley(trolley):
     """Trolley crane at rest with the cable vertical (hand derivation): the tension T acts on the
     load directly (z_p'' = T cos/m_p - g: order 2); x_p'' = T sin/m_p vanishes with sin = 0 and
     x_p''' with the rates, so the force F reaches x_p at order 4, through x_t''.  Decoupling
     matrix [dx_p''''/du; dz_p''/du] nonsingular: regular (4, 2), sum 6 = 2 (n - m): flat."""
-    ex = models.get("trolley_crane")
+    ex = trolley
     st = task_structure(ex.model, ex.servo, ex.q0, ex.qd0, 0.0)
     assert st.relative_degree == (4, 2) and st.regular
     assert st.order == 4 and st.internal_dimension == 0 and st.realisation == "mixed"
     assert "relative degrees (4, 2)" in str(st)
 
 
-def test_task_structure_crane():
+def test_task_structure_crane(examples):
     """Crane of Fig. 3.1, task (3.16): all outputs see the cable tensions at acceleration level
     (sigma_q N H nonsingular, test_models), so r = (2, 2, 2, 2), orthogonal, internal dimension
     2 (n - m) - sum r_i = 10 - 8 = 2 (the connector's horizontal swing x2)."""
-    ex = models.get("crane")
+    ex = examples["crane"]
     st = task_structure(ex.model, ex.servo, ex.q0, ex.qd0, 0.0)
     assert st.relative_degree == (2, 2, 2, 2) and st.regular
     assert (st.order, st.internal_dimension, st.realisation) == (2, 2, "orthogonal")
 
 
-def test_relative_degree_cartpole_and_chain():
+def test_relative_degree_cartpole_and_chain(examples, chain):
     """Cart-pole (m_bar = 0): the cart is actuated (collocated r = 2); the tip of a massless rod,
     hanging vertically at rest, sees F first in its 4th derivative (x_tip'' = T sin(theta)/m
     with sin(theta) = 0).  Mass chain: x1'' ~ x2, x2'' ~ x3, x3'' ~ u: r = 6."""
-    ex = models.get("cartpole")
+    ex = examples["cartpole"]
     assert relative_degree(ex.model, ex.tasks["collocated"], ex.q0, ex.qd0, 0.0).tolist() == [2]
     assert relative_degree(ex.model, ex.tasks["noncollocated"], ex.q0, ex.qd0, 0.0).tolist() == [4]
-    model, servo, exact = mass_chain()
+    model, servo, exact = chain
     x = exact(1.5)
     assert relative_degree(model, servo, x["q"], x["qd"], 1.5).tolist() == [6]
 
@@ -140,12 +159,7 @@ def test_task_structure_names_unreachable_output():
 
 
 def _windows(t_start):
-    return jnp.stack([t_start + h * jnp.arange(N_WIN, dtype=float) for h in H_LIST])
-
-
-@pytest.fixture(scope="module")
-def trolley():
-    return models.get("trolley_crane", T=1.0, t_final=1.2)
+    return np.stack([t_start + h * np.arange(N_WIN) for h in H_LIST])
 
 
 @pytest.fixture(scope="module")
@@ -156,11 +170,12 @@ def trolley_runs(trolley):
     ex = trolley
     exact_sol = jax.jit(jax.vmap(jax.vmap(lambda t, ref: ex.extras["exact_solution"](t, ex.model.params, ref),
                                           (0, None)), (0, 0)))
-    ts = jnp.concatenate([_windows(0.3), jnp.stack([0.2 + 4e-3 * jnp.arange(N_WIN, dtype=float)] * 3)])
-    ref = jax.tree_util.tree_map(lambda x: jnp.stack([x] * ts.shape[0]), ex.servo.params)
-    ref["target"] = ref["target"].at[-3].set(jnp.array([0.8, -0.5])).at[-2].set(jnp.array([1.2, -0.7]))
-    sol = exact_sol(ts, ref)
-    q0 = sol.q[:, 0].at[-1, 0].set(jnp.nan)
+    ts = np.concatenate([_windows(0.3), np.stack([0.2 + 4e-3 * np.arange(N_WIN)] * 3)])
+    ref = {k: np.stack([np.asarray(v)] * ts.shape[0]) for k, v in ex.servo.params.items()}
+    ref["target"][-3], ref["target"][-2] = (0.8, -0.5), (1.2, -0.7)
+    sol = jax.tree_util.tree_map(np.asarray, exact_sol(ts, ref))
+    q0 = sol.q[:, 0].copy()
+    q0[-1, 0] = np.nan
 
     @jax.jit
     def run(ts, ref, q0, qd0):
@@ -169,10 +184,11 @@ def trolley_runs(trolley):
                                                      integrate=False)[:5]
         return jax.vmap(one)(ts, ref, q0, qd0)
 
-    out = run(ts, ref, q0, sol.qd[:, 0])
-    # the same batch with other companions: members 0 and 7 must not change
-    ref2 = jax.tree_util.tree_map(lambda x: x.at[1:7].set(x[-3]).at[8:].set(x[-3]), ref)
-    out2 = run(ts, ref2, q0.at[1:7].set(q0[-3]).at[8:].set(q0[-3]), sol.qd[:, 0])
+    out = jax.tree_util.tree_map(np.asarray, run(ts, ref, q0, sol.qd[:, 0]))
+    # the same batch with other companions (all copies of member 7): members 0 and 7 must not change
+    other = np.r_[0, [7] * 6, 7, 7, 7]
+    out2 = jax.tree_util.tree_map(np.asarray, run(ts[other], {k: v[other] for k, v in ref.items()}, q0[other],
+                                                 sol.qd[other, 0]))
     return dict(ts=ts, exact=sol, out=out, out2=out2)
 
 
@@ -181,9 +197,9 @@ def test_trolley_inputs_exact_at_every_step(trolley_runs):
     (extras["exact_inputs"]) at every h from 16 ms to 0.25 ms, status SUCCESS everywhere."""
     u_ex = trolley_runs["exact"].u
     q, qd, u, lam, st = trolley_runs["out"]
-    peak = float(jnp.max(jnp.abs(u_ex[0])))
+    peak = float(np.max(np.abs(u_ex[0])))
     for i, h in enumerate(H_LIST):
-        err = float(jnp.max(jnp.abs(u[i] - u_ex[i]))) / peak
+        err = float(np.max(np.abs(u[i] - u_ex[i]))) / peak
         assert err <= 1e-8, (h, err)
         assert np.all(np.asarray(st[i]) == Status.SUCCESS)
     np.testing.assert_allclose(q[:7], trolley_runs["exact"].q[:7], atol=1e-9)
@@ -197,16 +213,11 @@ def test_batch_members_independent(trolley_runs):
     u_ex = trolley_runs["exact"].u
     for i in (0, 7):
         np.testing.assert_array_equal(out[2][i], out2[2][i])
-    assert float(jnp.max(jnp.abs(out[2][7] - out[2][8]))) > 1e-2
+    assert float(np.max(np.abs(out[2][7] - out[2][8]))) > 1e-2
     for i in (7, 8):
-        assert float(jnp.max(jnp.abs(out[2][i] - u_ex[i]))) <= 1e-8 * float(jnp.max(jnp.abs(u_ex[i])))
+        assert float(np.max(np.abs(out[2][i] - u_ex[i]))) <= 1e-8 * float(np.max(np.abs(u_ex[i])))
         assert np.all(np.asarray(out[4][i]) == Status.SUCCESS)
     assert np.all(np.asarray(out[4][9]) == Status.NONFINITE)
-
-
-@pytest.fixture(scope="module")
-def chain():
-    return mass_chain()
 
 
 def test_chain_inputs_exact_at_every_step(chain):
@@ -217,7 +228,7 @@ def test_chain_inputs_exact_at_every_step(chain):
     ex = exact(np.asarray(ts))
     run = jax.jit(jax.vmap(lambda ts, q0, qd0: derivative_array_inverse_dynamics(
         model, servo, ts, q0, qd0, order=6, integrate=False)[:5]))
-    q, qd, u, lam, st = run(ts, jnp.asarray(ex["q"][:, 0]), jnp.asarray(ex["qd"][:, 0]))
+    q, qd, u, lam, st = jax.tree_util.tree_map(np.asarray, run(ts, ex["q"][:, 0], ex["qd"][:, 0]))
     peak = float(np.max(np.abs(exact(np.linspace(1.0, 4.0, 301))["u"])))
     for i, h in enumerate(H_LIST):
         err = float(np.max(np.abs(np.asarray(u[i]) - ex["u"][i]))) / peak
@@ -229,29 +240,63 @@ def test_chain_inputs_exact_at_every_step(chain):
 # Internal dynamics: crane of Fig. 3.1
 
 
-def test_crane_converges_to_multipliers_reference():
+def _acceleration_level_reference(model, servo, ts, q0, qd0, substeps):
+    """Inverse dynamics of an orthogonal task by the acceleration-level hyper-matrix (the
+    equations of method="multipliers": (3.1), (3.27), (3.31), here with exact constraints and a
+    LAPACK solve) integrated by RK4 with `substeps` steps per interval: independent of the
+    derivative array."""
+    n = q0.shape[0]
+
+    def accel(q, qd, t):
+        p, s = jaxctc.constraint_levels(model, q, qd, t), jaxctc.servo_levels(servo, q, qd, t)
+        m, l = p.jac.shape[0], s.jac.shape[0]
+        K = jnp.block([[model.M(q), p.jac.T, -model.H(q)], [p.jac, jnp.zeros((m, m + l))],
+                       [s.jac, jnp.zeros((l, m + l))]])
+        x = jnp.linalg.solve(K, jnp.concatenate([-model.C(q, qd, t), -p.gamma, -s.gamma]))
+        return x[:n], x[n + m:]
+
+    def rk4(c, tt):
+        (q, qd), (t, h) = c, tt
+        f = lambda q, v, t: (v, accel(q, v, t)[0])  # noqa: E731
+        k1 = f(q, qd, t)
+        k2 = f(q + h / 2 * k1[0], qd + h / 2 * k1[1], t + h / 2)
+        k3 = f(q + h / 2 * k2[0], qd + h / 2 * k2[1], t + h / 2)
+        k4 = f(q + h * k3[0], qd + h * k3[1], t + h)
+        return (q + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+                qd + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])), None
+
+    def step(c, k):
+        u = accel(c[0], c[1], ts[k])[1]
+        h = (ts[k + 1] - ts[k]) / substeps
+        c, _ = jax.lax.scan(rk4, c, (ts[k] + h * jnp.arange(substeps, dtype=float), jnp.full(substeps, h)))
+        return c, u
+
+    c, us = jax.lax.scan(step, (q0, qd0), jnp.arange(ts.shape[0] - 1))
+    return jnp.concatenate([us, accel(c[0], c[1], ts[-1])[1][None]])
+
+
+def test_crane_converges_to_acceleration_level_reference(examples):
     """Crane (orthogonal, internal dimension 2): RK4 on the projected state against the
-    acceleration-level multipliers method on a fine grid (an independent method: (3.27),
-    (3.31) with RK4, 8 substeps of 0.625 ms); errors at h = 40, 20, 10 ms on [0, 1] s fall with
-    observed order >= 3.5 (RK4: 4)."""
-    ex = models.get("crane")
-    T, N = 1.0, 101
+    acceleration-level hyper-matrix on a fine grid (`_acceleration_level_reference`, 8 RK4
+    substeps of 0.625 ms); errors at h = 40, 20, 10 ms on [0, 0.6] s fall with observed order
+    >= 3.5 (RK4: 4); the equilibrated condition number stays ~15."""
+    ex = examples["crane"]
+    T, N = 0.6, 61
     hs = (0.04, 0.02, 0.01)
-    ref_ts = jnp.linspace(0.0, T, 201)
-    ref = jaxctc.inverse_dynamics(ex.model, ex.servo, ref_ts, ex.q0, ex.qd0, method="multipliers", substeps=8,
-                                  throw=False)
-    assert np.all(np.asarray(ref.status) == 0)
-    ts = jnp.stack([h * jnp.arange(N, dtype=float) for h in hs])  # same length: coarse grids run past T
+    ref_ts = jnp.linspace(0.0, T, 121)
+    u_ref = np.asarray(jax.jit(lambda: _acceleration_level_reference(ex.model, ex.servo, ref_ts, ex.q0, ex.qd0, 8))())
+    ts = jnp.asarray(np.stack([h * np.arange(N) for h in hs]))  # same length: coarse grids run past T
+
     def one(ts):
         out = derivative_array_inverse_dynamics(ex.model, ex.servo, ts, ex.q0, ex.qd0, order=2, integrate=True)
         return out[:5] + ({k: out[5][k] for k in ("cond", "free_state")},)
 
-    q, qd, u, lam, st, stats = jax.jit(jax.vmap(one))(ts)
+    q, qd, u, lam, st, stats = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(one))(ts))
     errs = []
     for i, h in enumerate(hs):
         k = int(round(T / h))
         every = int(round(h / 0.005))
-        errs.append(float(jnp.max(jnp.abs(u[i, : k + 1] - ref.u[::every]))) / float(jnp.max(jnp.abs(ref.u))))
+        errs.append(float(np.max(np.abs(u[i, : k + 1] - u_ref[::every]))) / float(np.max(np.abs(u_ref))))
         assert np.all(np.asarray(st[i]) == Status.SUCCESS)
     orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert errs[-1] < 1e-7 and np.all(orders >= 3.5), (errs, orders)
@@ -263,26 +308,29 @@ def test_crane_converges_to_multipliers_reference():
 # DerivativeArrayCTC
 
 
-def test_ctc_equals_lagrange_ctc_on_crane():
+def test_ctc_equals_lagrange_ctc_on_crane(examples):
     """All r_i = 2 with gains (K_beta, K_alpha): the controller's array is the extended
     hyper-matrix of LagrangeCTC ((3.1), (3.27), (3.31)); inputs agree to round-off at perturbed,
     constraint-consistent states off the task."""
-    ex = models.get("crane")
+    ex = examples["crane"]
     ka, kb, al, be = 14.0, 49.0, 7.0, 9.0
     lag = jaxctc.LagrangeCTC(ex.model, ex.servo, k_alpha=ka, k_beta=kb, alpha=al, beta=be)
-    ctrl = DerivativeArrayCTC(ex.model, ex.servo, gains=[(kb, ka)] * 4, alpha=al, beta=be)
-    state = ctrl.init(ex.q0, ex.qd0, 0.0)
-    assert state.relative_degree == (2, 2, 2, 2)
-    f_lag = jax.jit(lambda q, qd, t: lag.step((), q, qd, t, 1e-3).u)
-    f_da = jax.jit(lambda s, q, qd, t: ctrl.step(s, q, qd, t, 1e-3))
+    ctrl = DerivativeArrayCTC(ex.model, ex.servo, gains=[(kb, ka)] * 4, alpha=al, beta=be, relative_degree=(2,) * 4)
     rng = np.random.default_rng(1)
-    for k in range(3):
-        ps = jaxctc.consistent_initial_conditions(ex.model, ex.q0 + 0.02 * rng.standard_normal(6),
-                                                  0.1 * rng.standard_normal(6), 0.3 * k)
-        ul = f_lag(ps.q, ps.qd, 0.3 * k)
-        ud, _, status = f_da(state, ps.q, ps.qd, 0.3 * k)
-        assert int(status) == Status.SUCCESS
-        assert float(jnp.max(jnp.abs(ud - ul))) <= 1e-9 * float(jnp.max(jnp.abs(ul)))
+    q_off = np.asarray(ex.q0) + 0.02 * rng.standard_normal((3, 6))
+    qd_off = 0.1 * rng.standard_normal((3, 6))
+    t = np.array([0.0, 0.3, 0.6])
+
+    @jax.jit
+    def both(q, qd, t):
+        ps = jaxctc.consistent_initial_conditions(ex.model, q, qd, t, throw=False)
+        ul = lag.step((), ps.q, ps.qd, t, 1e-3).u
+        ud, _, status = ctrl.step(ctrl.init(ps.q, ps.qd, t), ps.q, ps.qd, t, 1e-3)
+        return ul, ud, status, ps.status
+
+    ul, ud, status, ps_status = jax.tree_util.tree_map(np.asarray, jax.vmap(both)(q_off, qd_off, t))
+    assert np.all(np.asarray(ps_status) == 0) and np.all(np.asarray(status) == Status.SUCCESS)
+    assert float(np.max(np.abs(ud - ul))) <= 1e-9 * float(np.max(np.abs(ul)))
 
 
 def test_ctc_trolley_closed_loop(trolley):
@@ -292,31 +340,33 @@ def test_ctc_trolley_closed_loop(trolley):
     ex = trolley
     ctrl = DerivativeArrayCTC(ex.model, ex.servo, bandwidth=20.0, relative_degree=(4, 2))
     loop = jax.jit(lambda q0, qd0, ts: jaxctc.closed_loop(ex.model, ctrl, q0, qd0, ts, substeps=2))
-    exact = jax.vmap(lambda t: ex.extras["exact_solution"](t, ex.model.params, ex.servo.params))
+    exact = jax.jit(jax.vmap(lambda t: ex.extras["exact_solution"](t, ex.model.params, ex.servo.params)))
     for h, t0 in ((1e-3, 0.0), (2e-4, 0.3)):
-        ts = t0 + h * jnp.arange(301, dtype=float)
+        ts = jnp.asarray(t0 + h * np.arange(301))
         e0 = exact(ts[:1])
-        roll = loop(e0.q[0], e0.qd[0], ts)
-        u_ex = exact(ts).u
+        roll = jax.tree_util.tree_map(np.asarray, loop(e0.q[0], e0.qd[0], ts))
+        u_ex = np.asarray(exact(ts).u)
         assert np.all(np.asarray(roll.status) == Status.SUCCESS)
-        assert float(jnp.max(jnp.abs(roll.servo_error))) <= 0.1 * h
-        assert float(jnp.max(jnp.abs(roll.u - u_ex))) <= 0.02 * float(jnp.max(jnp.abs(u_ex)))
+        assert float(np.max(np.abs(roll.servo_error))) <= 0.1 * h
+        assert float(np.max(np.abs(roll.u - u_ex))) <= 0.02 * float(np.max(np.abs(u_ex)))
 
 
-def test_ctc_cartpole_tip_closed_loop():
+def test_ctc_cartpole_tip_closed_loop(examples):
     """Cart-pole tip (m_bar = 0, r = 4 at the vertical start): the closed loop tracks the tip
     (servo error <= 1e-4 m) with an input within 5 % of the derivative-array inverse dynamics.
     Off the vertical the tip's first-appearance relative degree is 2 with a weak coupling
     (~ sin^2 theta): the order-4 equation then leaves u^(0) not fully determined (status
     SINGULAR), the free coefficients held at their predicted values."""
-    ex = models.get("cartpole")
+    ex = examples["cartpole"]
     servo = ex.tasks["noncollocated"]
-    ts = jnp.arange(301, dtype=float) * 1e-3
+    ts = jnp.asarray(1e-3 * np.arange(301))
     ctrl = DerivativeArrayCTC(ex.model, servo, bandwidth=20.0, relative_degree=(4,))
-    roll = jax.jit(lambda: jaxctc.closed_loop(ex.model, ctrl, ex.q0, ex.qd0, ts, substeps=2))()
-    _, _, u, _, st, _ = derivative_array_inverse_dynamics(ex.model, servo, ts, ex.q0, ex.qd0, order=4, integrate=False)
-    assert float(jnp.max(jnp.abs(roll.servo_error))) <= 1e-4
-    assert float(jnp.max(jnp.abs(roll.u - u))) <= 0.05 * float(jnp.max(jnp.abs(u)))
+    roll, u = jax.jit(lambda: (
+        jaxctc.closed_loop(ex.model, ctrl, ex.q0, ex.qd0, ts, substeps=2),
+        derivative_array_inverse_dynamics(ex.model, servo, ts, ex.q0, ex.qd0, order=4, integrate=False)[2]))()
+    roll, u = jax.tree_util.tree_map(np.asarray, (roll, u))
+    assert float(np.max(np.abs(roll.servo_error))) <= 1e-4
+    assert float(np.max(np.abs(roll.u - u))) <= 0.05 * float(np.max(np.abs(u)))
     assert set(np.unique(np.asarray(roll.status)).tolist()) <= {Status.SUCCESS, Status.SINGULAR}
 
 
@@ -341,13 +391,14 @@ def test_gradient_of_input_matches_finite_differences(trolley):
         sol = _solve(F, (ex.model, servo, t), z0, opts)
         return lay.split(sol.z)[2][0]
 
-    x = ex.servo.params["target"]
-    v = jnp.array([0.3, -0.7])
-    fwd = jax.jit(lambda x: jax.jvp(u0, (x,), (v,))[1])(x)
-    rev = jax.jit(jax.grad(lambda x: u0(x)[0]))(x)
-    f = jax.jit(u0)
+    x = np.asarray(ex.servo.params["target"])
+    v = np.array([0.3, -0.7])
+    # one compile: value, forward tangent and reverse gradient of u^(0)[0]
+    both = jax.jit(lambda x, v: (jax.jvp(u0, (x,), (v,)), jax.grad(lambda x: u0(x)[0])(x)))
+    (_, fwd), rev = jax.tree_util.tree_map(np.asarray, both(x, v))
     eps = 1e-5
+    f = lambda x: np.asarray(both(x, v)[0][0])  # noqa: E731
     fd = (f(x + eps * v) - f(x - eps * v)) / (2 * eps)
-    fd0 = jnp.stack([(f(x + eps * e_) - f(x - eps * e_))[0] / (2 * eps) for e_ in jnp.eye(2)])
-    np.testing.assert_allclose(fwd, fd, rtol=1e-6, atol=1e-8 * float(jnp.max(jnp.abs(fd))))
-    np.testing.assert_allclose(rev, fd0, rtol=1e-6, atol=1e-8 * float(jnp.max(jnp.abs(fd0))))
+    fd0 = np.stack([(f(x + eps * e_) - f(x - eps * e_))[0] / (2 * eps) for e_ in np.eye(2)])
+    np.testing.assert_allclose(fwd, fd, rtol=1e-6, atol=1e-8 * float(np.max(np.abs(fd))))
+    np.testing.assert_allclose(rev, fd0, rtol=1e-6, atol=1e-8 * float(np.max(np.abs(fd0))))

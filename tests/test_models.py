@@ -30,7 +30,7 @@ def examples():
 
 @jax.jit
 def coupling(model, servo, q, t=0.0):
-    """sigma_q N H with N = M^-1 - M^-1 A^T (A M^-1 A^T)^-1 A M^-1 (DESIGN 4A), written out."""
+    """sigma_q N H with N = M^-1 - M^-1 A^T (A M^-1 A^T)^-1 A M^-1 (docs/theory.md, section 4A), written out."""
     A = jax.jacfwd(model.phi)(q, t)
     Mi = jnp.linalg.inv(model.M(q))
     N = Mi - Mi @ A.T @ jnp.linalg.solve(A @ Mi @ A.T, A @ Mi)

@@ -109,7 +109,7 @@ def trolley_crane(
     Task: tasks["load"] (default): the load position follows a C^4 rest-to-rest move from
     (0, -1.0) to (1.0, -0.6) m in 6 s (servo params {"start", "target", "T"}): non-collocated,
     relative degree 4; the coupling sigma_q N H is singular (F does not reach the load's
-    acceleration): the "tangential" case, for direct discretization (DESIGN 4B).
+    acceleration): the "tangential" case, for direct discretization (docs/theory.md, section 4B).
 
     extras: {"exact_solution": exact_solution(t, params, ref), "exact_inputs": exact_inputs(t,
     params, ref)}, the closed-form flat solution (call with model.params, servo.params).
