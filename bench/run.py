@@ -1,4 +1,4 @@
-"""`python -m bench [--smoke] [--out DIR]`: W1 closed loop, W2 direct discretization, W3 gradient,
+"""`python -m bench [--smoke] [--out DIR]`: W1 closed loop, W2 direct discretization, W3 gradient, W4 tangential inverse dynamics at equal accuracy,
 compile times, horizon scaling; jaxctc vs CasADi generated C vs batched NumPy, side by side."""
 
 from __future__ import annotations
@@ -305,6 +305,11 @@ def main(argv=None):
               f"{entry['jaxctc']['newton_iters_per_step']:.2f} it/step"
               + (f"; casadi {entry['casadi']['steps_per_s']:.3g}" if "casadi" in entry else ""), flush=True)
 
+    # ---------------- W4 tangential inverse dynamics at equal accuracy
+    from . import w4 as w4_mod
+
+    res["W4"] = w4_mod.run(smoke, ca, n_cores, reps, failures)
+
     res["failures"] = failures
     _write(res, args.out, smoke)
     if failures:
@@ -313,9 +318,10 @@ def main(argv=None):
     return 0
 
 
-def _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps):
-    """The same backward-Euler residual as jaxctc.ctc._be_residual in CasADi SX, solved by
-    CasADi's rootfinder('newton'), mapaccum over time, map over the batch (threads)."""
+def _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps, h=None):
+    """The same backward-Euler residual as jaxctc's (`jaxctc._discretization._residual`) in CasADi
+    SX, solved by CasADi's rootfinder('newton'), mapaccum over time, map over the batch (threads);
+    step h (default DT)."""
     import casadi as ca
 
     from .casadi_sx import model_sx
@@ -326,7 +332,7 @@ def _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps):
     qk, vk = ca.SX.sym("q", n), ca.SX.sym("v", n)
     t1 = ca.SX.sym("t1")
     tg = ca.SX.sym("tg", l if servo.params["target"].shape[0] == l else servo.params["target"].shape[0])
-    h = DT
+    h = DT if h is None else h
     v1, lam, u = z[:n], z[n:n + m], z[n + m:]
     q1 = qk + h * v1
     Mx = ca.DM(np.asarray(exm.model.M(exm.q0)))
@@ -358,7 +364,7 @@ def _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps):
         del sv
         X0.append(np.concatenate([np.asarray(exm.q0), np.asarray(exm.qd0), np.asarray(exm.qd0), np.asarray(lam0), np.asarray(u0)]))
     X0 = np.stack(X0, axis=1)
-    ts = (np.arange(1, Nd + 1) * DT)[None, :]
+    ts = (np.arange(1, Nd + 1) * h)[None, :]
     t, out = _best(lambda: np.asarray(rollB(X0, ts, targets.T)), reps)
     return t, out.T
 
@@ -426,6 +432,10 @@ def _write(res, out, smoke):
         L.append(f"| {name} | {_fmt(j)} | {_fmt(js)} | {e['jaxctc']['newton_iters_per_step']:.2f} | {_fmt(c)} | "
                  f"{_fmt(None if c is None else j / c)} | {_fmt(None if c is None or js is None else js / c)} | "
                  f"{_fmt(e.get('agreement'))} | {e['jaxctc']['compile_s']:.1f} |")
+    if "W4" in res:
+        from . import w4 as w4_mod
+
+        L += w4_mod.markdown(res["W4"])
     L += ["", "Agreement of final states (max relative difference), W1: "
           + ", ".join(f"{k} {v:.1e}" for k, v in w1.get("agreement", {}).items()), "",
           f"JSON: `{os.path.relpath(path, out)}`.  Failures: {res['failures'] or 'none'}.", ""]

@@ -56,6 +56,13 @@ from ._multipliers import (  # noqa: E402
 )
 from ._discretization import Discretization as Discretization, DiscretizationCTC as DiscretizationCTC  # noqa: E402
 from ._fully_actuated import FullyActuated as FullyActuated  # noqa: E402
+from ._da_inverse import DerivativeArray as DerivativeArray  # noqa: E402
+from ._derivative_array import (  # noqa: E402
+    DerivativeArrayCTC as DerivativeArrayCTC,
+    TaskStructure as TaskStructure,
+    relative_degree as relative_degree,
+    task_structure as task_structure,
+)
 
 # controllers
 from ._controller import ControlOutput as ControlOutput, Controller as Controller  # noqa: E402
@@ -83,6 +90,8 @@ __all__ = [
     "ControlOutput",
     "Controller",
     "Coupling",
+    "DerivativeArray",
+    "DerivativeArrayCTC",
     "Dims",
     "Discretization",
     "DiscretizationCTC",
@@ -105,6 +114,7 @@ __all__ = [
     "SolverError",
     "Status",
     "TaskSet",
+    "TaskStructure",
     "Trajectory",
     "TuneResult",
     "WeightedProjection",
@@ -127,8 +137,10 @@ __all__ = [
     "natural",
     "newton",
     "plot",
+    "relative_degree",
     "servo_levels",
     "simulate",
+    "task_structure",
     "tracking_loss",
     "tune",
     "weighted",

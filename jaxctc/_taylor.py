@@ -1,5 +1,8 @@
-"""Taylor-mode time derivatives for the derivative arrays (docs/theory.md, section 4D (derivative
-arrays)).
+"""Taylor machinery of the derivative arrays (docs/theory.md, section 4D (derivative arrays)):
+time derivatives by Taylor-mode autodiff, the series of phi (3.2), sigma (3.3) and the dynamics
+residual (3.1), the Taylor series of the constrained motion, the relative degree by autodiff, and
+the minimum-norm Gauss-Newton (equilibrated, bounded, implicitly differentiable) that solves the
+arrays of `_derivative_array`.
 
 Every quantity of the derivative array is a time derivative of a position-level function along
 a path: with x(s) = x_0 + x_1 s + x_2 s^2 / 2! + ... (x_k the k-th DERIVATIVE at s = 0, not the
@@ -13,14 +16,21 @@ numbers by K nested forward-mode JVPs (cost ~3^K, a fallback for primitives jet 
 
 from __future__ import annotations
 
+import functools
 import math
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.experimental import jet as _jet
 
-__all__ = ["taylor_derivatives", "time_series", "taylor_shift", "MODES"]
+from ._model import Model, ServoConstraint
+from ._newton import equilibrate
+from ._status import Status
+
+__all__ = ["taylor_derivatives", "time_series", "taylor_shift", "relative_degree", "MODES", "RELATIVE_DEGREE_RTOL",
+           "NULL_RCOND", "DETERMINED_TOL"]
 
 Array = jax.Array
 
@@ -28,7 +38,13 @@ MODES = ("jet", "jvp")
 
 
 def time_series(t, K: int) -> list:
-    """The derivative series (1, 0, ..., 0) of K terms of the time itself along s -> t + s."""
+    """The derivative series of the time itself along s -> t + s.
+
+    Arguments:
+        t: the time (scalar array: its dtype is used); K: number of terms.
+    Returns:
+        [1, 0, ..., 0] (K scalars; [] for K = 0).
+    """
     t = jnp.asarray(t)
     return ([jnp.ones_like(t)] + [jnp.zeros_like(t) for _ in range(K - 1)]) if K > 0 else []
 
@@ -111,3 +127,337 @@ def taylor_shift(X: Array, h) -> Array:
             acc = acc + X[i] * (h ** (i - j) / math.factorial(i - j))
         rows.append(acc)
     return jnp.stack(rows) if K1 else X
+
+
+#: sigma_i^(j) "depends on u^(0)" when |d sigma_i^(j) / du0| > this x its path magnitude
+#: sum_k |d sigma_i^(j) / dq^(k)| |dq^(k) / du0| (the size of the terms whose sum it is: exact
+#: cancellation in autodiff leaves ~1e-16 of it).
+RELATIVE_DEGREE_RTOL = 1e-9
+
+
+# ------------------------------------------------------------------------------------------------
+# Series of phi (3.2), sigma (3.3) and the residual of (3.1), all orders from one pass each
+
+
+def _phi_series(model, Q, t, K, mode):
+    y, ys = taylor_derivatives(model.phi, (Q[0], t), (list(Q[1 : K + 1]), time_series(t, K)), mode=mode)
+    return jnp.stack([y] + ys)  # (K + 1, m)
+
+
+def _sigma_series(servo, Q, t, K, mode):
+    y, ys = taylor_derivatives(servo, (Q[0], t), (list(Q[1 : K + 1]), time_series(t, K)), mode=mode)
+    return jnp.stack([y] + ys)  # (K + 1, l)
+
+
+def _dyn_series(model, Q, Lam, U, t, J, mode):
+    """[g^(0), ..., g^(J)] (J + 1, n) of the residual of (3.1); needs Q[0..J+2], Lam[0..J], U[0..J]."""
+    with_lam = len(Lam) > 0 and Lam[0].shape[0] > 0
+
+    def g(q, qd, qdd, u, t, *lam):
+        f = model.M(q) @ qdd + model.C(q, qd, t) - model.H(q) @ u
+        if with_lam:  # phi_q^T lam as one vector-Jacobian product
+            f = f + jax.vjp(lambda q_: model.phi(q_, t), q)[1](lam[0])[0]
+        return f
+
+    prim = (Q[0], Q[1], Q[2], U[0], t) + ((Lam[0],) if with_lam else ())
+    ser = (Q[1 : J + 1], Q[2 : J + 2], Q[3 : J + 3], U[1 : J + 1], time_series(t, J))
+    ser = ser + ((Lam[1 : J + 1],) if with_lam else ())
+    y, ys = taylor_derivatives(g, prim, [list(s) for s in ser], mode=mode)
+    return jnp.stack([y] + ys)
+
+
+@jax.jit
+def _static_guess(model, q, qd, t):
+    """Least-squares (lam, u) of [phi_q^T, -H] [lam; u] = -C (q'' = 0): the first guess."""
+    A = jax.jacfwd(model.phi)(q, t).reshape(-1, q.shape[0])
+    y = jnp.linalg.lstsq(jnp.concatenate([A.T, -model.H(q)], axis=1), -model.C(q, qd, t))[0]
+    return y[: A.shape[0]], y[A.shape[0] :]
+
+
+def _state_series(model, q, qd, t, U, K, mode):
+    """q^(0..K+2), lam^(0..K) of the constrained motion (3.1) with the exact (unstabilised)
+    acceleration-level constraints phi^(j+2) = 0 for inputs with derivatives U[0..K].  The j-th
+    derivative of (3.1) and phi^(j+2) are affine in their top coefficients (q^(j+2), lam^(j)) with
+    the hyper-matrix [[M, A^T], [A, 0]] of q, so each order costs one Taylor pass and one solve."""
+    n = q.shape[0]
+    A = jax.jacfwd(model.phi)(q, t).reshape(-1, n)
+    m = A.shape[0]
+    KKT = jnp.block([[model.M(q), A.T], [A, jnp.zeros((m, m), q.dtype)]])
+    lu = jax.scipy.linalg.lu_factor(KKT)
+    Q, Lam = [q, qd], []
+    for j in range(K + 1):
+        Qz, Lz = Q + [jnp.zeros_like(q)], Lam + [jnp.zeros((m,), q.dtype)]
+        rhs = [_dyn_series(model, Qz, Lz, U, t, j, mode)[j]]
+        if m:
+            rhs.append(_phi_series(model, Qz, t, j + 2, mode)[j + 2])
+        x = jax.scipy.linalg.lu_solve(lu, -jnp.concatenate(rhs))
+        Q.append(x[:n])
+        Lam.append(x[n:])
+    return Q, Lam
+
+
+# ------------------------------------------------------------------------------------------------
+# Relative degree by autodiff
+
+
+@functools.partial(jax.jit, static_argnames=("K", "mode"))
+def _input_sensitivity(model, servo, q, qd, t, u0, K, mode):
+    """d sigma^(j) / du0 (K+1, l, l) along the constrained motion, and its path magnitudes."""
+    l = u0.shape[0]
+
+    def states(u0):
+        return jnp.stack(_state_series(model, q, qd, t, [u0] + [jnp.zeros_like(u0)] * (K - 2), K - 2, mode)[0])
+
+    Qs, dQ = states(u0), jax.jacfwd(states)(u0)  # (K+1, n), (K+1, n, l)
+    dS = jax.jacfwd(lambda Qs: _sigma_series(servo, list(Qs), t, K, mode))(Qs)  # (K+1, l, K+1, n)
+    D = jnp.einsum("jikn,knl->jil", dS, dQ)
+    scale = jnp.einsum("jik,k->ji", jnp.linalg.norm(dS, axis=3), jnp.linalg.norm(dQ.reshape(K + 1, -1), axis=1))
+    return D.reshape(K + 1, -1, l), scale
+
+
+def _concrete(*xs):
+    return all(not isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
+
+
+def _prepare(q, qd, t):
+    q = jnp.asarray(q)
+    q = q if jnp.issubdtype(q.dtype, jnp.floating) else q.astype(float)
+    return q, jnp.asarray(qd, q.dtype), jnp.asarray(t, q.dtype)
+
+
+def _sensitivities(model, servo, q, qd, t, max_order, u, mode):
+    q, qd, t = _prepare(q, qd, t)
+    if not _concrete(q, qd, t, u):
+        raise ValueError("relative_degree / task_structure need concrete (not traced) q, qd, t")
+    u0 = _static_guess(model, q, qd, t)[1] if u is None else jnp.asarray(u, q.dtype)
+    # orders 2, 4, 6, ...: the low orders do not depend on the truncation, so stop at the first
+    # truncation that shows every output its input (compile time grows quickly with the order)
+    mo = int(max_order)
+    for K in sorted({min(k, mo) for k in (*range(2, mo + 2, 2), mo)}):
+        D, scale = (np.asarray(x) for x in _input_sensitivity(model, servo, q, qd, t, u0, K=K, mode=mode))
+        if np.all(_first_appearance(D, scale) >= 0):
+            break
+    return D, scale
+
+
+def _first_appearance(D, scale):
+    mag = np.linalg.norm(D, axis=2)  # (K+1, l)
+    hit = (mag > RELATIVE_DEGREE_RTOL * scale) & (scale > 0)
+    return np.array([int(np.argmax(hit[:, i])) if hit[:, i].any() else -1 for i in range(D.shape[1])])
+
+
+def relative_degree(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_order: int = 8, u=None,
+                    mode: str = "jet") -> np.ndarray:
+    """Relative degree of each servo-constraint by autodiff (docs/theory.md, section 4D; (3.1)-(3.3)).
+
+    For each sigma_i, the smallest j such that sigma_i^(j), computed along the constrained motion
+    (q'' and lam from the hyper-matrix [[M, phi_q^T], [phi_q, 0]] with the exact, unstabilised
+    acceleration-level constraints), depends on u^(0): the Taylor series of the motion comes from
+    `_state_series` with u(s) = u0 + 0 s + ..., the dependence from `jax.jacfwd` in u0.  "Depends"
+    means |d sigma_i^(j)/du0| > RELATIVE_DEGREE_RTOL (1e-9) x sum_k |d sigma_i^(j)/dq^(k)|
+    |dq^(k)/du0| (chain-rule path magnitude: an exact cancellation leaves ~1e-16 of it, a
+    physical coupling does not).  This is the first appearance per output, a property of the
+    state: e.g. the trolley crane's load x_p has relative degree 4 with the cable vertical (the
+    default start) but 2 with the cable inclined (then the decoupling matrix is singular; see
+    `task_structure`).
+
+    Arguments:
+        model, servo: the `Model` (3.1)-(3.2) and the task (3.3); q, qd, t: a concrete state.
+        max_order: highest derivative examined.
+        u: the inputs at which the coupling is evaluated (default: the least-squares static
+            inputs; the coupling can vanish at u = 0, e.g. a force acting through a tension).
+        mode: "jet" or "jvp" (see `taylor_derivatives`).
+
+    Returns:
+        (l,) int array; -1 for an output that no input reaches up to max_order.
+    """
+    return _first_appearance(*_sensitivities(model, servo, q, qd, t, max_order, u, mode))
+
+
+#: singular values of the equilibrated Jacobian below this x the largest span its null space.
+NULL_RCOND = 1e-8
+#: u^(0) is "not determined" (status SINGULAR) when the u^(0) block of an orthonormal basis of the
+#: (scaled) null space with (q, q') fixed has a Frobenius norm above this.
+DETERMINED_TOL = 1e-6
+_STEP_RCOND = 1e-10  # truncation of the min-norm (pseudo-inverse) Gauss-Newton step
+_XTOL = 1e-13
+
+
+# ------------------------------------------------------------------------------------------------
+# Minimum-norm Gauss-Newton with frozen equilibration, status, and implicit derivatives
+
+
+class _Opts(NamedTuple):
+    """Static solver options: tolerance, iteration bound, the columns of u^(0) and of (q, q')
+    (None: the controller's array), and `lex`: minimum norm of the (q, q') block first."""
+
+    tol: float
+    max_iter: int
+    u_cols: tuple
+    state_cols: Optional[tuple]
+    lex: bool = False
+
+
+class _Solution(NamedTuple):
+    z: Array
+    status: Array
+    iterations: Array
+    residual: Array
+    cond: Array
+    undetermined: Array
+    internal: Array
+
+
+def _svd(Js):
+    """Full SVD (U, s, Vt) of a scaled Jacobian (non-finite entries zeroed), the singular values
+    padded with zeros to one per column."""
+    Js = jnp.where(jnp.isfinite(Js), Js, 0.0)
+    U, s, Vt = jnp.linalg.svd(Js, full_matrices=True)
+    k = Js.shape[1]
+    return U, jnp.concatenate([s, jnp.zeros(max(0, k - s.shape[0]), s.dtype)])[:k], Vt
+
+
+def _cols(opts: _Opts, k: int):
+    if opts.state_cols is None:
+        return np.arange(0), np.arange(k)
+    a, b = opts.state_cols
+    return np.arange(a, b), np.concatenate([np.arange(0, a), np.arange(b, k)])
+
+
+def _min_norm(Js, b, w):
+    """x = Js^+ b + (I - Js^+ Js) w (SVD, truncated at _STEP_RCOND): the min-norm least-squares
+    solution plus the part of w in the null space; and Q b -> the residual projector."""
+    U, s, Vt = _svd(Js)
+    mn = min(Js.shape)
+    keep = s > _STEP_RCOND * jnp.maximum(s[0], jnp.finfo(s.dtype).tiny)
+    sinv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)[:mn]
+    x = Vt[:mn].T @ (sinv * (U.T @ b)[:mn]) + w - Vt.T @ jnp.where(keep, Vt @ w, 0.0)
+    Uk = jnp.where(keep[:mn][None, :], U[:, :mn], 0.0)
+    return x, lambda y: y - Uk @ (Uk.T @ y)
+
+
+def _step(Js, b, w, opts: _Opts):
+    """A solution dy of Js dy = b (least squares): with `lex`, the (q, q') block of minimum norm
+    among all solutions and then the rest of minimum norm (the free directions of the STATE stay
+    at the guess, whatever the guess of the other unknowns); else plain minimum norm.  The
+    components of w along the free directions are added (w = 0 in the iterations; the tangent
+    of the predictor in `_solve_jvp`)."""
+    if not opts.lex or opts.state_cols is None:
+        return _min_norm(Js, b, w)[0]
+    si, ri = _cols(opts, Js.shape[1])
+    Jr = Js[:, ri]
+    _, Q = _min_norm(Jr, b, jnp.zeros(ri.shape[0], b.dtype))
+    xs = _min_norm(Q(Js[:, si]), Q(b), w[si])[0]
+    xr = _min_norm(Jr, b - Js[:, si] @ xs, w[ri])[0]
+    return jnp.concatenate([xs, xr])[np.argsort(np.concatenate([si, ri]))]  # a gather: transposable
+
+
+def _null_mask(s):
+    return s <= NULL_RCOND * jnp.maximum(s[0], jnp.finfo(s.dtype).tiny)
+
+
+def _diagnostics(Js, opts: _Opts):
+    """(cond, undetermined, internal) of a scaled Jacobian Js: the condition number over its
+    numerical rank; the Frobenius norm of the u^(0) block of an orthonormal basis of the null
+    space with (q, q') fixed (0 when u^(0) is determined by (q, q')); and the dimension of the
+    null space's projection on (q, q') (free directions of the state = null(Js) - null(Js
+    without the (q, q') columns))."""
+    _, s, Vt = _svd(Js)
+    null = _null_mask(s)
+    cond = s[0] / jnp.min(jnp.where(null, jnp.inf, s))
+    si, ri = _cols(opts, Js.shape[1])
+    if si.shape[0]:
+        _, sr, Vr = _svd(Js[:, ri])
+        null_r = _null_mask(sr)
+    else:
+        Vr, null_r = Vt, null
+    u_idx = np.searchsorted(ri, np.arange(*opts.u_cols))
+    und = jnp.sqrt(jnp.sum(jnp.where(null_r[:, None], Vr[:, u_idx] ** 2, 0.0)))
+    return cond, und, jnp.sum(null) - jnp.sum(null_r)
+
+
+def _value_and_jac(f):
+    def both(z):
+        y = f(z)
+        return y, y
+
+    def fj(z):
+        J, y = jax.jacfwd(both, has_aux=True)(z)
+        return y, J
+
+    return fj
+
+
+def _solve_impl(F, args, z0, opts: _Opts):
+    """Min-norm Gauss-Newton (`_step`).  One residual-and-Jacobian evaluation per loop pass
+    (traced once): evaluate at z, freeze the equilibration at the first pass, stop when the
+    scaled residual is <= tol and the last step reached round-off (tiny, or no longer
+    shrinking), else step."""
+    fj = _value_and_jac(lambda z: F(z, args))
+    p = jax.eval_shape(lambda z: F(z, args), z0).shape[0]
+    k, dt = z0.shape[0], z0.dtype
+
+    def body(st):
+        z, r, c, it, _, prev, prev2, _, _ = st
+        Fz, J = fj(z)
+        J = jnp.where(jnp.isfinite(J), J, 0.0)
+        r0, c0 = equilibrate(J)
+        r, c = jnp.where(it == 0, r0, r), jnp.where(it == 0, c0, c)
+        Js = r[:, None] * J * c[None, :]
+        res = jnp.max(jnp.abs(r * Fz))
+        bad = ~(jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz)))
+        polished = (prev <= _XTOL * (1.0 + jnp.max(jnp.abs(z / c)))) | (prev > 0.5 * prev2)
+        done = bad | ((res <= opts.tol) & polished) | (it >= opts.max_iter)
+        dy = _step(Js, -r * Fz, jnp.zeros_like(z), opts)
+        step = jnp.max(jnp.abs(dy))
+        return (jnp.where(done, z, z + c * dy), r, c, it + jnp.where(done, 0, 1), done, jnp.where(done, prev, step),
+                jnp.where(done, prev2, prev), Fz, Js)
+
+    inf = jnp.asarray(jnp.inf, dt)
+    init = (z0, jnp.ones(p, dt), jnp.ones(k, dt), jnp.asarray(0), jnp.asarray(False), inf, inf, jnp.zeros(p, dt),
+            jnp.zeros((p, k), dt))
+    z, r, c, it, _, _, _, Fz, Js = jax.lax.while_loop(lambda st: ~st[4], body, init)
+    resid = jnp.max(jnp.abs(r * Fz))
+    # diagnostics on the Jacobian at the solution re-equilibrated there (the frozen scales come
+    # from the predictor, whose free coefficients may be poor; the null-space tests and the
+    # condition number are properties of the solution)
+    J = Js / (r[:, None] * c[None, :])
+    r2, c2 = equilibrate(J)
+    cond, und, internal = _diagnostics(r2[:, None] * J * c2[None, :], opts)
+    finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz))
+    status = jnp.where(
+        ~finite,
+        Status.NONFINITE,
+        jnp.where(und > DETERMINED_TOL, Status.SINGULAR, jnp.where(resid <= opts.tol, Status.SUCCESS, Status.NOT_CONVERGED)),
+    )
+    info = jnp.stack([status.astype(dt), it.astype(dt), resid, cond, und, internal.astype(dt)])
+    return z, info, r, c, Js
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 3))
+def _solve_cj(F, args, z0, opts):
+    return _solve_impl(F, args, z0, opts)
+
+
+@_solve_cj.defjvp
+def _solve_jvp(F, opts, primals, tangents):
+    """Implicit tangent at the root z: dz = c dy, dy = `_step`(Js, -r dF, dz0 / c), Js the
+    equilibrated Jacobian at z (returned by the solve, scales r, c), dF the tangent of F in the
+    arguments (one JVP):
+    the (lexicographic) min-norm solution of the linearised equations plus the predictor's
+    tangent along the free directions (they are held at their predicted values; for a flat task
+    they do not reach u^(0)).  Linear in (dargs, dz0), so reverse mode transposes it."""
+    args, z0 = primals
+    dargs, dz0 = tangents
+    out = _solve_cj(F, args, z0, opts)
+    z, r, c, Js = out[0], out[2], out[3], out[4]  # Js: the equilibrated Jacobian at z
+    dF = jax.jvp(lambda a: F(z, a), (args,), (dargs,))[1]
+    dz = c * _step(Js, -r * dF, dz0 / c, opts)
+    return out, (dz,) + jax.tree_util.tree_map(jnp.zeros_like, out[1:])
+
+
+def _solve(F, args, z0, opts: _Opts) -> _Solution:
+    z, info = _solve_cj(F, args, z0, opts)[:2]
+    info = jax.lax.stop_gradient(info)
+    return _Solution(z, info[0].astype(jnp.int32), info[1].astype(jnp.int32), info[2], info[3], info[4],
+                     info[5].astype(jnp.int32))

@@ -209,17 +209,23 @@ happens when the coupling matrix is singular.
 # ------------------------------------------------------------------------------------------------
 NB2 = [
 ("md", r'''
-# 2. Underactuated systems: when acceleration-level CTC fails, and direct discretization
+# 2. Underactuated systems: when acceleration-level CTC fails; derivative arrays and direct discretization
 
 The acceleration-level method of the source text stacks (3.1), (3.27) and (3.31) into one linear system for
 $(\ddot q, \lambda, u)$. That works only when the inputs reach the servo-constraints at acceleration level:
 the $l\times l$ coupling matrix $\sigma_q N H$ must be nonsingular. For a **collocated** task (the controlled
 coordinates are actuated) it is; for a **non-collocated** one (controlled coordinates passive) it can be
-exactly singular, the "tangential" case. Direct discretization (section 3.2.1 of the text; docs/theory.md section 4B) solves
-the discretised DAE (3.1)-(3.3) for the next state, $\lambda$ and $u$ by Newton instead, and works in both cases.
+exactly singular, the "tangential" case. Two methods work in both cases:
 
-This notebook: cart-pole, collocated vs non-collocated; then the accuracy of direct discretization against
-the exact inputs of a gantry crane, and why float64 is needed.
+- **derivative arrays** (docs/theory.md section 4D): the time derivatives of $\sigma$, $\phi$ and (3.1) up to the
+  task's relative degree, exact by Taylor-mode autodiff, solved pointwise for $q, \dot q, \lambda, u$ and their
+  derivatives; no numerical differentiation, so the input error does not depend on the step;
+- **direct discretization** (section 3.2.1 of the text; docs/theory.md section 4B): the discretised DAE (3.1)-(3.3)
+  solved for the next state, $\lambda$ and $u$ by Newton. It differentiates the sampled task numerically, so
+  below a few ms round-off wins; an accuracy monitor reports `ACCURACY_LOST` there.
+
+This notebook: cart-pole, collocated vs non-collocated; the accuracy of all methods against the exact inputs
+of a gantry crane as the step shrinks; the two feedback controllers at 0.2 ms; and why float64 is needed.
 '''),
 ("code", COMMON),
 ("md", r'''
@@ -239,13 +245,16 @@ print("dims:", cp.dims, "| names:", cp.model.names["q"], cp.model.names["u"], cp
 for name, task in cp.tasks.items():
     c = jaxctc.coupling(cp.model, task, cp.q0)
     print(f"{name:14s} coupling sigma_q N H = {np.asarray(c.matrix).ravel()}  rank {int(c.rank)}  -> {c.realisation}")
+    print("   ", jaxctc.task_structure(cp.model, task, cp.q0, cp.qd0, 0.0))
 '''),
 ("md", r'''
 For the tip, $\sigma_q N H = 0$: a horizontal force on the cart does not accelerate the tip *instantly*; it
 first has to tilt the rod. The tip position has relative degree 4 with respect to $F$, and the hyper-matrix
 of the acceleration-level method is singular. jaxctc says so instead of returning NaN silently: with
 `throw=False` the status of the first step is `TANGENTIAL` (later steps, whose state is no longer defined,
-report `NONFINITE`); with `throw=True` a `SolverError` points to direct discretization.
+report `NONFINITE`); with `throw=True` a `SolverError` points to the derivative array and direct discretization.
+`jaxctc.task_structure` (above) finds the relative degrees by autodiff before anything is solved: 2 for the cart,
+4 for the tip, and the dimension of the internal dynamics the task leaves free ($2(n-m) - \sum r_i$).
 '''),
 ("code", r'''
 ts = jnp.linspace(0.0, cp.t_final, 151 if SMALL else 301)
@@ -258,45 +267,56 @@ except jaxctc.SolverError as e:
     print("\nSolverError:", str(e)[:400])
 '''),
 ("md", r'''
-## Direct discretization solves both
+## The derivative array solves both
 
-Backward Euler on (3.1) with $\phi = 0$ (3.2) and $\sigma = 0$ (3.3) imposed at the new time: at each step one
-Newton solve for $(\dot q_{k+1}, \lambda_{k+1}, u_{k+1})$, Jacobian by autodiff, warm-started from the previous step
-and, at the first step, from a least-squares static solve. For the tip task the input has to tilt the rod
-*before* the tip may move, so it acts earlier and is shaped differently from the collocated one (dashed).
+At each time, $\sigma^{(0..r)} = 0$, $\phi^{(0..r)} = 0$ and (3.1) differentiated $0..r-2$ times, all from one Taylor-mode
+autodiff pass (`jax.experimental.jet`), solved by minimum-norm Gauss-Newton for the derivatives of $q$ (to order $r$),
+$\lambda$ and $u$ (to order $r-2$). The tip task is flat (internal dimension 0): the inputs follow pointwise. The
+collocated task leaves the pendulum free (internal dimension 2): those directions are integrated by RK4.
+For the tip task the input has to tilt the rod *before* the tip may move, so it acts earlier and is shaped
+differently from the collocated one (dashed). Direct discretization (backward Euler, one Newton solve per step)
+gives nearly the same input at this step; its accuracy monitor says how far to trust it.
 '''),
 ("code", r'''
 trs = {}
 for name, task in cp.tasks.items():
     t0 = time.perf_counter()
-    trs[name] = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="discretization")
+    trs[name] = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="derivative_array")
+    be = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="discretization", throw=False)
     print(f"{name:14s} {time.perf_counter() - t0:4.1f} s | max |F| = {float(jnp.max(jnp.abs(trs[name].u))):.3f} N | "
-          f"max |sigma| = {float(jnp.max(jnp.abs(jax.vmap(task)(trs[name].q, ts)))):.1e}")
+          f"max |sigma| = {float(jnp.max(jnp.abs(jax.vmap(task)(trs[name].q, ts)))):.1e} | "
+          f"BE: max |F - F_array| = {float(jnp.max(jnp.abs(be.u - trs[name].u))):.2e} N, "
+          f"ACCURACY_LOST at {int(np.sum(np.asarray(be.status) == jaxctc.Status.ACCURACY_LOST))} of {ts.shape[0]} samples")
 import matplotlib.figure
-fig = plot.plot_trajectory(trs["noncollocated"], cp.model, which=("q", "u"), title="cart-pole, tip task (non-collocated): direct discretization")
+fig = plot.plot_trajectory(trs["noncollocated"], cp.model, which=("q", "u"), title="cart-pole, tip task (non-collocated): derivative array")
 ax = fig.axes[1]
 ax.plot(np.asarray(ts), np.asarray(trs["collocated"].u[:, 0]), "--", color="0.4", label="F (collocated task)")
 ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
 fig
 '''),
 ("md", r'''
-### In closed loop: `DiscretizationCTC`
+### In closed loop: `DerivativeArrayCTC` and `DiscretizationCTC`
 
-As a feedback controller, direct discretization computes at every sample one backward-Euler step from the
-*measured* state, with the servo-constraint replaced by the PD law
-$\ddot e + K_D\dot e + K_P e = 0$ on the servo error (docs/theory.md section 4B). Plant: tip mass 10 % heavier than the
+`DerivativeArrayCTC` solves, at every sample and at the *measured* state, the derivative array with
+$\sigma^{(4)} = 0$ replaced by $\sigma^{(4)} + K_3\sigma^{(3)} + \dots + K_0\sigma = 0$ (four poles at $-$`bandwidth`), the
+generalisation of (3.31) to relative degree 4 (docs/theory.md section 4D). `DiscretizationCTC` computes one
+backward-Euler step from the measured state, with the servo-constraint replaced by the PD law
+$\ddot e + K_D\dot e + K_P e = 0$ on the servo error (section 4B). Plant: tip mass 10 % heavier than the
 controller's model.
 '''),
 ("code", r'''
 dt = 0.01
-ctrl = jaxctc.DiscretizationCTC(cp.model, cp.tasks["noncollocated"], dt=dt, kp=100.0, kd=20.0)
 plant = cp.model.replace(params={**cp.model.params, "m_tip": 1.1 * cp.model.params["m_tip"]})
 ts_cl = jnp.arange(0.0, cp.t_final + dt / 2, dt)
-t0 = time.perf_counter()
-roll = jaxctc.closed_loop(plant, ctrl, cp.q0, cp.qd0, ts_cl, substeps=2)
-print(f"closed loop {time.perf_counter() - t0:.1f} s | max |tip error| = {float(jnp.max(jnp.abs(roll.servo_error))):.2e} m | "
-      f"status {jaxctc.Status(int(roll.status.max())).name}")
-plot.plot_errors(roll, cp.model, title="cart-pole tip task, DiscretizationCTC, 10 % tip-mass mismatch")
+ctrls = {"DerivativeArrayCTC": jaxctc.DerivativeArrayCTC(cp.model, cp.tasks["noncollocated"], bandwidth=10.0),
+         "DiscretizationCTC": jaxctc.DiscretizationCTC(cp.model, cp.tasks["noncollocated"], kp=100.0, kd=20.0)}
+rolls = {}
+for name, ctrl in ctrls.items():
+    t0 = time.perf_counter()
+    rolls[name] = roll = jaxctc.closed_loop(plant, ctrl, cp.q0, cp.qd0, ts_cl, substeps=2)
+    print(f"{name:18s} {time.perf_counter() - t0:.1f} s | max |tip error| = {float(jnp.max(jnp.abs(roll.servo_error))):.2e} m | "
+          f"status {jaxctc.Status(int(roll.status.max())).name}")
+plot.plot_errors(rolls["DerivativeArrayCTC"], cp.model, title="cart-pole tip task, DerivativeArrayCTC, 10 % tip-mass mismatch")
 '''),
 ("code", r'''
 plot.plot_snapshots(cp.mechanism.drawing(), roll, plant.params, n=5, title="cart-pole: the tip follows 0 -> 0.5 m")
@@ -306,42 +326,79 @@ plot.plot_snapshots(cp.mechanism.drawing(), roll, plant.params, n=5, title="cart
 
 The trolley crane (trolley on a rail driven by $F$, load on a hoisted cable with tension $T$; the load position
 is the task) is differentially flat, so its exact inputs are known in closed form
-(`jaxctc.models.trolley_crane.exact_inputs`). Its task is non-collocated with relative degree 4 (coupling
-rank 1 of 2: tangential), the hard case for direct discretization.
+(`jaxctc.models.trolley_crane.exact_inputs`). Its task is non-collocated (the force $F$ reaches the load through
+four derivatives), the hard case. Three methods, each against the exact inputs, from 16 ms to 0.25 ms:
 
-Backward Euler lags: forces found at step $k+1$ act at $t_k$ (lag $h$), and an input of relative degree 4 lags
-$2h$; jaxctc reports each input at the time it acts. The remaining error is **first order** in $h$, until
-the Newton matrix becomes so ill-conditioned that round-off wins (below about 1 ms here).
+- the derivative array: exact derivatives, no lag: the error is round-off level at every step;
+- direct discretization by backward Euler (inputs reported at the time they act: BE lags a quantity that reaches
+  $\sigma$ through $r$ derivatives by $r/2$ samples): first order in $h$;
+- direct discretization by BDF2: second order in $h$ away from the reference's kinks (its 5th derivative jumps at
+  the start and end of the move).
+
+Both discretizations impose $\sigma = 0$ on *sampled* values, which differentiates the task numerically four times:
+round-off in $\sigma$ is amplified about $2^r/h^r$, so below about 1 ms the error grows again. The accuracy monitor
+estimates the input error (truncation from the differences of $u$, round-off from its high-frequency content) and
+reports `ACCURACY_LOST` wherever it exceeds 1 % of the input's peak: the last column.
 '''),
 ("code", r'''
 from jaxctc.models.trolley_crane import exact_inputs
-tc = models.get("trolley_crane")
+tc = models.get("trolley_crane", T=1.0, t_final=1.2) if SMALL else models.get("trolley_crane", T=2.0, t_final=2.4)
 print(tc.description)
-c = jaxctc.coupling(tc.model, tc.servo, tc.q0)
-print("coupling rank", int(c.rank), "of", c.matrix.shape[0], "->", c.realisation)
+print(jaxctc.task_structure(tc.model, tc.servo, tc.q0, tc.qd0, 0.0))
 exact = jax.jit(jax.vmap(exact_inputs, in_axes=(0, None, None)))
-t_end = 2.0 if SMALL else tc.t_final
-steps = [0.02, 0.01] if SMALL else [0.05, 0.02, 0.01, 0.005, 0.002, 0.001, 0.0005]
-rows = []
+steps = [0.016, 0.004, 0.001, 0.00025] if SMALL else [0.016, 0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025]
+methods = {"derivative array": jaxctc.DerivativeArray(order=4, integrate=False),
+           "BE": jaxctc.Discretization(scheme="be"), "BDF2": jaxctc.Discretization(scheme="bdf2")}
+errs = {name: [] for name in methods}
+print(f"{'h [ms]':>7} " + " ".join(f"{name + ' err':>20} {'lost':>5}" for name in methods))
 for h in steps:
-    ts_h = jnp.asarray(np.arange(0, int(round(t_end / h)) + 1) * h)
-    t0 = time.perf_counter()
-    tr, info = jaxctc.inverse_dynamics(tc.model, tc.servo, ts_h, tc.q0, tc.qd0, method="discretization", throw=False, return_info=True)
-    err = np.max(np.abs(np.asarray(tr.u - exact(ts_h, tc.model.params, tc.servo.params))), axis=0)
-    rows.append((h, *err, float(np.min(info["rcond"][1:])), time.perf_counter() - t0))
-print(f"{'h [s]':>8} {'max|F err| [N]':>15} {'max|T err| [N]':>15} {'min pivot rcond':>16} {'time [s]':>9}")
-for r in rows:
-    print(f"{r[0]:8.4f} {r[1]:15.3e} {r[2]:15.3e} {r[3]:16.2e} {r[4]:9.1f}")
+    ts_h = jnp.asarray(np.arange(0, int(round(tc.t_final / h)) + 1) * h)
+    ue = np.asarray(exact(ts_h, tc.model.params, tc.servo.params))
+    row = f"{h * 1e3:7.2f} "
+    for name, m in methods.items():
+        tr = jaxctc.inverse_dynamics(tc.model, tc.servo, ts_h, tc.q0, tc.qd0, method=m, throw=False)
+        e = float(np.max(np.abs(np.asarray(tr.u) - ue) / np.abs(ue).max(axis=0)))
+        errs[name].append(e)
+        row += f"{e:20.2e} {np.mean(np.asarray(tr.status) == jaxctc.Status.ACCURACY_LOST):5.0%}"
+    print(row)
 '''),
 ("code", r'''
 fig = plot.figure((6.0, 3.8))
 ax = fig.subplots()
-H_ = np.array([r[0] for r in rows])
-ax.loglog(H_, [r[1] for r in rows], "o-", label="F (relative degree 4)")
-ax.loglog(H_, [r[2] for r in rows], "s-", label="T (cable tension)")
-ax.loglog(H_, rows[0][1] * H_ / H_[0], "k:", label="slope 1 (first order)")
-ax.set_xlabel("step h [s]"); ax.set_ylabel("max |u - u_exact| [N]"); ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=8)
-ax.set_title("trolley crane: direct discretization vs exact inputs", fontsize=10)
+H_ = np.asarray(steps)
+for name, mk in zip(methods, ("o-", "s-", "^-")):
+    ax.loglog(H_, np.maximum(errs[name], 1e-16), mk, label=name)
+ax.loglog(H_, errs["BE"][0] * H_ / H_[0], "k:", lw=0.8, label="slope 1")
+ax.axhline(0.01, color="tab:red", lw=0.8, ls="--", label="rtol = 1 % (monitor)")
+ax.set_xlabel("step h [s]"); ax.set_ylabel("max |u - u_exact| / peak"); ax.grid(True, which="both", alpha=0.3)
+ax.legend(fontsize=8); ax.set_title("trolley crane: input error against the step", fontsize=10)
+fig
+'''),
+("md", r'''
+## Feedback at 0.2 ms: `DerivativeArrayCTC` against `DiscretizationCTC`
+
+The same trolley task in closed loop with an exact model, sampled at 0.2 ms. `DiscretizationCTC` differentiates the
+sampled task at every sample, so its input picks up round-off amplified like $h^{-4}$ (its monitor flags it);
+`DerivativeArrayCTC` never differentiates samples and stays on the exact input.
+'''),
+("code", r'''
+dt = 2e-4
+ts_fb = jnp.asarray(np.arange(0, int(round((0.3 if SMALL else 1.0) / dt)) + 1) * dt)
+ue = np.asarray(exact(ts_fb, tc.model.params, tc.servo.params))
+fb = {"DerivativeArrayCTC": jaxctc.DerivativeArrayCTC(tc.model, tc.servo),
+      "DiscretizationCTC": jaxctc.DiscretizationCTC(tc.model, tc.servo)}
+fig = plot.figure((7.0, 3.6)); ax = fig.subplots()
+for name, ctrl in fb.items():
+    r = jaxctc.closed_loop(tc.model, ctrl, tc.q0, tc.qd0, ts_fb, throw=False)
+    e = np.abs(np.asarray(r.u)[:, 0] - ue[:, 0]) / np.abs(ue[:, 0]).max()
+    print(f"{name:18s} max |F - F_exact| / peak = {e.max():.2e} | max |load error| = "
+          f"{float(jnp.max(jnp.abs(r.servo_error))):.1e} m | ACCURACY_LOST at "
+          f"{int(np.sum(np.asarray(r.status) == jaxctc.Status.ACCURACY_LOST))} samples")
+    ax.plot(np.asarray(ts_fb), np.asarray(r.u)[:, 0], lw=0.8, label=name)
+ax.plot(np.asarray(ts_fb), ue[:, 0], "k--", lw=1, label="F exact")
+ax.set_ylim(1.5 * ue[:, 0].min() - 1, 1.5 * ue[:, 0].max() + 1)
+ax.set_xlabel("time t [s]"); ax.set_ylabel("F [N]"); ax.legend(fontsize=8); ax.grid(True, alpha=0.3)
+ax.set_title("trolley crane in closed loop, 0.2 ms sampling", fontsize=10)
 fig
 '''),
 ("md", r'''
@@ -401,8 +458,9 @@ r32 = json.loads(res.stdout.strip().splitlines()[-1])
 print("float32 run: x64 =", r32["x64"], "| dtype", r32["dtype"], "| warnings:", r32["warnings"])
 ts32 = np.arange(0, int(t32 / h32) + 1) * h32
 u32 = np.asarray(r32["u"])
-tr64 = jaxctc.inverse_dynamics(tc.model, tc.servo, jnp.asarray(ts32), tc.q0, tc.qd0, method="discretization")
-ue = np.asarray(exact(jnp.asarray(ts32), tc.model.params, tc.servo.params))
+tc6 = models.get("trolley_crane")  # the default 6 s move, as in the float32 process
+tr64 = jaxctc.inverse_dynamics(tc6.model, tc6.servo, jnp.asarray(ts32), tc6.q0, tc6.qd0, method="discretization", throw=False)
+ue = np.asarray(exact(jnp.asarray(ts32), tc6.model.params, tc6.servo.params))
 print(f"max |F - F_exact|: float64 {np.abs(np.asarray(tr64.u)[:, 0] - ue[:, 0]).max():.3e} N, "
       f"float32 {np.abs(u32[:, 0] - ue[:, 0]).max():.3e} N")
 fig = plot.figure((7.0, 3.5)); ax = fig.subplots()
@@ -416,9 +474,11 @@ fig
 '''),
 ("md", r'''
 **Summary.** A non-collocated output of relative degree 4 makes the coupling matrix $\sigma_q N H$ singular:
-acceleration-level CTC reports `TANGENTIAL`. Direct discretization realises it, open loop and in closed loop,
-with an input error that falls like $h$ down to about a millisecond; below that, and at any step in float32, the
-ill-conditioned Newton matrix lets round-off dominate. Keep float64 (jaxctc's default).
+acceleration-level CTC reports `TANGENTIAL`. The derivative array realises it exactly at any step, open loop
+(`method="derivative_array"`) and in closed loop (`DerivativeArrayCTC`). Direct discretization realises it too,
+with an input error that falls like $h$ (BE) or $h^2$ (BDF2) down to about a millisecond; below that, and at any
+step in float32, round-off dominates, and its accuracy monitor reports `ACCURACY_LOST` instead of `SUCCESS`.
+Keep float64 (jaxctc's default).
 '''),
 ]
 

@@ -7,8 +7,6 @@ hand, evaluated with numpy polynomials), the acceleration-level methods (`Lagran
 `inverse_dynamics(method="multipliers")`) and central finite differences.
 """
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -362,7 +360,7 @@ def test_ctc_cartpole_tip_closed_loop(examples):
     ts = jnp.asarray(1e-3 * np.arange(301))
     ctrl = DerivativeArrayCTC(ex.model, servo, bandwidth=20.0, relative_degree=(4,))
     roll, u = jax.jit(lambda: (
-        jaxctc.closed_loop(ex.model, ctrl, ex.q0, ex.qd0, ts, substeps=2),
+        jaxctc.closed_loop(ex.model, ctrl, ex.q0, ex.qd0, ts, substeps=2, throw=False),
         derivative_array_inverse_dynamics(ex.model, servo, ts, ex.q0, ex.qd0, order=4, integrate=False)[2]))()
     roll, u = jax.tree_util.tree_map(np.asarray, (roll, u))
     assert float(np.max(np.abs(roll.servo_error))) <= 1e-4
@@ -382,7 +380,7 @@ def test_gradient_of_input_matches_finite_differences(trolley):
     lay = _Layout(4, 1, 2, 4)
     F = _array_residual(lay, "jet")
     t = jnp.asarray(0.45)
-    e = ex.extras["exact_solution"](t, ex.model.params, ex.servo.params)
+    e = jax.jit(ex.extras["exact_solution"])(t, ex.model.params, ex.servo.params)
     z0 = _cold_guess(ex.model, e.q, e.qd, t, lay, "jet")
     opts = _Opts(1e-12, 12, lay.u_cols, lay.state_cols)
 
