@@ -54,7 +54,7 @@ def jax_w1(ex, N):
     ts = jnp.asarray(np.arange(N + 1) * DT)  # N steps: state after N steps is q[-1]
 
     def roll(q0, qd0):
-        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, unroll=W1_UNROLL)
+        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, unroll=W1_UNROLL, throw=False)
         return r.q[-1], r.qd[-1], jnp.max(r.status)
 
     return jax.jit(jax.vmap(roll))

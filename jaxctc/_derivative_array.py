@@ -320,7 +320,17 @@ def derivative_array_inverse_dynamics(
       - Tasks with internal dynamics (e.g. the crane of Fig. 3.1, internal dimension 2): the
         free directions are integrated by RK4 with the vector field (q', q'') of the PROJECTED
         state (the array solved at each stage, warm-started by Taylor shift), and the new state
-        is projected again; the error converges like h^4.
+        is projected again; the error converges like h^4.  The projection changes (q, q') by the
+        least (scaled) amount first and only then the other unknowns: a plain minimum-norm step
+        would trade the prediction errors of q'', lam, u against the free directions and leave an
+        O(h)-per-step drift (measured: a 1e-4 error plateau on the crane).
+      - Singular zero dynamics (the cart-pole tip with a massless rod: relative degree 4 at the
+        vertical, 2 with a coupling ~ sin^2(theta) elsewhere): `task_structure` at the vertical
+        start says internal dimension 0, so the default is the pointwise solve, which follows
+        the smooth solution (with O(h) error; the RK4 branch is unstable there); statuses
+        SINGULAR where the rank of the array changes.
+    Gradients with respect to the model and servo params (forward and reverse mode) are implicit
+    (`_taylor._solve`), never through the iterations; they match finite differences.
 
     Arguments:
         model, servo: the `Model` (3.1)-(3.2) and the task (3.3).
