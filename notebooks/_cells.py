@@ -276,13 +276,20 @@ collocated task leaves the pendulum free (internal dimension 2): those direction
 For the tip task the input has to tilt the rod *before* the tip may move, so it acts earlier and is shaped
 differently from the collocated one (dashed). Direct discretization (backward Euler, one Newton solve per step)
 gives nearly the same input at this step; its accuracy monitor says how far to trust it.
+
+A caveat that the status makes visible: the tip's relative degree is 4 only with the rod vertical; tilted, the
+force reaches the tip at acceleration level through a weak coupling ($\propto \sin^2\theta$). At such samples the
+array's null-space test cannot certify that $u$ is determined and reports `SINGULAR` rather than `SUCCESS`
+(an open limitation of the current test, not a wrong input reported as good).
 '''),
 ("code", r'''
 trs = {}
 for name, task in cp.tasks.items():
     t0 = time.perf_counter()
-    trs[name] = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="derivative_array")
+    trs[name] = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="derivative_array", throw=False)
     be = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="discretization", throw=False)
+    counts = {jaxctc.Status(int(c)).name: int(n) for c, n in zip(*np.unique(np.asarray(trs[name].status), return_counts=True))}
+    print(f"{name:14s} derivative array status {counts}")
     print(f"{name:14s} {time.perf_counter() - t0:4.1f} s | max |F| = {float(jnp.max(jnp.abs(trs[name].u))):.3f} N | "
           f"max |sigma| = {float(jnp.max(jnp.abs(jax.vmap(task)(trs[name].q, ts)))):.1e} | "
           f"BE: max |F - F_array| = {float(jnp.max(jnp.abs(be.u - trs[name].u))):.2e} N, "
@@ -313,9 +320,9 @@ ctrls = {"DerivativeArrayCTC": jaxctc.DerivativeArrayCTC(cp.model, cp.tasks["non
 rolls = {}
 for name, ctrl in ctrls.items():
     t0 = time.perf_counter()
-    rolls[name] = roll = jaxctc.closed_loop(plant, ctrl, cp.q0, cp.qd0, ts_cl, substeps=2)
+    rolls[name] = roll = jaxctc.closed_loop(plant, ctrl, cp.q0, cp.qd0, ts_cl, substeps=2, throw=False)
     print(f"{name:18s} {time.perf_counter() - t0:.1f} s | max |tip error| = {float(jnp.max(jnp.abs(roll.servo_error))):.2e} m | "
-          f"status {jaxctc.Status(int(roll.status.max())).name}")
+          f"statuses {dict(zip(*[list(map(lambda c: jaxctc.Status(int(c)).name, u)) if i == 0 else u.tolist() for i, u in enumerate(np.unique(np.asarray(roll.status), return_counts=True))]))}")
 plot.plot_errors(rolls["DerivativeArrayCTC"], cp.model, title="cart-pole tip task, DerivativeArrayCTC, 10 % tip-mass mismatch")
 '''),
 ("code", r'''
@@ -346,7 +353,7 @@ tc = models.get("trolley_crane", T=1.0, t_final=1.2) if SMALL else models.get("t
 print(tc.description)
 print(jaxctc.task_structure(tc.model, tc.servo, tc.q0, tc.qd0, 0.0))
 exact = jax.jit(jax.vmap(exact_inputs, in_axes=(0, None, None)))
-steps = [0.016, 0.004, 0.001, 0.00025] if SMALL else [0.016, 0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025]
+steps = [0.016, 0.00025] if SMALL else [0.016, 0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025]
 methods = {"derivative array": jaxctc.DerivativeArray(order=4, integrate=False),
            "BE": jaxctc.Discretization(scheme="be"), "BDF2": jaxctc.Discretization(scheme="bdf2")}
 errs = {name: [] for name in methods}
@@ -377,13 +384,17 @@ fig
 ("md", r'''
 ## Feedback at 0.2 ms: `DerivativeArrayCTC` against `DiscretizationCTC`
 
-The same trolley task in closed loop with an exact model, sampled at 0.2 ms. `DiscretizationCTC` differentiates the
-sampled task at every sample, so its input picks up round-off amplified like $h^{-4}$ (its monitor flags it);
-`DerivativeArrayCTC` never differentiates samples and stays on the exact input.
+The same trolley task in closed loop with an exact model and an exact start, sampled at 0.2 ms.
+`DerivativeArrayCTC` imposes the fourth-order error dynamics $e^{(4)} + K_3 e^{(3)} + \dots + K_0 e = 0$ (four poles
+at $-20$ rad/s) exactly, so with an exact model it stays on the exact input (the remaining error is the zero-order
+hold's). `DiscretizationCTC` imposes a backward-Euler step of the second-order PD law on the servo error, which a
+relative-degree-4 error cannot follow: on this fast (1 s) move its input is smooth but far from the exact one and
+the load lags by centimetres, at 1 ms and at 0.2 ms alike; its round-off monitor has nothing to flag (the input
+is not noisy), the large servo error is the measurement that tells.
 '''),
 ("code", r'''
 dt = 2e-4
-ts_fb = jnp.asarray(np.arange(0, int(round((0.3 if SMALL else 1.0) / dt)) + 1) * dt)
+ts_fb = jnp.asarray(np.arange(0, int(round((0.05 if SMALL else 1.0) / dt)) + 1) * dt)
 ue = np.asarray(exact(ts_fb, tc.model.params, tc.servo.params))
 fb = {"DerivativeArrayCTC": jaxctc.DerivativeArrayCTC(tc.model, tc.servo),
       "DiscretizationCTC": jaxctc.DiscretizationCTC(tc.model, tc.servo)}
