@@ -46,6 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks as checks
+from ._controller import Controller
+from ._dynamics import formulation
 from ._model import Model
 from ._results import FORMAT_VERSION, TRAJECTORY, BatchResult, json_default, load, open_checkpoint, save_chunk
 from ._simulate import Plant, Rollout, closed_loop
@@ -289,14 +291,11 @@ def evaluate(
     Returns:
         `BatchResult` (metrics (B, ...) per task, status per task, kept trajectories, metadata).
     """
-    if isinstance(plant, Model):
-        plant = Plant(plant)
-    if not isinstance(plant, Plant):
-        raise TypeError(f"evaluate: argument 'plant' must be a jaxctc.Plant or Model, got {type(plant).__name__}")
+    plant = Plant.of(plant, "evaluate")
     if not isinstance(tasks, TaskSet):
         raise TypeError(f"evaluate: argument 'tasks' must be a jaxctc.TaskSet, got {type(tasks).__name__}")
-    if not hasattr(controller, "servo"):
-        raise TypeError(f"evaluate: the controller needs a 'servo' field (the task), got {type(controller).__name__}")
+    if not isinstance(controller, Controller):
+        raise TypeError(f"evaluate: argument 'controller' must be a jaxctc.Controller, got {type(controller).__name__}")
     B = len(tasks)
     if B == 0:
         raise ValueError("evaluate: the TaskSet is empty")
@@ -410,7 +409,7 @@ def evaluate(
         processes=jax.process_count(),
         platform=devices[0].platform,
         controller=_controller_meta(controller),
-        plant=dict(alpha=_hashable(plant.alpha), beta=_hashable(plant.beta), method=plant.method),
+        plant=dict(alpha=_hashable(plant.alpha), beta=_hashable(plant.beta), method=formulation(plant.method).name),
         ts=dict(t0=float(ts_host[0]), t_final=float(ts_host[-1]), samples=int(ts_host.shape[0]),
                 dt=float(ts_host[1] - ts_host[0])),
         substeps=int(substeps),

@@ -26,7 +26,7 @@ import numpy as np
 from jax.experimental import jet as _jet
 
 from ._model import Model, ServoConstraint
-from ._newton import equilibrate
+from ._newton import equilibrate, _value_and_jacfwd
 from ._status import Status
 
 __all__ = ["taylor_derivatives", "time_series", "taylor_shift", "relative_degree", "MODES", "RELATIVE_DEGREE_RTOL",
@@ -376,24 +376,12 @@ def _diagnostics(Js, opts: _Opts):
     return cond, und, jnp.sum(null) - jnp.sum(null_r)
 
 
-def _value_and_jac(f):
-    def both(z):
-        y = f(z)
-        return y, y
-
-    def fj(z):
-        J, y = jax.jacfwd(both, has_aux=True)(z)
-        return y, J
-
-    return fj
-
-
 def _solve_impl(F, args, z0, opts: _Opts):
     """Min-norm Gauss-Newton (`_step`).  One residual-and-Jacobian evaluation per loop pass
     (traced once): evaluate at z, freeze the equilibration at the first pass, stop when the
     scaled residual is <= tol and the last step reached round-off (tiny, or no longer
     shrinking), else step."""
-    fj = _value_and_jac(lambda z: F(z, args))
+    fj = _value_and_jacfwd(lambda z: F(z, args))
     p = jax.eval_shape(lambda z: F(z, args), z0).shape[0]
     k, dt = z0.shape[0], z0.dtype
 
