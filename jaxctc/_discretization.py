@@ -129,12 +129,20 @@ def input_error_estimate(u: Array, scheme: str) -> tuple[Array, Array]:
     |u_{k+1} - u_{k-1}| / 2 (about h |u'|, the lag uncertainty of an aligned input) for backward
     Euler (order 1); |u_{k+1} - 2 u_k + u_{k-1}| (about h^2 |u''|) for BDF2 (order 2).  Noise,
     the high-frequency content |D4 u| / 16 (4th difference): O(h^4) for a smooth u, about the
-    standard deviation of round-off noise in u (docs/theory.md, section 4B).  Both are spread by
-    a sliding maximum over ``MONITOR_WINDOW`` samples each side.
+    standard deviation of round-off noise in u (docs/theory.md, section 4B).  The truncation
+    and noise estimates are spread by a sliding maximum over ``MONITOR_WINDOW`` samples each side;
+    the noise estimate, which does not depend on the local motion, is at least three times its
+    median over the grid.
     """
-    trunc = jnp.abs(_stencil(u, (-0.5, 0.0, 0.5) if scheme == "be" else (1.0, -2.0, 1.0)))
-    noise = jnp.abs(_stencil(u, (1.0, -4.0, 6.0, -4.0, 1.0))) / 16.0
-    return _window_max(trunc, MONITOR_WINDOW), _window_max(noise, MONITOR_WINDOW)
+    trunc = jnp.abs(_stencil(u, (-1.0, 0.0, 1.0) if scheme == "be" else (1.0, -2.0, 1.0)))
+    # round-off noise in u is a 4th difference of the task's noise, so correlated: |D4 u| / 16 is
+    # about its standard deviation; x 4 (BE) or x 64 (BDF2, whose amplification is 4^r) covers its
+    # peaks (calibrated on the trolley crane against exact inputs, tests/test_discretization.py)
+    noise = jnp.abs(_stencil(u, (1.0, -4.0, 6.0, -4.0, 1.0))) * (0.25 if scheme == "be" else 4.0)
+    # round-off noise does not depend on the local motion (a kink of the task does): three times
+    # the median estimate over the grid is a floor everywhere
+    floor = 3.0 * jnp.median(noise, axis=0, keepdims=True)
+    return _window_max(trunc, MONITOR_WINDOW), jnp.maximum(_window_max(noise, MONITOR_WINDOW), floor)
 
 
 #: Half-width (samples) of the sliding maximum of the error estimates: the error of an input near
@@ -192,58 +200,16 @@ class Discretization(InverseDynamicsMethod):
         if self.rtol is not None:
             checks.positive_tol(self.rtol, "rtol", "Discretization")
 
-    def solve(self, model, servo, ts, q0, qd0):  # noqa: C901
-        dims = model.dims(q0)
-        n, m = dims.n, dims.m
-        h_all = jnp.diff(ts)
-        lam0, u0 = static_inputs(model, q0, qd0, ts[0])
-        z0 = jnp.concatenate([qd0, lam0, u0])
-
-        def solve_step(qa, va, z, t_next, c):
-            return implicit_step(model, servo, qa, va, z, t_next, c, dims, self.tol, self.max_iter)
-
-        def step(carry, k):
-            q, v, qp, vp, z = carry
-            qa, va, c = _history(self.scheme, k, q, v, qp, vp, h_all[k])
-            q1, sol = solve_step(qa, va, z, ts[k + 1], c)
-            v1 = sol.z[:n]
-            return (q1, v1, q, v, sol.z), (q1, sol.z, sol.status, sol.iterations, sol.rcond)
-
-        if self.scheme == "bdf2":
-            # second-order start: the first interval by backward Euler with steps h and h/2,
-            # Richardson-extrapolated (2 x fine - coarse), so BDF2's history is O(h^3) accurate
-            t1, h = ts[1], h_all[0]
-            qc, sc = solve_step(q0, qd0, z0, t1, h)
-            qm, sm = solve_step(q0, qd0, z0, ts[0] + 0.5 * h, 0.5 * h)
-            qf, sf = solve_step(qm, sm.z[:n], sm.z, t1, 0.5 * h)
-            q1, z1 = 2.0 * qf - qc, 2.0 * sf.z - sc.z
-            st1 = jnp.maximum(jnp.maximum(sc.status, sm.status), sf.status)
-            first = (q1, z1, st1, sc.iterations + sm.iterations + sf.iterations, jnp.minimum(sc.rcond, sf.rcond))
-            _, rest = jax.lax.scan(step, (q1, z1[:n], q0, qd0, z1), jnp.arange(1, ts.shape[0] - 1))
-            qs, zs, st, iters, rcond = (jnp.concatenate([a[None], b]) for a, b in zip(first, rest))
-        else:
-            _, (qs, zs, st, iters, rcond) = jax.lax.scan(step, (q0, qd0, q0, qd0, z0), jnp.arange(ts.shape[0] - 1))
-        q = jnp.concatenate([q0[None], qs])
-        qd = jnp.concatenate([qd0[None], zs[:, :n]])
-        lam = jnp.concatenate([lam0[None], zs[:, n : n + m]])
-        u = jnp.concatenate([u0[None], zs[:, n + m :]])
-        status = jnp.concatenate([jnp.zeros((1,), jnp.int32), st])
-        if self.scheme == "bdf2":
-            # an input of relative degree r depends on r derivatives of the task, which the BDF2
-            # recursion resolves only from its (r + 1)-th sample on: the inputs (and forces) at
-            # the first r + 1 samples are quadratic extrapolations of the next three
-            r_max = jnp.max(input_relative_degree(model, servo, q0, qd0, ts[0]))
-            u, lam = (_extrapolate_start(x, r_max + 1) for x in (u, lam))
-        if self.align and self.scheme == "be":
-            lam = _shift(lam, 1)
-            u = _shift(u, input_shifts(model, servo, q0, qd0, ts[0]))
+    def solve(self, model, servo, ts, q0, qd0):
+        q, qd, u, lam, status, iters, rcond = _march(self, self.scheme, model, servo, ts, q0, qd0)
         trunc, noise = input_error_estimate(u, self.scheme)
-        stats = dict(
-            iterations=jnp.concatenate([jnp.zeros((1,), iters.dtype), iters]),
-            rcond=jnp.concatenate([jnp.ones((1,), rcond.dtype), rcond]),
-            error_truncation=trunc,
-            error_noise=noise,
-        )
+        if self.scheme == "be" and self.rtol is not None:
+            # backward Euler's error mixes lags of terms of different order, which the differences
+            # of u underestimate: take it from the BDF2 solution of the same equations (second
+            # order, so u_BE - u_BDF2 is BE's error to leading order; an embedded estimate)
+            u2 = _march(self, "bdf2", model, servo, ts, q0, qd0)[2]
+            trunc = _window_max(jnp.maximum(trunc, jnp.abs(u - u2)), MONITOR_WINDOW)
+        stats = dict(iterations=iters, rcond=rcond, error_truncation=trunc, error_noise=noise)
         if self.rtol is not None:
             # the estimates are meaningful only where every solve in their stencil succeeded
             solved = _stencil((status == Status.SUCCESS).astype(u.dtype)[:, None], (1.0,) * 5)[:, 0] == 5.0
@@ -251,6 +217,58 @@ class Discretization(InverseDynamicsMethod):
             lost = jnp.any((trunc + noise > self.rtol * peak[None, :]) & (peak[None, :] > 0), axis=1) & solved
             status = jnp.where(lost, Status.ACCURACY_LOST, status).astype(jnp.int32)
         return Trajectory(ts, q, qd, u, lam, status), stats
+
+
+def _march(opts: Discretization, scheme: str, model, servo, ts, q0, qd0):
+    """Run `scheme` over the grid: (q, qd, u, lam, status, iterations, rcond) on the grid, u and
+    lam reported at the time they act (BE aligned if opts.align; BDF2's first r + 1 inputs
+    extrapolated)."""
+    dims = model.dims(q0)
+    n, m = dims.n, dims.m
+    h_all = jnp.diff(ts)
+    lam0, u0 = static_inputs(model, q0, qd0, ts[0])
+    z0 = jnp.concatenate([qd0, lam0, u0])
+
+    def solve_step(qa, va, z, t_next, c):
+        return implicit_step(model, servo, qa, va, z, t_next, c, dims, opts.tol, opts.max_iter)
+
+    def step(carry, k):
+        q, v, qp, vp, z = carry
+        qa, va, c = _history(scheme, k, q, v, qp, vp, h_all[k])
+        q1, sol = solve_step(qa, va, z, ts[k + 1], c)
+        return (q1, sol.z[:n], q, v, sol.z), (q1, sol.z, sol.status, sol.iterations, sol.rcond)
+
+    if scheme == "bdf2":
+        # second-order start: the first interval by backward Euler with steps h and h/2,
+        # Richardson-extrapolated (2 x fine - coarse), so BDF2's history is O(h^3) accurate
+        t1, h = ts[1], h_all[0]
+        qc, sc = solve_step(q0, qd0, z0, t1, h)
+        qm, sm = solve_step(q0, qd0, z0, ts[0] + 0.5 * h, 0.5 * h)
+        qf, sf = solve_step(qm, sm.z[:n], sm.z, t1, 0.5 * h)
+        q1, z1 = 2.0 * qf - qc, 2.0 * sf.z - sc.z
+        st1 = jnp.maximum(jnp.maximum(sc.status, sm.status), sf.status)
+        first = (q1, z1, st1, sc.iterations + sm.iterations + sf.iterations, jnp.minimum(sc.rcond, sf.rcond))
+        _, rest = jax.lax.scan(step, (q1, z1[:n], q0, qd0, z1), jnp.arange(1, ts.shape[0] - 1))
+        qs, zs, st, iters, rcond = (jnp.concatenate([a[None], b]) for a, b in zip(first, rest))
+    else:
+        _, (qs, zs, st, iters, rcond) = jax.lax.scan(step, (q0, qd0, q0, qd0, z0), jnp.arange(ts.shape[0] - 1))
+    q = jnp.concatenate([q0[None], qs])
+    qd = jnp.concatenate([qd0[None], zs[:, :n]])
+    lam = jnp.concatenate([lam0[None], zs[:, n : n + m]])
+    u = jnp.concatenate([u0[None], zs[:, n + m :]])
+    status = jnp.concatenate([jnp.zeros((1,), jnp.int32), st])
+    if scheme == "bdf2":
+        # an input of relative degree r depends on r derivatives of the task, which the BDF2
+        # recursion resolves only from its (r + 1)-th sample on: the inputs (and forces) at the
+        # first r + 1 samples are quadratic extrapolations of the next three
+        r_max = jnp.max(input_relative_degree(model, servo, q0, qd0, ts[0]))
+        u, lam = (_extrapolate_start(x, r_max + 1) for x in (u, lam))
+    if opts.align and scheme == "be":
+        lam = _shift(lam, 1)
+        u = _shift(u, input_shifts(model, servo, q0, qd0, ts[0]))
+    iters = jnp.concatenate([jnp.zeros((1,), iters.dtype), iters])
+    rcond = jnp.concatenate([jnp.ones((1,), rcond.dtype), rcond])
+    return q, qd, u, lam, status, iters, rcond
 
 
 def _extrapolate_start(x: Array, s) -> Array:

@@ -110,6 +110,15 @@ def _mark_failures(ax, t: np.ndarray, status) -> None:
             va="bottom", color="tab:red", fontsize=8)
 
 
+def _finish(fig, axes, title):
+    """Time axis label on the last of stacked axes, the title, a tight layout."""
+    axes[-1].set_xlabel("time t [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
 def plot_trajectory(traj, model=None, *, which: Sequence[str] = ("q", "u", "lam"), title: Optional[str] = None,
                     figsize=None):
     """Time histories of a `jaxctc.Trajectory` or `jaxctc.Rollout`, one panel per field.
@@ -152,11 +161,7 @@ def plot_trajectory(traj, model=None, *, which: Sequence[str] = ("q", "u", "lam"
         ax.grid(True, alpha=0.3)
         ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
         _mark_failures(ax, t, status)
-    axes[-1].set_xlabel("time t [s]")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, axes, title)
 
 
 def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.5, 5.0)):
@@ -187,11 +192,7 @@ def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.
         ax.set_ylabel(long)
         ax.grid(True, which="both", alpha=0.3)
         _mark_failures(ax, t, status)
-    axes[-1].set_xlabel("time t [s]")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, axes, title)
 
 
 # ------------------------------------------------------------------------------------------------
