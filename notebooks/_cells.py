@@ -127,8 +127,10 @@ All three forms are of full rank 4: the task is realisable at acceleration level
 ## Inverse dynamics along the task
 
 Before closing the loop, the feed-forward inputs: `inverse_dynamics` solves the DAE (3.1)-(3.3) for $q(t)$,
-$\lambda(t)$ and $u(t)$. Here with direct discretization (backward Euler, one Newton solve per step, docs/theory.md section 4B);
-`method="multipliers"` (the hyper-matrix of docs/theory.md section 4A) gives the same inputs to first order in the step.
+$\lambda(t)$ and $u(t)$. Here with the derivative array (exact time derivatives of the task by Taylor-mode autodiff,
+docs/theory.md section 4D; the two uncontrolled directions are integrated by RK4); `method="multipliers"` (the
+hyper-matrix of section 4A) and `method="discretization"` (backward Euler, section 4B) give the same inputs up to
+their discretisation error.
 The plot is labelled with the model's names: $F_{12}$ carries the weight of the whole crane,
 $F_{23} \approx F_{24}$ hold the payload, the thrust $F_T$ accelerates it sideways.
 '''),
@@ -136,10 +138,10 @@ $F_{23} \approx F_{24}$ hold the payload, the thrust $F_T$ accelerates it sidewa
 N_id = 201 if SMALL else 801
 ts = jnp.linspace(0.0, crane.t_final, N_id)
 t0 = time.perf_counter()
-traj = jaxctc.inverse_dynamics(model, servo, ts, q0, crane.qd0, method="discretization")
+traj = jaxctc.inverse_dynamics(model, servo, ts, q0, crane.qd0, method="derivative_array")
 print(f"inverse dynamics, {N_id} steps: {time.perf_counter() - t0:.1f} s (compilation included); status max = {int(traj.status.max())}")
 print("max |sigma| along the solution:", float(jnp.max(jnp.abs(jax.vmap(servo)(traj.q, traj.t)))))
-plot.plot_trajectory(traj, model, which=("q", "u", "lam"), title="crane: inverse dynamics (direct discretization)")
+plot.plot_trajectory(traj, model, which=("q", "u", "lam"), title="crane: inverse dynamics (derivative array)")
 '''),
 ("md", r'''
 ## Closed loop with `LagrangeCTC`: perturbed start and model mismatch
