@@ -59,10 +59,9 @@ from ._fully_actuated import FullyActuated as FullyActuated  # noqa: E402
 from ._da_inverse import DerivativeArray as DerivativeArray  # noqa: E402
 from ._derivative_array import (  # noqa: E402
     DerivativeArrayCTC as DerivativeArrayCTC,
-    TaskStructure as TaskStructure,
     relative_degree as relative_degree,
-    task_structure as task_structure,
 )
+from ._structure import TaskStructure as TaskStructure, task_structure as task_structure  # noqa: E402
 
 # controllers
 from ._controller import ControlOutput as ControlOutput, Controller as Controller  # noqa: E402

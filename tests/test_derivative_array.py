@@ -24,8 +24,8 @@ from jaxctc._derivative_array import (
     _solve,
     derivative_array_inverse_dynamics,
     relative_degree,
-    task_structure,
 )
+from jaxctc._structure import task_structure
 from jaxctc._status import Status
 from jaxctc._taylor import taylor_derivatives, taylor_shift, time_series
 
