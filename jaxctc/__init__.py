@@ -14,6 +14,7 @@ X64 = _enable_x64()
 
 # status codes and errors
 from ._status import SolverError as SolverError, Status as Status, jit as jit  # noqa: E402
+from ._stepping import Divergence as Divergence  # noqa: E402
 
 # the model layer (3.1)-(3.3) and its kinematics (3.25)-(3.31)
 from ._model import Dims as Dims, Model as Model, ServoConstraint as ServoConstraint  # noqa: E402
@@ -62,6 +63,13 @@ from ._derivative_array import (  # noqa: E402
     relative_degree as relative_degree,
 )
 from ._structure import TaskStructure as TaskStructure, task_structure as task_structure  # noqa: E402
+from ._structure import NonMinimumPhaseWarning as NonMinimumPhaseWarning  # noqa: E402
+from ._stability import (  # noqa: E402
+    SampledStability as SampledStability,
+    StabilityChart as StabilityChart,
+    sampled_stability as sampled_stability,
+    stability_chart as stability_chart,
+)
 
 # controllers
 from ._controller import ControlOutput as ControlOutput, Controller as Controller  # noqa: E402
@@ -69,6 +77,7 @@ from ._controller import ControlOutput as ControlOutput, Controller as Controlle
 # batches and tuning
 from ._tasks import TaskSet as TaskSet  # noqa: E402
 from ._evaluate import BatchResult as BatchResult, evaluate as evaluate, load as load  # noqa: E402
+from ._results import ResultFileError as ResultFileError  # noqa: E402
 from ._losses import (  # noqa: E402
     constraint_drift_loss as constraint_drift_loss,
     effort_loss as effort_loss,
@@ -105,13 +114,18 @@ __all__ = [
     "Model",
     "Multipliers",
     "NewtonSolution",
+    "NonMinimumPhaseWarning",
     "Plant",
     "ProjectedState",
     "Projection",
+    "ResultFileError",
     "Rollout",
+    "SampledStability",
     "ServoConstraint",
     "SolverError",
+    "StabilityChart",
     "Status",
+    "Divergence",
     "TaskSet",
     "TaskStructure",
     "Trajectory",
@@ -137,8 +151,10 @@ __all__ = [
     "newton",
     "plot",
     "relative_degree",
+    "sampled_stability",
     "servo_levels",
     "simulate",
+    "stability_chart",
     "task_structure",
     "tracking_loss",
     "tune",

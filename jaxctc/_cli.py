@@ -109,6 +109,7 @@ def _add_run_options(p: argparse.ArgumentParser, *, tasks: int, horizon: Optiona
                    help="settling threshold on |servo error| (default 0.01, task units)")
     p.add_argument("--keep", type=_nonneg_int, default=keep, help=f"tasks whose trajectories are stored (default {keep})")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT/checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace an OUT/result.npz written by another run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (several hosts)")
@@ -116,6 +117,11 @@ def _add_run_options(p: argparse.ArgumentParser, *, tasks: int, horizon: Optiona
 
 def _run_batch(args, *, model_name: str, controller_name: str, task_form: Optional[str] = None) -> int:
     out = _writable_dir(args.out)
+    from ._results import check_overwrite, checkpoint_run_id, remove_checkpoint
+
+    result_path, ckdir = os.path.join(out, "result.npz"), os.path.join(out, "checkpoint")
+    if not args.overwrite:  # before any work: a result of another run is in the way (a resumed run may replace its own)
+        check_overwrite(result_path, checkpoint_run_id(ckdir) if args.resume else None, "--overwrite")
     if args.param_spread >= 1:
         raise ValueError(f"--param-spread must be < 1, got {args.param_spread}")
     import jax
@@ -142,7 +148,8 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     n_steps = int(round(horizon / args.dt))
     if n_steps < 2:
         raise ValueError(f"--horizon {horizon} with --dt {args.dt} gives fewer than 2 samples")
-    ts = jnp.arange(n_steps + 1) * args.dt
+    _check_memory(n_steps + 1, min(args.tasks, args.chunk_size or 64), ex.dims, horizon, args.dt)
+    ts = jnp.arange(n_steps + 1, dtype=float) * args.dt  # (float: also under strict dtype promotion)
     t0 = time.perf_counter()
     tasks = TaskSet.sample(ex, args.tasks, args.seed, servo=servo, target_radius=args.target_radius,
                            param_spread=args.param_spread)
@@ -156,14 +163,15 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     result = evaluate(
         Plant(ex.model), controller, tasks, ts, substeps=args.substeps, disturbance_std=args.disturbance,
         noise_std=args.noise, chunk_size=args.chunk_size, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
-        checkpoint=os.path.join(out, "checkpoint"), resume=args.resume,
+        checkpoint=ckdir, resume=args.resume,
         metadata=dict(model=ex.name, task=_task_name(ex, servo), seed=args.seed, command=" ".join(sys.argv[1:]) or None,
                       input_names=list(ex.model.name_of("u", ex.dims.l))),
     )
     wall = time.perf_counter() - t0
     if jax.process_index() != 0:
         return 0
-    path = result.save(os.path.join(out, "result.npz"))
+    path = result.save(result_path, overwrite=args.overwrite)
+    remove_checkpoint(ckdir)  # the result is written: the chunks are no longer needed
     print(result.summary())
     print(f"wall time {wall:.1f} s for {len(result)} tasks ({result.meta['devices']} device(s), "
           f"chunk {result.meta['chunk_size']})")
@@ -172,6 +180,28 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
         for p in _plots(result, out):
             print(f"plot:   {p}")
     return 0
+
+
+def _physical_memory() -> float:
+    """Bytes of physical memory of this machine (16 GiB when the OS does not say)."""
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE")) * float(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return 16.0 * 2**30
+
+
+def _check_memory(samples: int, tasks: int, dims, horizon: float, dt: float) -> None:
+    """Refuse a run whose per-chunk rollouts (samples x tasks in a chunk x the float64 values a
+    `Rollout` stores per sample: t, q, qd, u, lam, servo and constraint errors, status) would
+    need more than half of the machine's memory, before anything is allocated."""
+    per_sample = 2 * (dims.n + dims.m + dims.l + 1)
+    need = float(samples) * tasks * per_sample * 8.0
+    have = _physical_memory()
+    if need > 0.5 * have:
+        raise ValueError(
+            f"--horizon {horizon:g} s at --dt {dt:g} s is {samples} samples: about {need / 1e9:.3g} GB for {tasks} "
+            f"tasks per chunk (samples x tasks x {per_sample} float64 values per sample), more than half of this "
+            f"machine's {have / 1e9:.3g} GB of memory; lower --horizon, raise --dt, or lower --chunk-size")
 
 
 def _task_name(ex, servo) -> str:
@@ -223,6 +253,7 @@ def _plots(result, out: str) -> list[str]:
 
 def _demo_args(p):
     _add_run_options(p, tasks=256, horizon=3.5, dt=0.005, substeps=2, out="jaxctc-out", keep=4)
+    p.set_defaults(overwrite=True)  # the demo replaces its own earlier output (evaluate refuses without --overwrite)
 
 
 def _demo_run(args) -> int:
@@ -278,11 +309,19 @@ def _tune_args(p):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint", action="store_true", help="jax.checkpoint the rollout scan body")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace the files of an earlier tuning run in OUT")
 
 
 def _tune_run(args) -> int:
     """Gradient tuning (`jaxctc.tune`) of a shipped problem: gains.json, history.json, history.csv, loss.png."""
-    out = _writable_dir(args.out)
+    out = _writable_dir(args.out)  # checked (created, probe file written and removed) before any work
+    if not args.overwrite:
+        from ._results import ResultFileError
+
+        for name in ("gains.json", "history.json"):
+            if os.path.lexists(os.path.join(out, name)):
+                raise ResultFileError(os.path.join(out, name), "holds the result of an earlier tuning run; pass "
+                                                               "--overwrite to replace it, or use another --out")
     import json
 
     import numpy as np
@@ -322,6 +361,92 @@ def _tune_run(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------------------
+# jaxctc stability: a chart of the sampled closed loop's spectral radius (docs/theory.md, section 8)
+
+#: gain names a chart may span, per controller (besides "dt")
+STABILITY_GAINS = {"lagrange": ("k_alpha", "k_beta", "alpha", "beta"), "discretization": ("kp", "kd")}
+
+
+def _grid_axis(text: str):
+    """NAME=a:b:n -> (NAME, numpy linspace(a, b, n))."""
+    import numpy as np
+
+    name, eq, rng = text.partition("=")
+    parts = rng.split(":")
+    try:
+        if not eq or not name or len(parts) != 3:
+            raise ValueError
+        a, b, n = float(parts[0]), float(parts[1]), int(parts[2])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=a:b:n (e.g. k_alpha=1:60:40), got {text!r}") from None
+    if n < 2 or not (np.isfinite(a) and np.isfinite(b)) or a == b:
+        raise argparse.ArgumentTypeError(f"expected a != b finite and n >= 2 in NAME=a:b:n, got {text!r}")
+    return name, np.linspace(a, b, n)
+
+
+def _stability_args(p):
+    p.add_argument("--model", default="crane", help="example model (see 'jaxctc models'; default crane)")
+    p.add_argument("--controller", default="lagrange", choices=CONTROLLERS, help="controller (default lagrange)")
+    p.add_argument("--task", default=None, help="task form of the model (default: its default task)")
+    p.add_argument("--grid", nargs=2, type=_grid_axis, metavar="NAME=a:b:n",
+                   default=[_grid_axis("k_alpha=1:80:40"), _grid_axis("k_beta=1:1600:40")],
+                   help="the two chart axes: gain names of the controller or dt (default k_alpha=1:80:40 "
+                        "k_beta=1:1600:40)")
+    p.add_argument("--dt", type=_positive_float, default=0.01, help="control sample time in s (default 0.01)")
+    p.add_argument("--delay", type=int, choices=(0, 1), default=0, help="computational delay in samples (default 0)")
+    p.add_argument("--substeps", type=_positive_int, default=1, help="plant RK4 steps per sample (default 1)")
+    p.add_argument("--out", default="jaxctc-out", help="output folder (default jaxctc-out)")
+
+
+def _make_stability_controller(cls, model, servo, **gains):
+    return cls(model, servo, **gains)
+
+
+def _stability_run(args) -> int:
+    """Spectral-radius chart (`jaxctc.stability_chart`) of an example model at rest on its task:
+    stability_chart.png and stability_chart.npz in OUT."""
+    import functools
+
+    import jaxctc.models
+
+    def usage(msg):  # a mistake in the arguments: one line, exit 2, as argparse does
+        sys.stderr.write(f"jaxctc stability: error: {msg} (see 'jaxctc stability --help')\n")
+        return EXIT_USAGE
+
+    if args.model not in jaxctc.models.available():
+        return usage(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
+    ex = jaxctc.models.get(args.model)
+    if args.task is not None and args.task not in ex.tasks:
+        return usage(f"model {args.model!r} has no task {args.task!r}; tasks: {', '.join(ex.tasks)}")
+    names = [n for n, _ in args.grid]
+    allowed = STABILITY_GAINS[args.controller] + ("dt",)
+    if len(set(names)) != 2 or not set(names) <= set(allowed):
+        return usage(f"--grid needs two different names among {', '.join(allowed)} for --controller "
+                     f"{args.controller}, got {' '.join(names)}")
+    out = _writable_dir(args.out)
+    from . import plot
+    from ._stability import stability_chart
+
+    servo = ex.servo if args.task is None else ex.tasks[args.task]
+    cls = jaxctc.LagrangeCTC if args.controller == "lagrange" else jaxctc.DiscretizationCTC
+    make = functools.partial(_make_stability_controller, cls, ex.model, servo)
+    t = time.perf_counter()
+    chart = stability_chart(ex.model, make, ex.q0, ex.qd0, 0.0, args.dt, dict(args.grid), delay=args.delay,
+                            substeps=args.substeps)
+    wall = time.perf_counter() - t
+    chart.save(os.path.join(out, "stability_chart.npz"))
+    plot.plot_stability_chart(chart, title=f"{args.model}, {args.controller}, "
+                                           + ("" if chart.dt is None else f"dt = {chart.dt:g} s, ")
+                                           + f"delay {args.delay}").savefig(os.path.join(out, "stability_chart.png"),
+                                                                            dpi=100)
+    r = chart.spectral_radius
+    print(f"jaxctc stability: {args.model} ({_task_name(ex, servo)}), {args.controller}, {r.size} grid points in "
+          f"{wall:.1f} s: {int(chart.stable.sum())} stable (spectral radius < 1), radius {r.min():.4g} .. {r.max():.4g}")
+    print(f"  wrote {out}/stability_chart.png, stability_chart.npz")
+    return 0
+
+
 class Subcommand(NamedTuple):
     help: str
     add_arguments: Callable[[argparse.ArgumentParser], None]
@@ -337,6 +462,8 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "models": Subcommand("list the example models with their sizes and tasks", _models_args, _models_run),
     "tune": Subcommand("gradient tuning of CTC servo gains or plant Baumgarte gains (optax)", _tune_args,
                        _tune_run),
+    "stability": Subcommand("chart of the sampled closed loop's spectral radius over two gains or dt", _stability_args,
+                            _stability_run),
 }
 
 
@@ -379,8 +506,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         errors = (ValueError, TypeError, OSError, KeyError, SolverError)
     except Exception:  # pragma: no cover
         errors = (ValueError, TypeError, OSError, KeyError)
+    from ._results import ResultFileError
+
     try:
         return int(args._run(args) or 0)
+    except ResultFileError as e:  # a bad or busy result/checkpoint file, or one in the way: one line, usage code
+        sys.stderr.write(f"{prog}: error: {' '.join(str(e).split())}\n")
+        return EXIT_USAGE
     except KeyboardInterrupt:
         out = getattr(args, "out", None)
         hint = f"; finished chunks are kept in {os.path.join(out, 'checkpoint')}, rerun with --resume" if out else ""

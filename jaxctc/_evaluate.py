@@ -12,9 +12,10 @@ tasks), so memory stays bounded at any batch size:
   is ever reduced across tasks, so a task that diverges, hits a singular matrix or goes
   non-finite is flagged in its own `status` and leaves every other task's result bitwise
   unchanged (vmap semantics);
-- with `checkpoint=DIR` every finished chunk is written to DIR atomically; `resume=True` skips
-  the chunks already there, so an interrupted evaluation continues where it stopped and gives
-  the same result as an uninterrupted one.  The result (`BatchResult`), its files and the
+- with `checkpoint=DIR` every finished chunk is written to DIR atomically (DIR locked, each
+  chunk's sha256 and rows in its manifest); `resume=True` skips the verified chunks already
+  there, so an interrupted evaluation continues where it stopped and gives the same result as
+  an uninterrupted one.  The result (`BatchResult`), its files and the
   checkpoint files are in `jaxctc._results`.
 
 Several hosts
@@ -49,8 +50,9 @@ from . import _checks as checks
 from ._controller import Controller
 from ._dynamics import formulation
 from ._model import Model
-from ._results import FORMAT_VERSION, TRAJECTORY, BatchResult, json_default, load, open_checkpoint, save_chunk
-from ._simulate import Plant, Rollout, closed_loop
+from ._results import FORMAT_VERSION, TRAJECTORY, BatchResult, json_default, load, new_run_id, open_checkpoint, save_chunk
+from ._simulate import Plant, Rollout, checks_delay, closed_loop
+from ._stepping import DEFAULT_DIVERGENCE, Divergence
 from ._status import SolverError, Status
 from ._tasks import TaskSet
 
@@ -159,7 +161,7 @@ def configure(plant: Plant, controller, servo_params=None, plant_params=None):
 
 
 def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, disturbance, disturbance_std,
-           noise_std, metrics, settle_tol, sharding, unroll=1):
+           noise_std, metrics, settle_tol, sharding, unroll=1, divergence=DEFAULT_DIVERGENCE, delay=0):
     """Metrics of every task of a chunk, and the full Rollouts of the rows `slots` (K,)."""
     _TRACES["chunk"] += 1
     d_std = np.asarray(disturbance_std, np.float64) if isinstance(disturbance_std, tuple) else disturbance_std
@@ -169,7 +171,7 @@ def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, dis
         pl, ct = configure(plant, controller, sp, pp)
         roll = closed_loop(pl, ct, q0, qd0, ts, substeps=substeps, disturbance=disturbance,
                            disturbance_std=d_std, noise_std=n_std, key=key, unroll=unroll,
-                           throw=False)  # per-task status: a failing task must not stop the batch
+                           divergence=divergence, delay=delay, throw=False)  # per-task status: a failing task must not stop the batch
         return {name: fn(roll, settle_tol) for name, fn in metrics}, roll
 
     out, rolls = jax.vmap(one)(q0, qd0, sp, pp, keys)
@@ -182,7 +184,7 @@ def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, dis
 _chunk_jit = jax.jit(
     _chunk,
     static_argnames=("substeps", "disturbance", "disturbance_std", "noise_std", "metrics", "settle_tol", "sharding",
-                     "unroll"),
+                     "unroll", "divergence", "delay"),
 )
 
 
@@ -254,6 +256,8 @@ def evaluate(
     metadata: Optional[Mapping[str, Any]] = None,
     throw: bool = False,
     unroll: int = 1,
+    divergence: Divergence | None = DEFAULT_DIVERGENCE,
+    delay: int = 0,
 ) -> BatchResult:
     """Run `closed_loop` for every task of `tasks` (jit + vmap, chunked, sharded); keep metrics.
 
@@ -268,6 +272,7 @@ def evaluate(
         ts: (N,) control sample times.
         substeps, disturbance, disturbance_std, noise_std, unroll: as in `closed_loop` (the
             random ones need `tasks.keys`; unroll=2 trades compile time for throughput).
+        delay: computational delay in samples (0 or 1), as in `closed_loop`.
         chunk_size: tasks per jitted call (rounded up to a multiple of the device count);
             default min(B, 64) rounded.  Memory is O(chunk_size * N), independent of B.
         metrics: names of the `METRICS` to compute (default all; "status" and "first_failure"
@@ -280,13 +285,28 @@ def evaluate(
         devices: devices to shard the task axis over (default `jax.devices()`: all devices of
             all processes).
         checkpoint: a folder: every finished chunk is written there atomically
-            (chunk_00000.npz, ...) with a manifest fingerprinting the evaluation.
+            (chunk_00000.npz, ...) with a manifest fingerprinting the evaluation and recording
+            each chunk's sha256 and rows.  The folder is locked for the whole call: a second
+            writer (another process) gets `jaxctc.ResultFileError` naming the holder (pid, host,
+            start time); a lock left by a killed process is taken over with a warning.  The
+            chunks stay after the call (the command line removes them once result.npz is written).
         resume: with `checkpoint`, reuse the finished chunks found there (they must belong to the
-            same evaluation: same tasks, ts, plant, controller and options, else ValueError).
+            same evaluation: same tasks, ts, plant, controller and options, else
+            `jaxctc.ResultFileError`, a ValueError).  Only chunks whose file matches the recorded
+            sha256, run id, index and rows are reused; any other is recomputed with a warning
+            naming its file; chunk files without a manifest raise `ResultFileError` (nothing is
+            deleted).  The result then carries the checkpoint's ``meta["run_id"]``.
         on_chunk: called as on_chunk(chunk_index, n_chunks) after each chunk is finished (and
             checkpointed); an exception raised there stops the evaluation (the checkpoint stays).
         metadata: extra JSON-able entries for `BatchResult.meta` (e.g. {"model": "crane"}).
         throw: raise `SolverError` if any task failed (after the whole batch ran).
+        divergence: the `jaxctc.Divergence` bounds of `closed_loop` (per task, from its own start
+            and reference); a task beyond them is DIVERGED.  None: no test.
+
+    Every task gets the checks `closed_loop` applies to one start, as its status instead of an
+    exception: a start off phi = 0, phi' = 0 is INCONSISTENT, a non-finite one NONFINITE; the
+    other tasks' results are bitwise those of a batch without it.  float32 starts are converted
+    to float64 with a warning; the gains, `ts` and the options are checked before anything runs.
 
     Returns:
         `BatchResult` (metrics (B, ...) per task, status per task, kept trajectories, metadata).
@@ -315,6 +335,10 @@ def evaluate(
         raise ValueError("evaluate: a nonzero 'disturbance_std' or 'noise_std' needs per-task keys (TaskSet.keys)")
     substeps = checks.positive_int(substeps, "substeps", "evaluate")
     unroll = checks.positive_int(unroll, "unroll", "evaluate")
+    delay = checks_delay(delay, "evaluate")
+    divergence = Divergence.of(divergence, "evaluate")
+    checks.controller_gains(controller, f"evaluate: {type(controller).__name__}")
+    checks.controller_gains(plant, "evaluate: plant")
     keep_idx = np.zeros((0,), np.int64) if keep is None else np.asarray(sorted(set(int(k) for k in keep)), np.int64)
     if keep_idx.size and (keep_idx.min() < 0 or keep_idx.max() >= B):
         raise ValueError(f"evaluate: 'keep' indices must be in [0, {B}), got {keep_idx.tolist()}")
@@ -330,12 +354,18 @@ def evaluate(
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
     host = tasks.to_numpy()
+    q0_host, qd0_host = np.asarray(host.q0), np.asarray(host.qd0)
+    if bool(jax.config.jax_enable_x64) and np.float32 in (q0_host.dtype, qd0_host.dtype):
+        q0_host, qd0_host = (np.asarray(a) for a in checks.warn_float32(
+            (q0_host, qd0_host), "evaluate", reason="jaxctc computes in float64 (the model's data are float64)"))
+        host = host.replace(q0=q0_host, qd0=qd0_host)
     if not random:
         host = host.replace(keys=None)
     static = dict(substeps=substeps, unroll=unroll, disturbance=disturbance,
                   disturbance_std=_hashable(disturbance_std) if random else 0.0,
                   noise_std=_hashable(noise_std) if random else 0.0,
-                  settle_tol=float(settle_tol))
+                  settle_tol=float(settle_tol), divergence=divergence,
+                  **({"delay": delay} if delay else {}))  # delay=0 keeps older fingerprints
     ts_dev = jax.device_put(jnp.asarray(ts_host), replicated)
     plant_dev = jax.device_put(plant, replicated)
     ctrl_dev = jax.device_put(controller, replicated)
@@ -346,16 +376,23 @@ def evaluate(
                                np.frombuffer(json.dumps([names, repr(static), type(controller).__name__,
                                                          B]).encode(), np.uint8))
 
+    chunk_of_kept = keep_idx // chunk
+    n_slots = int(np.bincount(chunk_of_kept).max()) if keep_idx.size else 0
     ckdir = None if checkpoint is None else os.fspath(checkpoint)
-    done = {} if ckdir is None else open_checkpoint(ckdir, fingerprint, n_chunks, resume=resume, write=is_main,
-                                                    tasks=B, chunk_size=chunk, chunks=n_chunks)
+    run_id = new_run_id()
+    ckpt = None  # locked (process 0), verified, resumed with the checkpoint's run id: jaxctc._results
+    if ckdir is not None:
+        ckpt = open_checkpoint(ckdir, fingerprint, n_chunks, resume=resume, write=is_main, run_id=run_id,
+                               rows=[min(chunk, B - i * chunk) for i in range(n_chunks)],
+                               kept=[keep_idx[chunk_of_kept == i].tolist() for i in range(n_chunks)],
+                               tasks=B, chunk_size=chunk, chunks=n_chunks)
+        run_id = ckpt.run_id
+    done = {} if ckpt is None else ckpt.done
 
     from tqdm.auto import tqdm
 
     bar = tqdm(total=B, unit="task", desc="evaluate", disable=not progress or not is_main, leave=False)
     bar.update(sum(min(chunk, B - i * chunk) for i in done))
-    chunk_of_kept = keep_idx // chunk
-    n_slots = int(np.bincount(chunk_of_kept).max()) if keep_idx.size else 0
     try:
         for i in range(n_chunks):
             if i in done:
@@ -376,13 +413,15 @@ def evaluate(
                 res[TRAJECTORY + f.name] = _to_host(getattr(rolls, f.name))[: mine.size]
             res["kept"] = (mine + lo).astype(np.int64)
             done[i] = res
-            if ckdir is not None and is_main:
-                save_chunk(ckdir, i, res)
+            if ckpt is not None:
+                save_chunk(ckpt, i, res)
             bar.update(hi - lo)
             if on_chunk is not None:
                 on_chunk(i, n_chunks)
     finally:
         bar.close()
+        if ckpt is not None:
+            ckpt.close()  # release the folder's lock (the chunks stay until the caller removes them)
 
     def gather(key):  # the chunks' rows in task order (kept tasks: in the sorted order of keep_idx)
         return np.concatenate([done[i][key] for i in range(n_chunks)], axis=0)
@@ -417,8 +456,10 @@ def evaluate(
         noise_std=_hashable(noise_std),
         deterministic_disturbance=None if disturbance is None else getattr(disturbance, "__name__", repr(disturbance)),
         settle_tol=float(settle_tol),
+        divergence=None if divergence is None else dataclasses.asdict(divergence),
         metrics=names,
         fingerprint=fingerprint,
+        run_id=run_id,
     )
     meta.update({k: v for k, v in tasks.meta})
     if metadata:
