@@ -163,14 +163,16 @@ def test_killed_and_resumed_equals_uninterrupted(setup, clean, tmp_path):
         assert np.array_equal(a[k], b[k]), k
     for k in a.trajectories:
         assert np.array_equal(a.trajectories[k], b.trajectories[k]), k
-    strip = lambda m: {k: v for k, v in m.items() if k != "date"}  # noqa: E731
+    strip = lambda m: {k: v for k, v in m.items() if k not in ("date", "run_id")}  # noqa: E731
     assert strip(a.meta) == strip(b.meta)
+    assert b.meta["run_id"] != a.meta["run_id"]  # the resumed run is the checkpoint's run, not the clean one
     with pytest.raises(ValueError, match="different evaluation"):
         run(setup, setup[3][:50], checkpoint=ck, resume=True)
     with np.load(ck / "chunk_00000.npz") as z:  # a chunk without its kept trajectories (another version)
         np.savez(ck / "chunk_00000.npz", **{k: z[k] for k in z.files if k != "kept"})
-    with pytest.raises(ValueError, match="do not hold the kept trajectories"):
-        run(setup, setup[3], checkpoint=ck, resume=True)
+    with pytest.warns(UserWarning, match="chunk_00000.npz does not match the sha256.*recomputed"):
+        again = run(setup, setup[3], checkpoint=ck, resume=True)  # detected, recomputed (tests/test_checkpoints.py)
+    assert np.array_equal(again.trajectories["q"], a.trajectories["q"])
 
 
 def test_bad_arguments(setup):
