@@ -12,7 +12,11 @@ import numpy as np
 
 from ._model import Model
 
-__all__ = ["state", "time_grid", "is_concrete", "consistent", "warn_float32", "positive_int", "positive_tol"]
+__all__ = ["state", "time_grid", "is_concrete", "consistent", "consistency_status", "warn_float32", "positive_int",
+           "positive_tol", "gain", "controller_gains", "cable_tensions", "CONSISTENCY_TOL"]
+
+#: Max |phi|, |phi'| at the start beyond which a closed loop's initial state is inconsistent.
+CONSISTENCY_TOL = 1e-6
 
 
 def is_concrete(x) -> bool:
@@ -22,8 +26,12 @@ def is_concrete(x) -> bool:
 
 def positive_int(value, name: str, where: str) -> int:
     """int(value), or ValueError "<where>: '<name>' must be a positive integer, got <value>"."""
-    if int(value) < 1:
-        raise ValueError(f"{where}: '{name}' must be a positive integer, got {value}")
+    try:
+        ok = float(value) == int(value) and int(value) >= 1
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{where}: '{name}' must be a positive integer, got {value!r}")
     return int(value)
 
 
@@ -35,20 +43,75 @@ def positive_tol(value, name: str, where: str) -> None:
             raise ValueError(f"{where}: '{name}' must be a positive finite number, got {value}")
 
 
+def gain(value, name: str, where: str, *, allow_zero: bool = False) -> None:
+    """ValueError unless a concrete gain is positive (>= 0 with `allow_zero`) and finite: a scalar,
+    a vector (elementwise) or a square matrix (symmetric positive (semi)definite).  Traced values
+    (inside jit / vmap / grad) are not checked."""
+    if value is None or not is_concrete(value):
+        return
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{where}: gain '{name}' must be a number or an array, got {type(value).__name__}") from None
+    expected = ">= 0" if allow_zero else "> 0"
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}: gain '{name}' must be finite, got {v.tolist()}")
+    if v.ndim == 2:
+        if v.shape[0] != v.shape[1] or not np.allclose(v, v.T, rtol=1e-12, atol=0.0):
+            raise ValueError(f"{where}: gain '{name}' as a matrix must be square and symmetric positive "
+                             f"definite, got {v.tolist()}")
+        w = float(np.linalg.eigvalsh(v).min())
+        if not (w >= 0 if allow_zero else w > 0):
+            raise ValueError(f"{where}: gain '{name}' must be symmetric positive {'semi' if allow_zero else ''}"
+                             f"definite; its smallest eigenvalue is {w:.6g}")
+    elif v.ndim > 2:
+        raise ValueError(f"{where}: gain '{name}' must be a scalar, a vector or a square matrix, got shape {v.shape}")
+    elif not np.all(v >= 0 if allow_zero else v > 0):
+        raise ValueError(f"{where}: gain '{name}' must be {expected}, got {v.tolist() if v.ndim else float(v)}")
+
+
+#: Gain fields of the shipped controllers and the plant: name -> zero allowed.  Servo gains must
+#: be positive (definite); Baumgarte gains may be zero (no stabilisation).
+_GAINS = {"k_alpha": False, "k_beta": False, "kp": False, "kd": False, "alpha": True, "beta": True}
+
+
+def controller_gains(obj, where: str) -> None:
+    """Check the gain fields (`_GAINS`) of a controller, `Plant` or method object, and a given
+    sample time 'dt' (> 0), with `gain` (concrete values only)."""
+    for name, zero_ok in _GAINS.items():
+        if hasattr(obj, name):
+            gain(getattr(obj, name), name, where, allow_zero=zero_ok)
+    dt = getattr(obj, "dt", None)
+    if dt is not None and is_concrete(dt):
+        if not (np.ndim(dt) == 0 and np.isfinite(float(dt)) and float(dt) > 0):
+            raise ValueError(f"{where}: 'dt' must be a positive sample time in s (or None), got {dt!r}")
+
+
 def _n_of(model: Model, q0) -> int:
+    """n from the model: the mass matrix's size (evaluated by shape at q0 for a callable); -1
+    when it cannot be found."""
     if not callable(model.mass):
         return int(model.mass.shape[0])
+    try:
+        shape = jax.eval_shape(model.M, q0).shape
+    except Exception:  # the callable does not accept this q0 at all
+        shape = ()
+    if len(shape) == 2 and shape[0] == shape[1]:
+        return int(shape[0])
     return int(jnp.shape(q0)[0]) if jnp.ndim(q0) == 1 else -1
 
 
 def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
     """Validate an initial state against `model`: shapes (n,) and finite values.
 
-    Returns (q0, qd0) as float arrays (float64 unless x64 is disabled).
+    Returns (q0, qd0) as float arrays (float64 unless x64 is disabled: float32 data are then
+    converted, with the warning of `warn_float32`).
     """
     if not isinstance(model, Model):
         raise TypeError(f"{where}: argument 'model' must be a jaxctc.Model, got {type(model).__name__}")
-    q0 = jnp.asarray(q0)
+    q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
+    if bool(jax.config.jax_enable_x64) and jnp.float32 in (q0.dtype, qd0.dtype):
+        q0, qd0 = warn_float32((q0, qd0), where, reason="jaxctc computes in float64 (the model's data are float64)")
     if not jnp.issubdtype(q0.dtype, jnp.floating):
         q0 = q0.astype(jnp.result_type(float))
     n = _n_of(model, q0)
@@ -56,10 +119,9 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
     for name, x in zip(names, (q0, qd0)):
         x = jnp.asarray(x, dtype=q0.dtype)
         if x.ndim != 1 or (n >= 0 and x.shape[0] != n):
-            raise ValueError(
-                f"{where}: argument '{name}' must have shape ({n},) (n = {n} coordinates of the "
-                f"model), got shape {x.shape}"
-            )
+            size = f"({n},) (n = {n} coordinates of the model)" if n >= 0 else "(n,) (one entry per coordinate)"
+            hint = "; one start per call (a batch of starts goes into jaxctc.evaluate as a TaskSet)" if x.ndim == 2 else ""
+            raise ValueError(f"{where}: argument '{name}' must be a 1-D array of shape {size}, got shape {x.shape}{hint}")
         if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
             bad = np.flatnonzero(~np.isfinite(np.asarray(x))).tolist()
             raise ValueError(f"{where}: argument '{name}' has non-finite entries at indices {bad}")
@@ -74,7 +136,20 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
     return tuple(out)
 
 
-def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = 1e-6, servo=None) -> None:
+def consistency_status(model: Model, q0, qd0, t0, *, tol: float = CONSISTENCY_TOL):
+    """`Status.INCONSISTENT` (int32) when max |phi(q0, t0)| or max |phi'(q0, qd0, t0)| exceeds
+    `tol` (or is not finite), else SUCCESS: the check of `consistent` as data, for traced starts
+    (one bad task of a vmapped batch is flagged without stopping the others)."""
+    from ._kinematics import constraint_levels
+    from ._status import Status
+
+    lv = constraint_levels(model, q0, qd0, t0)
+    res = jnp.concatenate([jnp.ravel(lv.value), jnp.ravel(lv.vel)])
+    bad = ~jnp.all(jnp.abs(res) <= tol) if res.size else jnp.asarray(False)
+    return jnp.where(bad, Status.INCONSISTENT, Status.SUCCESS).astype(jnp.int32)
+
+
+def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = CONSISTENCY_TOL, servo=None) -> None:
     """Raise ValueError when a concrete initial state violates phi = 0, phi' = 0 (and, if `servo`
     is given, sigma = 0, sigma' = 0) by more than `tol` (max abs), naming the residual."""
     from ._kinematics import constraint_levels, servo_levels
@@ -100,8 +175,11 @@ def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = 1e-6, serv
 
 
 def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = "ts"):
-    """Validate a time grid: 1-D, at least 2 points, strictly increasing (and uniform if asked)."""
-    ts = jnp.asarray(ts, dtype=dtype)
+    """Validate a time grid: 1-D, at least 2 points, strictly increasing (and uniform if asked:
+    up to the rounding of the grid's own dtype, so a float32 linspace converted to float64 passes)."""
+    given = jnp.asarray(ts)
+    eps = float(np.finfo(given.dtype).eps) if jnp.issubdtype(given.dtype, jnp.floating) else 0.0
+    ts = jnp.asarray(given, dtype=dtype)
     if ts.ndim != 1 or ts.shape[0] < 2:
         raise ValueError(f"{where}: argument '{name}' must be a 1-D grid of at least 2 times, got shape {ts.shape}")
     if is_concrete(ts):
@@ -113,7 +191,8 @@ def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = 
                 f">= {name}[{k + 1}] = {float(ts[k + 1])}"
             )
         # uniform up to the rounding of the grid points themselves (a few ulps of max |t|)
-        tol = 16 * np.finfo(np.asarray(ts).dtype).eps * float(np.max(np.abs(np.asarray(ts)))) + 1e-9 * abs(d[0])
+        eps = max(eps, float(np.finfo(np.asarray(ts).dtype).eps))
+        tol = 16 * eps * float(np.max(np.abs(np.asarray(ts)))) + 1e-9 * abs(d[0])
         if uniform and not np.all(np.abs(d - d[0]) <= tol):
             raise ValueError(
                 f"{where}: argument '{name}' must be uniform (constant step); steps range from "
@@ -122,21 +201,23 @@ def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = 
     return ts
 
 
-def warn_float32(arrays, where: str):
-    """Warn when the direct-discretization method is fed float32 data, and return the arrays in
-    float64 when x64 is enabled (so the solve itself runs in float64).
+def warn_float32(arrays, where: str, reason: str | None = None):
+    """Warn when float32 data are given, and return the arrays in float64 when x64 is enabled
+    (so the computation itself runs in float64).
 
-    Its Newton matrix has cond ~ h^-4..h^-5 for relative-degree-4 outputs: in float32 (eps ~ 1e-7)
-    the inputs come out wrong at any practical step size.
+    Default `reason`: the direct-discretization Newton matrix has cond ~ h^-4..h^-5 for
+    relative-degree-4 outputs: in float32 (eps ~ 1e-7) the inputs come out wrong at any practical
+    step size.  `state` passes its own reason for every other entry point.
     """
     import warnings
 
     arrays = tuple(jnp.asarray(a) for a in arrays)
     if any(a.dtype == jnp.float32 for a in arrays):
         x64 = bool(jax.config.jax_enable_x64)
+        why = reason or ("The direct-discretization Newton matrix is badly conditioned "
+                         "(cond ~ h^-5 for relative-degree-4 outputs), and float32 gives wrong inputs")
         warnings.warn(
-            f"{where}: float32 data. The direct-discretization Newton matrix is badly conditioned "
-            f"(cond ~ h^-5 for relative-degree-4 outputs), and float32 gives wrong inputs; "
+            f"{where}: float32 data. {why}; "
             + ("the data are converted to float64." if x64 else
                "float64 is disabled (JAXCTC_DISABLE_X64): expect wrong inputs."),
             RuntimeWarning,
@@ -145,3 +226,31 @@ def warn_float32(arrays, where: str):
         if x64:
             arrays = tuple(a.astype(jnp.float64) if a.dtype == jnp.float32 else a for a in arrays)
     return arrays
+
+
+def cable_tensions(model: Model, ts, u, where: str, *, rtol: float = 1e-9) -> None:
+    """Warn (RuntimeWarning) when a cable input of `model` (``model.names["cables"]``, set by
+    `jaxctc.natural.Mechanism` for its cables) goes below zero somewhere on the grid: a cable can
+    pull but not push, so the task is not realisable by cables there.  Concrete u only; values
+    above -rtol * (peak |u_j|) count as zero (round-off)."""
+    import warnings
+
+    names = getattr(model, "names", None)
+    if names is None or "cables" not in names.mapping or not names.mapping["cables"] or not is_concrete(u):
+        return
+    u = np.asarray(u)
+    inputs = list(names.mapping.get("u", ()))
+    for cable in names.mapping["cables"]:
+        if cable not in inputs or inputs.index(cable) >= u.shape[-1]:
+            continue
+        j = inputs.index(cable)
+        uj = u[:, j]
+        peak = float(np.max(np.abs(uj[np.isfinite(uj)]))) if np.any(np.isfinite(uj)) else 0.0
+        neg = np.flatnonzero(uj < -rtol * peak)
+        if neg.size:
+            k = int(neg[np.argmin(uj[neg])])
+            warnings.warn(
+                f"{where}: cable '{cable}' (input {j}) would have to push: its tension is below zero at "
+                f"{neg.size} of {uj.size} samples, min {float(uj[k]):.4g} at t = {float(np.asarray(ts)[k]):.4g} s "
+                f"(step {k}); a cable cannot push, so the task is not realisable by cables there",
+                RuntimeWarning, stacklevel=3)

@@ -391,7 +391,13 @@ class DiscretizationCTC(Controller):
         return ControlOutput(u, _CTCState(sol.z, hist, peak, state.count + 1), status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
-        """Raise if a given `dt` differs from the sample time; warn on float32 data."""
+        """Raise on a bad option (gains, dt, tol, max_iter, rtol) or a given `dt` that differs from
+        the sample time; warn on float32 data."""
+        checks.controller_gains(self, "DiscretizationCTC")
+        checks.positive_int(self.max_iter, "max_iter", "DiscretizationCTC")
+        checks.positive_tol(self.tol, "tol", "DiscretizationCTC")
+        if self.rtol is not None:
+            checks.positive_tol(self.rtol, "rtol", "DiscretizationCTC")
         if self.dt is not None and dt is not None and checks.is_concrete(dt) and checks.is_concrete(self.dt):
             if not np.isclose(float(self.dt), float(dt), rtol=1e-9, atol=0.0):
                 raise ValueError(

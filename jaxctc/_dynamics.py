@@ -19,6 +19,7 @@ from typing import ClassVar, NamedTuple, Union
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._kinematics import Levels, baumgarte_rhs, constraint_levels
 from ._model import Model
@@ -201,9 +202,19 @@ def forward_dynamics(
 
     Returns:
         (qdd, lam): (n,) accelerations and (m,) Lagrange multipliers.
+
+    Raises:
+        ValueError, on a concrete (not traced) state: wrong shapes of q, qd, u, f_ext (naming the
+        argument), a mass matrix that is not symmetric positive definite at q, or redundant
+        constraints (phi_q of rank < m: the multipliers are not unique).
     """
+    from . import _checks as checks
+
     solve = formulation(method)
     q = jnp.asarray(q)
+    concrete = checks.is_concrete(q) and checks.is_concrete(qd)
+    if concrete:  # eager call: shapes, finiteness, M(q) symmetric positive definite
+        q, qd = checks.state(model, q, qd, "forward_dynamics", names=("q", "qd"))
     qd = jnp.asarray(qd, q.dtype)
     u = jnp.asarray(u, q.dtype)
     terms = dynamics_terms(model, q, qd, t, alpha, beta)
@@ -211,8 +222,21 @@ def forward_dynamics(
         raise ValueError(f"forward_dynamics: 'u' must have shape ({terms.H.shape[1]},), got {u.shape}")
     f = terms.H @ u - terms.C
     if f_ext is not None:
+        f_ext = jnp.asarray(f_ext, q.dtype)
+        if f_ext.shape != f.shape:
+            raise ValueError(f"forward_dynamics: 'f_ext' must have shape {f.shape} (one force per coordinate), "
+                             f"got {f_ext.shape}")
         f = f + f_ext
     A = terms.phi.jac
+    if concrete and A.shape[0] > 0 and checks.is_concrete(A):
+        sv = np.linalg.svd(np.asarray(A), compute_uv=False)
+        rank = int(np.sum(sv > sv[0] * max(A.shape) * np.finfo(sv.dtype).eps)) if sv[0] > 0 else 0
+        if rank < A.shape[0]:
+            raise ValueError(
+                f"forward_dynamics: the constraint Jacobian phi_q ({A.shape[0]} x {A.shape[1]}) has rank {rank} "
+                f"< m = {A.shape[0]} at q: redundant (dependent) constraints, the multipliers are not unique; "
+                "remove the dependent rows of the constraints"
+            )
     if A.shape[0] == 0:  # no geometric constraints: M q'' = f
         return jnp.linalg.solve(terms.M, f), jnp.zeros((0,), q.dtype)
     return solve(terms.M, A, f, terms.b)

@@ -305,6 +305,7 @@ class Multipliers(InverseDynamicsMethod):
 
     def check(self, model, servo, ts, q0, qd0, dims) -> None:
         checks.positive_int(self.substeps, "substeps", "Multipliers")
+        checks.controller_gains(self, "Multipliers")
 
     def solve(self, model, servo, ts, q0, qd0):
         ok = jnp.asarray(Status.SUCCESS, jnp.int32)
@@ -359,7 +360,9 @@ class LagrangeCTC(Controller):
         return ControlOutput(sol.u, state, sol.status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
-        """Raise if acceleration-level CTC is impossible at q0 (tangential realisation)."""
+        """Raise if a gain is not positive (definite), or if acceleration-level CTC is impossible
+        at q0 (tangential realisation)."""
+        checks.controller_gains(self, "LagrangeCTC")
         cp = coupling(self.model, self.servo, q0, t0)
         if checks.is_concrete(cp.tangential) and bool(cp.tangential):
             raise ValueError(

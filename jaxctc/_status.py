@@ -24,6 +24,8 @@ class Status(enum.IntEnum):
     """Per-step / per-trajectory solver outcome.  0 is success; larger is worse.
 
     Codes are ordered by severity: combining several steps with ``max`` gives the worst.
+    DIVERGED is the worst: a run that blew up usually ends NONFINITE, and the divergence is the
+    cause (its first step is the one `first_failure` and `SolverError` name).
     """
 
     SUCCESS = 0
@@ -33,6 +35,7 @@ class Status(enum.IntEnum):
     INCONSISTENT = 4  # initial conditions could not be projected onto phi = 0, phi' = 0
     NONFINITE = 5  # NaN or inf appeared in the state, the input or the residual
     ACCURACY_LOST = 6  # the estimated round-off-induced input error exceeds rtol (section 4B)
+    DIVERGED = 7  # the state, servo error or constraint drift left its bound (`jaxctc.Divergence`)
 
     @property
     def explanation(self) -> str:
@@ -62,6 +65,12 @@ _EXPLANATIONS = {
         "the estimated error of the inputs caused by round-off in the sampled task (amplified "
         "about 2^r / h^r by the discretisation, docs/theory.md section 4B) exceeds rtol; use a "
         "larger step, a smoother task function, or method='derivative_array'"
+    ),
+    Status.DIVERGED: (
+        "the run diverged: the state, the servo error or the geometric constraint drift left the "
+        "bound derived from the task's scale (jaxctc.Divergence, docs/theory.md section 5); use a "
+        "smaller sample time or more substeps, gentler gains, or pass divergence=Divergence(...) "
+        "with other bounds (None disables the check)"
     ),
 }
 

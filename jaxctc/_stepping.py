@@ -11,14 +11,17 @@ sections 3 and 5).  At each grid time t_k:
 2. ``substeps`` classical RK4 steps of ``accel(q, qd, t, hold) -> (q'', aux)`` integrate to
    t_k+1; the aux of the very first stage (at the sampled state and t_k) is stored too (the plant
    multipliers, or a solve whose status counts);
-3. the step's status is the sample's, worsened by the first stage's (``aux_status``), and
-   NONFINITE once the state or the hold is not finite.
+3. the step's status is the sample's, worsened by the first stage's (``aux_status``), DIVERGED
+   where the ``diverged`` test (built from a `Divergence`) says the sampled state, servo error or
+   constraint drift left its bound, and NONFINITE once the state or the hold is not finite.
 
 Everything is one `lax.scan`: it jits, vmaps and differentiates.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -26,7 +29,7 @@ import jax.numpy as jnp
 
 from ._status import Status
 
-__all__ = ["Sample", "rk4", "time_loop"]
+__all__ = ["Sample", "rk4", "time_loop", "Divergence", "divergence_test", "DEFAULT_DIVERGENCE"]
 
 Array = jax.Array
 
@@ -61,6 +64,100 @@ def rk4(accel: Callable, q: Array, qd: Array, t, dt) -> tuple[Array, Array, Any]
     return qn, qdn, aux
 
 
+@dataclasses.dataclass(frozen=True)
+class Divergence:
+    """When a run counts as diverged (`Status.DIVERGED`): bounds relative to the task's scale.
+
+    With the configuration scale L = `scale`, or max(1, max_i |q0_i|) (the size of the start
+    configuration, in the model's units), and the servo scale S = max(L, max_k |sigma(q0, t_k)|)
+    (the reference's range seen from the start state), step k is DIVERGED when (docs/theory.md,
+    section 5)
+
+        max |q_k - q0| > state * L   or   dt_k max |q'_k| > state * L     (the state left its scale)
+        max |sigma(q_k, t_k)| > servo * S                              (the servo error exploded)
+        max |phi(q_k, t_k)| > constraint * L + max |phi(q0, t0)|       (the constraint drifted)
+
+    A field None switches that test off; ``divergence=None`` (in `simulate`, `closed_loop`,
+    `evaluate`, `tune`) switches all off.  The defaults flag a run that has left any plausible
+    motion of the task (a thousand times its size) or whose Baumgarte-stabilised constraint has
+    drifted by 1 % of the configuration's size; a healthy run stays orders of magnitude inside.
+
+    Arguments:
+        state: bound on the state's excursion, in units of L (positive or None).
+        servo: bound on |sigma|, in units of S (positive or None).
+        constraint: bound on the drift of |phi|, in units of L (positive or None).
+        scale: the scale L (and the floor of S) in the model's units; None derives it from q0.
+    """
+
+    state: float | None = 1e3
+    servo: float | None = 1e3
+    constraint: float | None = 1e-2
+    scale: float | None = None
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if v is None:
+                continue
+            try:
+                ok = math.isfinite(float(v)) and float(v) > 0
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise ValueError(f"Divergence: '{f.name}' must be a positive finite number or None, got {v!r}")
+            object.__setattr__(self, f.name, float(v))
+
+    @staticmethod
+    def of(value, where: str) -> "Divergence | None":
+        """`value` itself (a `Divergence` or None); TypeError otherwise."""
+        if value is None or isinstance(value, Divergence):
+            return value
+        raise TypeError(
+            f"{where}: argument 'divergence' must be a jaxctc.Divergence or None (no divergence check), "
+            f"got {type(value).__name__}"
+        )
+
+
+#: The default divergence bounds of `simulate`, `closed_loop`, `evaluate` and `tune`.
+DEFAULT_DIVERGENCE = Divergence()
+
+
+def _amax(x: Array) -> Array:
+    return jnp.max(jnp.abs(x)) if x.size else jnp.zeros((), x.dtype)
+
+
+def divergence_test(div: "Divergence | None", q0: Array, *, phi0: Array | None = None,
+                    sigma_ref: Array | None = None) -> Callable | None:
+    """The per-step test of `Divergence` for one run (None when `div` is None).
+
+    Arguments:
+        div: the bounds; q0: (n,) start configuration (traced values are fine: the bounds are data).
+        phi0: phi(q0, t0) (its violation is allowed on top of the drift bound; None: zero).
+        sigma_ref: sigma(q0, t_k) over the grid (the reference's range; None: S = L).
+
+    Returns:
+        ``test(dt, q, qd, sigma=None, phi=None) -> bool`` (True: the step diverged).
+    """
+    if div is None:
+        return None
+    dtype = q0.dtype
+    L = jnp.asarray(div.scale, dtype) if div.scale is not None else jnp.maximum(jnp.asarray(1.0, dtype), _amax(q0))
+    S = L if sigma_ref is None else jnp.maximum(L, _amax(sigma_ref))
+    drift0 = jnp.zeros((), dtype) if phi0 is None else _amax(phi0)
+
+    def test(dt, q, qd, sigma=None, phi=None):
+        out = jnp.asarray(False)
+        if div.state is not None:
+            out = out | (_amax(q - q0) > div.state * L) | (jnp.abs(dt) * _amax(qd) > div.state * L)
+        if div.servo is not None and sigma is not None and sigma.size:
+            out = out | (_amax(sigma) > div.servo * S)
+        if div.constraint is not None and phi is not None and phi.size:
+            out = out | (_amax(phi) > div.constraint * L + drift0)
+        return out
+
+    return test
+
+
 def _finite(*trees) -> Array:
     leaves = [x for t in trees for x in jax.tree_util.tree_leaves(t) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.asarray(True)
@@ -76,6 +173,7 @@ def time_loop(
     *,
     substeps: int = 1,
     aux_status: Callable[[Any], Array] | None = None,
+    diverged: Callable[..., Array] | None = None,
     checkpoint: bool = False,
     unroll: int = 1,
 ) -> tuple[Array, Array, Any, Any, Array]:
@@ -90,6 +188,8 @@ def time_loop(
         accel: ``accel(q, qd, t, hold) -> (qdd, aux)``.
         substeps: RK4 steps per grid interval (static).
         aux_status: status of the first stage's aux (None: success).
+        diverged: ``diverged(t, dt, q, qd, record) -> bool`` at the sampled state (built with
+            `divergence_test`): True makes the step DIVERGED (None: no test).
         checkpoint: rematerialise each step in reverse mode (`jax.checkpoint`): gradient memory
             grows with the horizon by the carry only.
         unroll: steps per iteration of the scan's loop (same results).
@@ -121,6 +221,8 @@ def time_loop(
         st = jnp.asarray(s.status, jnp.int32)
         if aux_status is not None:
             st = jnp.maximum(st, jnp.asarray(aux_status(aux), jnp.int32))
+        if diverged is not None:
+            st = jnp.where(diverged(t, dt, s.q, s.qd, s.record), Status.DIVERGED, st)
         st = jnp.where(_finite(s.q, s.qd, s.hold), st, Status.NONFINITE).astype(jnp.int32)
         return (qn, qdn, s.carry), (s.q, s.qd, s.record, aux, st)
 

@@ -440,7 +440,8 @@ class Mechanism:
             constraints=fns["constraints"] if self._constraints else None,
             params=p,
             constant_mass=True,
-            names={"q": self.coordinate_names, "u": self.input_names, "phi": self.constraint_names},
+            names={"q": self.coordinate_names, "u": self.input_names, "phi": self.constraint_names,
+                   "cables": tuple(c.name for c in self._cables)},  # unilateral inputs (tension >= 0)
         )
         M = np.asarray(model.M(jnp.zeros(self._n, _float())))
         diag = np.diag(M)
