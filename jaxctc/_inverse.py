@@ -21,6 +21,7 @@ from . import _checks as checks
 from ._model import Dims, Model, ServoConstraint, validate_servo
 from ._simulate import Trajectory
 from ._status import raise_on_failure
+from ._structure import warn_if_non_minimum_phase
 
 __all__ = ["InverseDynamicsMethod", "inverse_dynamics", "method_from"]
 
@@ -122,10 +123,12 @@ def inverse_dynamics(
     dims = model.dims(q0)
     validate_servo(servo, q0, dims)
     method.check(model, servo, ts, q0, qd0, dims)
+    warn_if_non_minimum_phase(model, servo, q0, qd0, ts[0], f"inverse_dynamics(method={type(method).__name__})")
     if method.needs_consistent_start:
         checks.consistent(model, q0, qd0, ts[0], "inverse_dynamics", servo=servo)
     traj, stats = method.solve(model, servo, ts, q0, qd0)
     traj = dataclasses.replace(traj, stats=dict(stats))
+    checks.cable_tensions(model, ts, traj.u, f"inverse_dynamics(method={type(method).__name__})")
     if throw:
         raise_on_failure(traj.status, f"inverse_dynamics(method={type(method).__name__})")
     return (traj, traj.stats) if return_info else traj

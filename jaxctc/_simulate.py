@@ -19,7 +19,8 @@ from ._dynamics import Formulation, dynamics_terms, forward_dynamics, formulatio
 from ._kinematics import constraint_levels
 from ._model import Model
 from ._status import Status, raise_on_failure
-from ._stepping import Sample, rk4, time_loop
+from ._structure import warn_if_non_minimum_phase
+from ._stepping import DEFAULT_DIVERGENCE, Divergence, Sample, divergence_test, rk4, time_loop
 from . import _small, _checks as checks
 
 __all__ = [
@@ -109,6 +110,8 @@ def consistent_initial_conditions(
         `ProjectedState(q, qd, residual, status)`.
     """
     q0, qd0 = checks.state(model, q0, qd0, "consistent_initial_conditions")
+    checks.positive_tol(tol, "tol", "consistent_initial_conditions")
+    max_iter = checks.positive_int(max_iter, "max_iter", "consistent_initial_conditions")
     t0 = jnp.asarray(t0, q0.dtype)
     if model.constraints is None:
         return ProjectedState(q0, qd0, jnp.zeros(2, q0.dtype), jnp.asarray(0, jnp.int32))
@@ -213,6 +216,7 @@ def simulate(
     beta=DEFAULT_BETA,
     method: Union[str, Formulation] = "hypermatrix",
     substeps: int = 1,
+    divergence: Divergence | None = DEFAULT_DIVERGENCE,
     throw: bool = True,
 ) -> Trajectory:
     """Integrate the plant (3.28) with RK4 inside `lax.scan` for a given input history.
@@ -227,11 +231,13 @@ def simulate(
             index-1 form, whose constraint drift grows with time.
         method: forward-dynamics formulation (a `Formulation` or its name), see `forward_dynamics`.
         substeps: RK4 steps per grid interval.
-        throw: raise `SolverError` if a state became non-finite (`jaxctc.jit` under jit).
+        divergence: the `Divergence` bounds on the state and the constraint drift (default: derived
+            from q0, see `Divergence`); a step beyond them is DIVERGED.  None: no test.
+        throw: raise `SolverError` if a state diverged or became non-finite (`jaxctc.jit` under jit).
 
     Returns:
-        `Trajectory` with q, qd, u, lam on the grid and a per-step status (NONFINITE once the state
-        stops being finite).
+        `Trajectory` with q, qd, u, lam on the grid and a per-step status (DIVERGED beyond the
+        divergence bounds, NONFINITE once the state stops being finite).
     """
     method = formulation(method, "simulate")
     q0, qd0 = checks.state(model, q0, qd0, "simulate")
@@ -252,6 +258,9 @@ def simulate(
                 f"or ({dims.l},) (constant), got {u.shape}"
             )
     substeps = checks.positive_int(substeps, "substeps", "simulate")
+    checks.gain(alpha, "alpha", "simulate", allow_zero=True)
+    checks.gain(beta, "beta", "simulate", allow_zero=True)
+    test = divergence_test(Divergence.of(divergence, "simulate"), q0, phi0=model.phi(q0, ts[0]))
     plant = plant_field(model, q0, alpha, beta, method)
     ok = jnp.asarray(Status.SUCCESS, jnp.int32)
 
@@ -262,7 +271,8 @@ def simulate(
     def accel(q, qd, t, hold):
         return plant(q, qd, t, u_of(t) if us is None else hold)
 
-    q, qd, uu, lam, st = time_loop(ts, q0, qd0, (), sample, accel, substeps=substeps)
+    diverged = None if test is None else (lambda t, dt, q, qd, rec: test(dt, q, qd, phi=model.phi(q, t)))
+    q, qd, uu, lam, st = time_loop(ts, q0, qd0, (), sample, accel, substeps=substeps, diverged=diverged)
     traj = Trajectory(ts, q, qd, uu, lam, st)
     if throw:
         raise_on_failure(st, "simulate")
@@ -335,9 +345,11 @@ def closed_loop(
     disturbance_std=0.0,
     noise_std=0.0,
     key: Array | None = None,
+    divergence: Divergence | None = DEFAULT_DIVERGENCE,
     throw: bool = True,
     checkpoint: bool = False,
     unroll: int = 1,
+    delay: int = 0,
 ) -> Rollout:
     """Run a controller against a plant as one `lax.scan` (jit-, vmap- and grad-able).
 
@@ -357,6 +369,9 @@ def closed_loop(
             held (seeded by `key`); scalar or (n,).
         noise_std: standard deviation of measurement noise on q and qd (seeded by `key`).
         key: `jax.random` key for the random disturbance and noise (required if either is nonzero).
+        divergence: the `Divergence` bounds on the state, the servo error and the constraint
+            drift (default: derived from q0, the reference over ts and phi(q0, t0), see
+            `Divergence`); a step beyond them is DIVERGED.  None: no test.
         throw: raise `SolverError` if any step failed (`jaxctc.jit` under jit; batch paths such
             as `evaluate` and `tune` pass False and read the status).
         checkpoint: wrap the scan body in `jax.checkpoint` (rematerialisation): reverse-mode
@@ -366,6 +381,15 @@ def closed_loop(
         unroll: control steps per iteration of the scan's loop (`jax.lax.scan(unroll=...)`):
             more lets XLA fuse across steps at a longer compile time (bench/RESULTS.md); same
             results.
+        delay: computational delay in samples, 0 or 1 (docs/theory.md, section 8): with 1 the
+            input computed from the measurement at t[k] acts on [t[k+1], t[k+2]) (a digital
+            controller that needs one sample to compute); on [t[0], t[1]) acts the controller's
+            output at the initial state.  `Rollout.u` is always the input applied on
+            [t[k], t[k+1]); status[k] is that of the controller's step at t[k].
+
+    A start that violates phi = 0, phi' = 0 by more than `jaxctc._checks.CONSISTENCY_TOL` raises
+    ValueError when q0, qd0 are concrete; traced (under `evaluate` / `tune`'s vmap) it makes
+    step 0 INCONSISTENT instead, so a batch runs on and only that task is flagged.
 
     Returns:
         `Rollout`.
@@ -381,12 +405,17 @@ def closed_loop(
     ts = checks.time_grid(ts, "closed_loop", dtype=q0.dtype)
     checks.consistent(model, q0, qd0, ts[0], "closed_loop")
     substeps = checks.positive_int(substeps, "substeps", "closed_loop")
+    checks.controller_gains(plant, "closed_loop: plant")
     unroll = checks.positive_int(unroll, "unroll", "closed_loop")
+    delay = checks_delay(delay, "closed_loop")
+    divergence = Divergence.of(divergence, "closed_loop")
     random = not (_is_zero(disturbance_std) and _is_zero(noise_std))
     if random and key is None:
         raise ValueError("closed_loop: a nonzero 'disturbance_std' or 'noise_std' needs a jax.random 'key'")
     dt0 = ts[1] - ts[0]
     controller.check(q0, qd0, ts[0], dt0)
+    if hasattr(controller, "model"):  # once, eagerly (docs/theory.md, section 8)
+        warn_if_non_minimum_phase(controller.model, controller.servo, q0, qd0, ts[0], type(controller).__name__)
     N, n = ts.shape[0], q0.shape[0]
     keys = jax.random.split(key, N) if random else jnp.zeros((N, 2), jnp.uint32)
     servo = controller.servo
@@ -399,6 +428,8 @@ def closed_loop(
     plant_accel = plant_field(model, q0, plant.alpha, plant.beta, plant.method)
 
     def sample(k, t, dt, q, qd, cstate):
+        if delay:
+            cstate, u_held = cstate  # the input computed one sample earlier
         if random:
             kn, kd = jax.random.split(keys[k])
             qm = q + noise_std * jax.random.normal(kn, (n,), q.dtype)
@@ -407,21 +438,36 @@ def closed_loop(
         else:
             qm, qdm, f_rand = q, qd, None
         out = controller.step(cstate, qm, qdm, t, dt)
-        record = (out.u, servo(q, t), model.phi(q, t))
-        return Sample(q, qd, (out.u, f_rand), out.state, out.status, record)
+        u_now, carry = (u_held, (out.state, out.u)) if delay else (out.u, out.state)
+        record = (u_now, servo(q, t), model.phi(q, t))
+        return Sample(q, qd, (u_now, f_rand), carry, out.status, record)
 
     def accel(q, qd, t, hold):
         u, f_rand = hold
         return plant_accel(q, qd, t, u, force(t, f_rand) if use_force else None)
 
+    test = divergence_test(divergence, q0, phi0=model.phi(q0, ts[0]),
+                           sigma_ref=jax.vmap(lambda t: servo(q0, t))(ts) if divergence is not None else None)
+    diverged = None if test is None else (lambda t, dt, q, qd, rec: test(dt, q, qd, sigma=rec[1], phi=rec[2]))
     c0 = controller.init(q0, qd0, ts[0])
+    if delay:
+        c0 = (c0, controller.step(c0, q0, qd0, ts[0], dt0).u)
     q, qd, (u, se, ce), lam, st = time_loop(
-        ts, q0, qd0, c0, sample, accel, substeps=substeps, checkpoint=checkpoint, unroll=unroll
+        ts, q0, qd0, c0, sample, accel, substeps=substeps, diverged=diverged, checkpoint=checkpoint, unroll=unroll
     )
+    # a traced start is not checked above (no Python branch on values): its step 0 says so
+    st = st.at[0].max(checks.consistency_status(model, q0, qd0, ts[0]))
     roll = Rollout(ts, q, qd, u, lam, se, ce, st)
     if throw:
         raise_on_failure(st, "closed_loop")
     return roll
+
+
+def checks_delay(delay, where: str) -> int:
+    """The computational delay in samples: 0 or 1 (ValueError naming the argument otherwise)."""
+    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or int(delay) not in (0, 1):
+        raise ValueError(f"{where}: argument 'delay' must be 0 or 1 (samples), got {delay!r}")
+    return int(delay)
 
 
 def _is_zero(x) -> bool:

@@ -1,15 +1,21 @@
-"""Task structure by autodiff: relative degrees, decoupling, derivative-array order and the
-internal dimension of a task at one state (docs/theory.md, section 4D (derivative arrays))."""
+"""Task structure by autodiff: relative degrees, decoupling, derivative-array order, the
+internal dimension of a task at one state and the eigenvalues of its linearised zero dynamics
+(docs/theory.md, section 4D (derivative arrays) and section 8 (task structure, zero dynamics and
+sampled stability))."""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
+from typing import Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._derivative_array import _Layout, _array_residual, _cold_guess
+from ._dynamics import forward_dynamics
 from ._model import Model, ServoConstraint
 from ._newton import equilibrate
 from ._taylor import (
@@ -20,9 +26,20 @@ from ._taylor import (
     _Opts,
     _prepare,
     _sensitivities,
+    _static_guess,
 )
 
-__all__ = ["TaskStructure", "task_structure"]
+__all__ = ["TaskStructure", "task_structure", "NonMinimumPhaseWarning", "MINIMUM_PHASE_TOL"]
+
+#: An eigenvalue of the zero dynamics counts as unstable when its real part exceeds this times
+#: max(1, the largest eigenvalue magnitude) (1/s): marginal (undamped) internal motions, whose
+#: real parts are round-off, stay minimum phase.
+MINIMUM_PHASE_TOL = 1e-6
+
+
+class NonMinimumPhaseWarning(UserWarning):
+    """The task's linearised zero dynamics have an eigenvalue with positive real part: causal
+    inversion (inverse dynamics, CTC) integrates an unstable internal motion."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +57,17 @@ class TaskStructure:
         realisation: "orthogonal" (all r_i = 2 and regular: acceleration-level CTC applies),
             "tangential" (all r_i > 2), else "mixed".
         dims: (n, m, l).
+        zero_dynamics_eigenvalues: (internal_dimension,) complex numpy array, the eigenvalues
+            (1/s) of the linearised internal dynamics (sigma held at zero, on the constraint
+            manifold) at the given state, sorted by decreasing real part; empty when
+            internal_dimension is 0; None when the linearisation's decoupling matrix is singular
+            (no relative-degree vector: not computed).
+        minimum_phase: no eigenvalue with real part above MINIMUM_PHASE_TOL x max(1, max |eig|);
+            None when the eigenvalues are None.
+        equilibrium_residual: max |q''| of the constrained motion under the least-squares static
+            inputs plus max |q'| at the state: ~0 at an equilibrium of the task held constant,
+            where the eigenvalues describe the internal motion (elsewhere they are those of the
+            linearisation at a moving point).
     """
 
     relative_degree: tuple
@@ -49,15 +77,42 @@ class TaskStructure:
     internal_dimension: int
     realisation: str
     dims: tuple
+    zero_dynamics_eigenvalues: Optional[np.ndarray] = None
+    minimum_phase: Optional[bool] = None
+    equilibrium_residual: float = float("nan")
+
+    @property
+    def unstable_eigenvalues(self) -> np.ndarray:
+        """The zero-dynamics eigenvalues with positive real part (beyond MINIMUM_PHASE_TOL)."""
+        return _unstable(self.zero_dynamics_eigenvalues)
 
     def __str__(self):
         n, m, l = self.dims
+        ev = self.zero_dynamics_eigenvalues
+        if ev is None:
+            zd = "zero dynamics not computed (decoupling matrix of the linearisation singular)"
+        elif ev.size == 0:
+            zd = "no zero dynamics"
+        else:
+            zd = (f"zero-dynamics eigenvalues [{_fmt(ev)}] 1/s: "
+                  f"{'minimum phase' if self.minimum_phase else 'NON-MINIMUM PHASE'}")
         return (
             f"TaskStructure(n={n}, m={m}, l={l}): relative degrees {self.relative_degree} "
             f"({'regular' if self.regular else f'decoupling matrix singular, rank {self.decoupling_rank} of {l}'}), "
             f"{self.realisation} realisation, derivative-array order {self.order}, "
-            f"internal dimension {self.internal_dimension}"
+            f"internal dimension {self.internal_dimension}; {zd}"
         )
+
+
+def _fmt(ev) -> str:
+    return ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" if abs(z.imag) > 0 else f"{z.real:.4g}" for z in ev)
+
+
+def _unstable(ev) -> np.ndarray:
+    if ev is None or ev.size == 0:
+        return np.zeros(0, complex)
+    tol = MINIMUM_PHASE_TOL * max(1.0, float(np.max(np.abs(ev))))
+    return ev[ev.real > tol]
 
 
 @functools.partial(jax.jit, static_argnames=("lay", "mode"))
@@ -89,6 +144,12 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
         max_order: highest derivative examined (relative degree and array order).
         mode: Taylor mode, "jet" or "jvp".
 
+    The zero dynamics (docs/theory.md, section 8) come from `zero_dynamics`: the linearisation
+    of the exact constrained motion at the state, restricted to the tangent space of
+    {phi = 0, phi' = 0}, under the inputs that keep sigma^(r_i) = 0, on the subspace where
+    sigma^(j) = 0 for j < r_i.  Give an equilibrium of the task held constant (e.g. the start of
+    a rest-to-rest move); `equilibrium_residual` says how far the state is from one.
+
     Returns:
         `TaskStructure`.
 
@@ -116,4 +177,125 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
         raise ValueError(f"task_structure: no derivative array of order <= {max_order} determines u^(0) "
                          f"(relative degrees {tuple(int(x) for x in rd)})")
     real = "orthogonal" if (np.all(rd == 2) and rank == l) else ("tangential" if np.all(rd > 2) else "mixed")
-    return TaskStructure(tuple(int(x) for x in rd), rank, rank == l, r, int(internal), real, (dims.n, dims.m, dims.l))
+    regular = rank == l
+    if regular:
+        internal = 2 * (dims.n - dims.m) - int(rd.sum())
+    ev, resid = zero_dynamics(model, servo, q, qd, t)
+    mp = None if ev is None else bool(_unstable(ev).size == 0)
+    return TaskStructure(tuple(int(x) for x in rd), rank, regular, r, int(internal), real,
+                         (dims.n, dims.m, dims.l), ev, mp, resid)
+
+
+# ------------------------------------------------------------------------------------------------
+# Zero dynamics of the linearisation (docs/theory.md, section 8)
+
+
+@jax.jit
+def _linearisation(model, servo, q, qd, t):
+    """Jacobians at (q, q', u0) of the exact (unstabilised) constrained vector field
+    f(x, u) = (q', q''(q, q', t, u)) of (3.1)-(3.2), of the constraint levels g = (phi, phi') and
+    of the output sigma, with u0 the least-squares static inputs; and f(x, u0)."""
+    n = q.shape[0]
+    u0 = _static_guess(model, q, qd, t)[1]
+
+    def f(x, u):
+        return jnp.concatenate([x[n:], forward_dynamics(model, x[:n], x[n:], t, u)[0]])
+
+    def g(x):
+        phi = lambda q_: model.phi(q_, t)  # noqa: E731
+        return jnp.concatenate([phi(x[:n]), jax.jvp(phi, (x[:n],), (x[n:],))[1]])
+
+    x = jnp.concatenate([q, qd])
+    Fx, Fu = jax.jacfwd(f, argnums=(0, 1))(x, u0)
+    G = jax.jacfwd(g)(x).reshape(-1, 2 * n)
+    Cy = jax.jacfwd(lambda x: servo(x[:n], t))(x)
+    return Fx, Fu, G, Cy, f(x, u0)
+
+
+def _orth_null(G, k):
+    """Orthonormal basis (columns) of the null space of G, the last k right singular vectors."""
+    if G.shape[0] == 0:
+        return np.eye(G.shape[1])
+    _, _, Vt = np.linalg.svd(G)
+    return Vt[Vt.shape[0] - k:].T
+
+
+MARKOV_RTOL = 1e-9
+
+
+def _linear_zero_dynamics(A, B, C):
+    """Zero dynamics of x' = A x + B u, y = C x (square, l outputs): the relative degree r_i of
+    output i is 1 + the first j with c_i A^j B != 0 (relative to |c_i| |A|^j |B|); with the
+    decoupling matrix D (rows c_i A^(r_i - 1) B) nonsingular, u = -D^-1 C* x (rows of C*:
+    c_i A^(r_i)) keeps every y_i^(r_i) = 0, and the zero dynamics are A - B D^-1 C* on the
+    subspace where y_i^(j) = c_i A^j x = 0 for j < r_i (invariant under it).
+
+    Returns (eigenvalues or None if D is singular / an output never sees an input, r)."""
+    N, l = B.shape
+    nA, nB = max(np.linalg.norm(A, 2), 1e-300), max(np.linalg.norm(B, 2), 1e-300)
+    rows, Drows, Crows, r = [], [], [], []
+    for i in range(l):
+        c = C[i]
+        nc = max(np.linalg.norm(c), 1e-300)
+        for j in range(N):
+            if np.linalg.norm(c @ B) > MARKOV_RTOL * nc * nA ** j * nB:
+                break
+            rows.append(c)
+            c = c @ A
+        else:
+            return None, None
+        rows.append(c)
+        Drows.append(c @ B)
+        Crows.append(c @ A)
+        r.append(j + 1)
+    D = np.stack(Drows)
+    sv = np.linalg.svd(D / np.linalg.norm(D, axis=1, keepdims=True), compute_uv=False)
+    k = N - sum(r)
+    if sv[-1] <= MARKOV_RTOL * sv[0] or k < 0:
+        return None, r
+    if k == 0:
+        return np.zeros(0, complex), r
+    Az = A - B @ np.linalg.solve(D, np.stack(Crows))
+    Z = _orth_null(np.stack(rows), k)
+    ev = np.linalg.eigvals(Z.T @ Az @ Z)
+    return ev[np.lexsort((-ev.imag, -ev.real))], r
+
+
+def zero_dynamics(model: Model, servo: ServoConstraint, q, qd, t=0.0):
+    """Eigenvalues of the linearised zero dynamics of the task at a state (docs/theory.md,
+    section 8): the exact constrained vector field in (q, q') linearised by `jax.jacfwd` at the
+    least-squares static inputs, restricted to an orthonormal basis of the tangent space of
+    {phi = 0, phi' = 0} (2 (n - m) coordinates), then `_linear_zero_dynamics`.
+
+    Returns:
+        (eigenvalues or None, equilibrium_residual), numpy.
+    """
+    q, qd, t = _prepare(q, qd, t)
+    Fx, Fu, G, Cy, f0 = (np.asarray(x) for x in _linearisation(model, servo, q, qd, t))
+    n = q.shape[0]
+    resid = float(np.max(np.abs(f0))) if f0.size else 0.0
+    T = _orth_null(G, 2 * n - G.shape[0]) if G.shape[0] else np.eye(2 * n)
+    ev, _ = _linear_zero_dynamics(T.T @ Fx @ T, T.T @ Fu, Cy @ T)
+    return ev, resid
+
+
+def warn_if_non_minimum_phase(model, servo, q, qd, t, where: str) -> None:
+    """Warn (`NonMinimumPhaseWarning`, naming the unstable eigenvalues) when the task's
+    linearised zero dynamics at the state are unstable; once, eagerly, on concrete values only
+    (nothing under a trace).  Called by `inverse_dynamics` and `closed_loop` before a run."""
+    leaves = jax.tree_util.tree_leaves((q, qd, t, model, servo))
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    try:
+        ev, _ = zero_dynamics(model, servo, q, qd, t)
+    except Exception:  # the analysis is advisory: a model it cannot linearise runs as before
+        return
+    bad = _unstable(ev)
+    if bad.size:
+        warnings.warn(
+            f"{where}: the task is non-minimum phase at the start: its zero dynamics (the internal "
+            f"motion with sigma = 0) have unstable eigenvalue(s) [{_fmt(bad)}] 1/s, so causal "
+            f"inversion integrates a diverging internal motion (jaxctc.task_structure; "
+            f"docs/theory.md, section 8). Change the task (output) or plan it non-causally.",
+            NonMinimumPhaseWarning, stacklevel=3,
+        )

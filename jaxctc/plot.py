@@ -29,6 +29,7 @@ __all__ = [
     "plot_status_counts",
     "plot_error_vs_parameter",
     "plot_tuning",
+    "plot_stability_chart",
     "draw_mechanism",
     "plot_snapshots",
     "animate",
@@ -367,3 +368,42 @@ def plot_tuning(result, *, title: Optional[str] = None, figsize=(7.0, 3.6)):
 
 
 from ._plot_mechanism import animate, draw_mechanism, plot_snapshots  # noqa: E402
+
+
+def plot_stability_chart(chart, *, ax=None, points=None, title: Optional[str] = None, vmax: float = 2.0,
+                         figsize=(5.6, 4.4)):
+    """Filled contours of the spectral radius of a `jaxctc.StabilityChart` (`jaxctc.stability_chart`)
+    with the stable region (radius < 1) hatched and its boundary (radius = 1) drawn.
+
+    Arguments:
+        chart: a `StabilityChart`; rows (first grid name) on the x axis, columns on the y axis.
+        ax: draw into these axes (then the figure is ax.figure); default a new figure.
+        points: optional {label: (x, y)} markers (e.g. a tuned gain pair).
+        vmax: colour scale clipped at this radius.
+    Returns:
+        the Figure.
+    """
+    if ax is None:
+        fig = figure(figsize)
+        ax = fig.subplots()
+    else:
+        fig = ax.figure
+    x, y = (np.asarray(a, np.float64) for a in chart.axes)
+    r = np.asarray(chart.spectral_radius, np.float64).T  # (len(y), len(x))
+    levels = np.linspace(0.0, vmax, 21)
+    cs = ax.contourf(x, y, np.clip(r, 0.0, vmax), levels=levels, cmap="viridis")
+    fig.colorbar(cs, ax=ax, label="spectral radius of the one-sample map")
+    if np.any(r < 1.0):
+        ax.contourf(x, y, (r < 1.0).astype(float), levels=[0.5, 1.5], colors="none", hatches=["//"])
+    if np.nanmin(r) < 1.0 < np.nanmax(r):
+        ax.contour(x, y, r, levels=[1.0], colors="w", linewidths=2.0)
+    for label, (px, py) in (points or {}).items():
+        ax.plot([px], [py], "r*", ms=12, label=label)
+    if points:
+        ax.legend(fontsize=8, loc="upper right")
+    ax.set_xlabel(chart.names[0])
+    ax.set_ylabel(chart.names[1])
+    dt = "" if chart.dt is None else f"dt = {chart.dt:g} s, "
+    ax.set_title(title or f"{dt}delay {chart.delay}: stable where hatched (radius < 1)", fontsize=9)
+    fig.tight_layout()
+    return fig
