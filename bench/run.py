@@ -309,6 +309,9 @@ def main(argv=None):
     from . import w4 as w4_mod
 
     res["W4"] = w4_mod.run(smoke, ca, n_cores, reps, failures)
+    from . import stability as w5_mod  # W5: a 100 x 100 stability chart in one call
+
+    res["W5"] = w5_mod.run(smoke, reps, failures)
 
     res["failures"] = failures
     _write(res, args.out, smoke)
@@ -436,6 +439,10 @@ def _write(res, out, smoke):
         from . import w4 as w4_mod
 
         L += w4_mod.markdown(res["W4"])
+    if "W5" in res:
+        from . import stability as w5_mod
+
+        L += w5_mod.markdown(res["W5"])
     L += ["", "Agreement of final states (max relative difference), W1: "
           + ", ".join(f"{k} {v:.1e}" for k, v in w1.get("agreement", {}).items()), "",
           f"JSON: `{os.path.relpath(path, out)}`.  Failures: {res['failures'] or 'none'}.", ""]

@@ -45,9 +45,11 @@ def execute(nb, timeout=900) -> float:
 
 
 def main(argv):
-    mod = _load("_cells")
+    notebooks = dict(_load("_cells").NOTEBOOKS)
+    for extra in sorted(f[:-3] for f in os.listdir(HERE) if f.startswith("_cells") and f.endswith(".py") and f != "_cells.py"):
+        notebooks.update(_load(extra).NOTEBOOKS)  # _cells05.py, ...: one cells file per later notebook
     wanted = argv[1:] or None
-    for name, cells in mod.NOTEBOOKS.items():
+    for name, cells in notebooks.items():
         if wanted and not any(name.startswith(w) for w in wanted):
             continue
         nb = build(cells)

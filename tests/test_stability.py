@@ -10,6 +10,7 @@ Expected values come from closed forms derived by hand, never from the code unde
 
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -238,7 +239,8 @@ def test_closed_loop_delay_is_a_one_sample_shift(pendulum_loop):
         warnings.simplefilter("error", jaxctc.NonMinimumPhaseWarning)
         roll = jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=1)
     dt = float(ts[1] - ts[0])
-    computed = np.stack([np.asarray(ctrl.step((), roll.q[k], roll.qd[k], ts[k], dt).u) for k in range(len(ts))])
+    step = jax.jit(jax.vmap(lambda q, qd, t: ctrl.step((), q, qd, t, dt).u))  # one compile, every sample
+    computed = np.asarray(step(roll.q, roll.qd, ts))
     shifted = np.concatenate([computed[:1], computed[:-1]])
     np.testing.assert_allclose(np.asarray(roll.u), shifted, rtol=0, atol=1e-12)
     sim = jaxctc.simulate(model, q0, qd0, ts, jnp.asarray(shifted))

@@ -1,0 +1,52 @@
+"""W5: a 100 x 100 stability chart of the crane under LagrangeCTC in one call (docs/theory.md,
+section 8): `jaxctc.stability_chart` over (k_alpha, k_beta) at dt = 10 ms, no delay; the time of
+one call after compilation (best of `reps`) and the compile time (first call minus a warm call).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+import jaxctc
+
+
+def _make(k_alpha, k_beta, _ex=[]):  # module level: the compiled chart is reused between calls
+    if not _ex:
+        _ex.append(jaxctc.models.get("crane"))
+    return jaxctc.LagrangeCTC(_ex[0].model, _ex[0].servo, k_alpha=k_alpha, k_beta=k_beta)
+
+
+def run(smoke: bool, reps: int, failures: list) -> dict:
+    ex = jaxctc.models.get("crane")
+    n = 10 if smoke else 100
+    grid = {"k_alpha": np.linspace(1.0, 300.0, n), "k_beta": np.linspace(1.0, 20000.0, n)}
+
+    def chart():
+        return jaxctc.stability_chart(ex.model, _make, ex.q0, ex.qd0, 0.0, 0.01, grid)
+
+    t0 = time.perf_counter()
+    first = chart()
+    t_first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(max(1, reps)):
+        t0 = time.perf_counter()
+        ch = chart()
+        best = min(best, time.perf_counter() - t0)
+    if not np.array_equal(ch.spectral_radius, first.spectral_radius):
+        failures.append("W5: two calls of the same stability chart differ")
+    if not np.all(np.isfinite(ch.spectral_radius)):
+        failures.append("W5: non-finite spectral radius in the crane chart")
+    out = dict(grid=[n, n], points=n * n, call_s=best, compile_s=max(t_first - best, 0.0),
+               points_per_s=n * n / best, stable_fraction=float(ch.stable.mean()))
+    print(f"W5 stability chart {n}x{n}: {best:.3f} s per call ({n * n / best:.3g} points/s), "
+          f"compile {out['compile_s']:.1f} s, {out['stable_fraction']:.1%} stable", flush=True)
+    return out
+
+
+def markdown(r: dict) -> list:
+    return ["", "## W5 stability chart (crane, LagrangeCTC, dt = 10 ms, `jaxctc.stability_chart`)", "",
+            "| grid | one call after compile, s | grid points/s | compile s | stable share |", "|---|---|---|---|---|",
+            f"| {r['grid'][0]} x {r['grid'][1]} | {r['call_s']:.3f} | {r['points_per_s']:.3g} | {r['compile_s']:.1f} | "
+            f"{r['stable_fraction']:.1%} |"]
