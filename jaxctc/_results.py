@@ -224,14 +224,14 @@ def _read_npz(path: str) -> dict[str, np.ndarray]:
     if os.path.isfile(path) and os.path.getsize(path) == 0:
         raise ResultFileError(path, "is empty (0 bytes)")
     with open(path, "rb") as fh:  # OSError for a missing or unreadable file
-        data = fh.read()
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        try:
+            z = np.load(fh, allow_pickle=False)
             if not isinstance(z, np.lib.npyio.NpzFile):
                 raise ValueError("a single .npy array, not an .npz archive")
-            return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, KeyError, OSError, AttributeError) as e:
-        raise ResultFileError(path, f"is not a readable .npz file ({_why(e)}; truncated or corrupted?)") from None
+            with z:
+                return {k: z[k] for k in z.files}
+        except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, KeyError, OSError, AttributeError) as e:
+            raise ResultFileError(path, f"is not a readable .npz file ({_why(e)}; truncated or corrupted?)") from None
 
 
 def _leading(path: str, arrays: Mapping[str, np.ndarray], keys, rows: int, what: str) -> None:
@@ -277,10 +277,13 @@ def load(path: Union[str, os.PathLike]) -> BatchResult:
         if k not in z:
             raise ResultFileError(path, f"has no entry {k!r}; the file is incomplete")
     B = meta.get("tasks", z[METRIC + "status"].shape[0] if z[METRIC + "status"].ndim else -1)
+    if not isinstance(B, int) or isinstance(B, bool):
+        raise ResultFileError(path, f"its metadata entry 'tasks' must be the task count, got {B!r}")
     metric_keys = [k for k in z if k.startswith(METRIC)]
     _leading(path, z, metric_keys, int(B), f"meta['tasks'] = {B} tasks")
     kept, ts = z["kept"], z["ts"]
-    if kept.ndim != 1 or not np.issubdtype(kept.dtype, np.integer) or (kept.size and (kept.min() < 0 or kept.max() >= B)):
+    in_range = kept.size == 0 or (kept.min() >= 0 and kept.max() < B)
+    if kept.ndim != 1 or not np.issubdtype(kept.dtype, np.integer) or not in_range:
         raise ResultFileError(path, f"entry 'kept' must hold task indices in [0, {B}), got {kept.dtype} {kept.shape}")
     if ts.ndim != 1:
         raise ResultFileError(path, f"entry 'ts' must be 1-D, got shape {ts.shape}")
@@ -595,8 +598,8 @@ def open_checkpoint(folder: Union[str, os.PathLike], fingerprint: str, n_chunks:
             old = _read_manifest(folder)
             if old.get("format") != CHECKPOINT_FORMAT or "run_id" not in old:
                 raise ResultFileError(path, f"is a checkpoint of format {old.get('format')} (this jaxctc writes "
-                                            f"{CHECKPOINT_FORMAT}, with run ids and chunk hashes); its chunks cannot be "
-                                            "verified: resume=False (no --resume) to start over")
+                                            f"{CHECKPOINT_FORMAT}, with run ids and chunk hashes); its chunks "
+                                            "cannot be verified: resume=False (no --resume) to start over")
             if old.get("fingerprint") != fingerprint:
                 raise ResultFileError(
                     folder, "the checkpoint here belongs to a different evaluation (other tasks, grid, plant, "

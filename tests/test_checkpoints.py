@@ -51,7 +51,11 @@ def cli(ex, monkeypatch):
     """`jaxctc._cli.main` in this process, on the same example object as `cfg` (models.get builds
     new model functions on every call, which would compile the evaluation again)."""
     real = jaxctc.models.get
-    monkeypatch.setattr(jaxctc.models, "get", lambda name, **kw: ex if name == "planar_arm" and not kw else real(name, **kw))
+
+    def get(name, **kw):
+        return ex if (name, kw) == ("planar_arm", {}) else real(name, **kw)
+
+    monkeypatch.setattr(jaxctc.models, "get", get)
     return main
 
 
@@ -107,31 +111,28 @@ KILLED = textwrap.dedent(
 
 
 @pytest.fixture(scope="module")
-def procs(tmp_path_factory):
-    """Two evaluate processes started at once (they compile in parallel): A, a plain `jaxctc
-    evaluate`, and K, the same command that stops in the middle of writing chunk 2."""
-    root = tmp_path_factory.mktemp("procs")
-    a_out, k_out = str(root / "a"), str(root / "k")
-    a = subprocess.Popen([sys.executable, "-m", "jaxctc", *CLI, "--out", a_out], env=ENV, stdout=subprocess.PIPE,
+def writer(tmp_path_factory):
+    """A real `jaxctc evaluate` process (the command of CLI) that stops in the middle of writing
+    chunk 2 (chunks 0 and 1 are written): it holds its checkpoint folder's lock while it waits."""
+    out = str(tmp_path_factory.mktemp("writer"))
+    ck = os.path.join(out, "checkpoint")
+    k = subprocess.Popen([sys.executable, "-c", KILLED, *CLI, "--out", out], env=ENV, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
-    k = subprocess.Popen([sys.executable, "-c", KILLED, *CLI, "--out", k_out], env=ENV, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    yield dict(a=a, a_out=a_out, k=k, k_out=k_out)
-    for p in (a, k):
-        if p.poll() is None:
-            os.kill(p.pid, signal.SIGCONT)
-            p.kill()
-        p.communicate()
+    yield dict(proc=k, out=out, ck=ck)
+    if k.poll() is None:
+        k.kill()
+    k.communicate()
 
 
-def wait_for(cond, proc, what, timeout=240):
-    t0 = time.monotonic()
-    while not cond():
-        if proc.poll() is not None:
-            raise AssertionError(f"process ended before {what}: rc {proc.returncode}\n{proc.stderr.read()[-3000:]}")
-        if time.monotonic() - t0 > timeout:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.01)
+def writing(writer):
+    """Wait until the writer is in the middle of chunk 2 (it prints WRITING)."""
+    k = writer["proc"]
+    if not writer.get("writing"):
+        line = k.stdout.readline().strip()  # blocks until the line, or "" if the process ended
+        assert line == "WRITING", f"rc {k.poll()}: {k.stderr.read()[-3000:] if k.poll() is not None else ''}"
+        writer["writing"] = True
+    assert k.poll() is None, "the writer process has ended"
+    return k
 
 
 def lock_holder(folder):
@@ -142,41 +143,38 @@ def lock_holder(folder):
         return None
 
 
-def test_second_process_refused_result_unmixed(procs, clean):
-    """Two real `jaxctc evaluate` processes on one checkpoint folder: while A holds the folder
-    (stopped with SIGSTOP right after it took the lock, so the two surely overlap), B (another
-    seed: the mixing case of the issue) is refused with exit code 2 and a message naming the
-    folder and A (pid, host, start time); A then finishes and its result equals the clean
-    in-process run bitwise.  (Before: B cleared the folder and both exited 0.)"""
-    a, ck = procs["a"], os.path.join(procs["a_out"], "checkpoint")
-    wait_for(lambda: lock_holder(ck) == a.pid, a, "A took the lock")
-    os.kill(a.pid, signal.SIGSTOP)
-    try:
-        b_args = [*CLI[:CLI.index("--seed") + 1], "1", *CLI[CLI.index("--seed") + 2:]]
-        b = subprocess.run([sys.executable, "-m", "jaxctc", *b_args, "--out", procs["a_out"], "--overwrite"], env=ENV,
-                           capture_output=True, text=True, timeout=240)
-    finally:
-        os.kill(a.pid, signal.SIGCONT)
+def digests(folder):
+    import hashlib
+
+    return {f: hashlib.sha256(open(os.path.join(folder, f), "rb").read()).hexdigest() for f in sorted(os.listdir(folder))}
+
+
+def test_second_process_refused_result_unmixed(writer, clean):
+    """Two real `jaxctc evaluate` processes on one checkpoint folder: while the writer holds it
+    (chunks 0 and 1 written), a second process with another seed (the mixing case of the issue)
+    is refused with exit code 2 and one line naming the folder and the holder (pid, host, start
+    time), and leaves every file there as it was.  (Before: the second process cleared the
+    folder, wrote its own chunks and exited 0.)  The writer's run then resumes bitwise
+    (test_kill9_mid_write_then_resume_bitwise, which runs after this test)."""
+    k, ck = writing(writer), writer["ck"]
+    before = digests(ck)
+    b_args = [*CLI[:CLI.index("--seed") + 1], "1", *CLI[CLI.index("--seed") + 2:], "--overwrite"]
+    b = subprocess.run([sys.executable, "-m", "jaxctc", *b_args, "--out", writer["out"]], env=ENV,
+                       capture_output=True, text=True, timeout=240)
     assert b.returncode == 2, b.stderr[-2000:]
     line = b.stderr.strip().splitlines()[-1]
-    assert line.startswith("jaxctc evaluate: error: ") and "in use by another evaluation" in line, b.stderr
-    assert ck in line and f"pid {a.pid} on host {socket.gethostname()}, started 20" in line
+    assert line.startswith(f"jaxctc evaluate: error: {ck}: this checkpoint folder is in use by another evaluation: "
+                           f"pid {k.pid} on host {socket.gethostname()}, started 20"), b.stderr
     assert "Traceback" not in b.stderr
-    out, err = a.communicate(timeout=240)
-    assert a.returncode == 0, err[-3000:]
-    res = load(os.path.join(procs["a_out"], "result.npz"))
-    assert res.meta["seed"] == SEED
-    assert_bitwise(res, clean)
-    assert not os.path.exists(ck)  # a successful command-line run removes its checkpoint
+    assert digests(ck) == before and not os.path.exists(os.path.join(writer["out"], "result.npz"))
 
 
-def test_kill9_mid_write_then_resume_bitwise(procs, cfg, clean):
+def test_kill9_mid_write_then_resume_bitwise(writer, cfg, clean):
     """SIGKILL of a running evaluate (chunks 0 and 1 written, chunk 2 half written into its
     temporary file): the folder's lock still names the dead process; resuming takes the stale
     lock over with a warning naming it, reuses chunks 0 and 1, removes the temporary file,
     computes chunks 2-4, and equals the uninterrupted run bitwise."""
-    k, ck = procs["k"], os.path.join(procs["k_out"], "checkpoint")
-    wait_for(lambda: k.stdout.readline().strip() == "WRITING", k, "K writes chunk 2")
+    k, ck = writing(writer), writer["ck"]
     assert os.path.exists(chunk(ck, 1)) and not os.path.exists(chunk(ck, 2))
     assert [f for f in os.listdir(ck) if f.startswith(".tmp-")]
     os.kill(k.pid, signal.SIGKILL)
@@ -184,7 +182,8 @@ def test_kill9_mid_write_then_resume_bitwise(procs, cfg, clean):
     assert k.returncode == -signal.SIGKILL
     assert lock_holder(ck) == k.pid
     ran = []
-    with pytest.warns(UserWarning, match=f"{ck}: taking over the stale lock of pid {k.pid} on host .*no longer running"):
+    stale = f"{re.escape(ck)}: taking over the stale lock of pid {k.pid} on host .*no longer running"
+    with pytest.warns(UserWarning, match=stale):
         res = cfg(checkpoint=ck, resume=True, on_chunk=lambda i, n: ran.append(i))
     assert ran == [2, 3, 4]
     assert not [f for f in os.listdir(ck) if f.startswith(".tmp-")]
@@ -347,6 +346,7 @@ def test_overwrite_refused_unless_asked(cfg, clean, cli, tmp_path, capsys):
     assert "--overwrite" in err[-1] and not os.path.exists(os.path.join(out, "checkpoint"))
     assert cli([*CLI, "--out", out, "--overwrite"]) == 0
     res = load(os.path.join(out, "result.npz"))
+    assert not os.path.exists(os.path.join(out, "checkpoint"))  # removed once result.npz is written
     assert res.meta["run_id"] != clean.meta["run_id"]
     assert_bitwise(res, clean)
     assert trace_count() == before  # the command line ran the evaluation compiled for `clean`
