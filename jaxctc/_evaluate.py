@@ -50,7 +50,8 @@ from . import _checks as checks
 from ._controller import Controller
 from ._dynamics import formulation
 from ._model import Model
-from ._results import FORMAT_VERSION, TRAJECTORY, BatchResult, json_default, load, new_run_id, open_checkpoint, save_chunk
+from ._results import (FORMAT_VERSION, TRAJECTORY, BatchResult, ResultFileError, json_default, load, new_run_id,
+                       open_checkpoint, save_chunk)
 from ._simulate import Plant, Rollout, checks_delay, closed_loop
 from ._stepping import DEFAULT_DIVERGENCE, Divergence
 from ._status import SolverError, Status
@@ -430,8 +431,8 @@ def evaluate(
     trajectories = {}
     if keep_idx.size:
         if any("kept" not in done[i] for i in range(n_chunks)) or not np.array_equal(gather("kept"), keep_idx):
-            raise ValueError("evaluate: the checkpoint's chunks do not hold the kept trajectories (written by another "
-                             "version); use another folder or resume=False to start over")
+            raise ResultFileError(ckdir, "evaluate: the checkpoint's chunks do not hold the kept trajectories (written "
+                                         "by another version); use another folder or resume=False to start over")
         trajectories = {f.name: gather(TRAJECTORY + f.name) for f in dataclasses.fields(Rollout)}
 
     import jaxctc

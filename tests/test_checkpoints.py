@@ -245,6 +245,29 @@ def test_tampered_truncated_short_swapped_chunks_recomputed(cfg, clean, tmp_path
     assert again == []
 
 
+def test_chunk_of_another_run_not_accepted(cfg, clean, tmp_path):
+    """Two checkpoints of the same evaluation (same fingerprint, two run ids): a chunk of the first
+    copied into the second, even with the manifest's sha256 made to match, is not reused
+    ("written by another run"), and the result is bitwise the clean one."""
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    cfg(checkpoint=one)
+    cfg(checkpoint=two)
+    ids = [json.load(open(os.path.join(d, "manifest.json")))["run_id"] for d in (one, two)]
+    assert ids[0] != ids[1]
+    data = open(chunk(one, 4), "rb").read()
+    open(chunk(two, 4), "wb").write(data)
+    m = json.load(open(os.path.join(two, "manifest.json")))
+    import hashlib
+
+    m["finished"]["4"]["sha256"] = hashlib.sha256(data).hexdigest()
+    json.dump(m, open(os.path.join(two, "manifest.json"), "w"))
+    ran = []
+    with pytest.warns(UserWarning, match=f"{re.escape(chunk(two, 4))} was written by another run \\({ids[0]}\\)"):
+        res = cfg(checkpoint=two, resume=True, on_chunk=lambda i, n: ran.append(i))
+    assert ran == [4] and res.meta["run_id"] == ids[1]
+    assert_bitwise(res, clean)
+
+
 def test_missing_or_truncated_manifest_is_an_error(cfg, clean, cli, tmp_path, capsys):
     """Resume with chunk files but no manifest.json: ResultFileError saying how to proceed, and
     every chunk is still there (before: the chunks were deleted and everything recomputed).  A
@@ -309,13 +332,16 @@ def test_load_bad_file_raises_result_file_error(saved, tmp_path, fault):
     assert isinstance(e.value, ValueError) and e.value.path == path
 
 
-def test_result_file_mode_follows_umask(clean, tmp_path):
+def test_result_file_mode_follows_umask(cfg, clean, tmp_path):
     """Result, chunk and manifest files get 0666 less the umask (0644 for the usual 022, 0640 for
     027), not mkstemp's 0600."""
     old = os.umask(0o022)
     try:
         p = clean.save(tmp_path / "a.npz")
         assert stat.S_IMODE(os.stat(p).st_mode) == 0o644
+        cfg(checkpoint=tmp_path / "ck")
+        for f in (chunk(tmp_path / "ck", 0), tmp_path / "ck" / "manifest.json"):
+            assert stat.S_IMODE(os.stat(f).st_mode) == 0o644, f
         os.umask(0o027)
         p = clean.save(tmp_path / "b.npz")
         assert stat.S_IMODE(os.stat(p).st_mode) == 0o640
