@@ -373,7 +373,8 @@ from ._plot_mechanism import animate, draw_mechanism, plot_snapshots  # noqa: E4
 def plot_stability_chart(chart, *, ax=None, points=None, title: Optional[str] = None, vmax: float = 2.0,
                          figsize=(5.6, 4.4)):
     """Filled contours of the spectral radius of a `jaxctc.StabilityChart` (`jaxctc.stability_chart`)
-    with the stable region (radius < 1) hatched and its boundary (radius = 1) drawn.
+    with the stable region (radius < 1) hatched and its boundary (radius = 1) drawn; colours
+    diverge at radius 1 (blue below, red above, each side scaled to its own range).
 
     Arguments:
         chart: a `StabilityChart`; rows (first grid name) on the x axis, columns on the y axis.
@@ -388,15 +389,22 @@ def plot_stability_chart(chart, *, ax=None, points=None, title: Optional[str] = 
         ax = fig.subplots()
     else:
         fig = ax.figure
+    from matplotlib.colors import TwoSlopeNorm
+
     x, y = (np.asarray(a, np.float64) for a in chart.axes)
     r = np.asarray(chart.spectral_radius, np.float64).T  # (len(y), len(x))
-    levels = np.linspace(0.0, vmax, 21)
-    cs = ax.contourf(x, y, np.clip(r, 0.0, vmax), levels=levels, cmap="viridis")
-    fig.colorbar(cs, ax=ax, label="spectral radius of the one-sample map")
+    # diverging colours centred at radius 1 (blue: stable, red: unstable), each side on its own
+    # range, so a nearly marginal chart (undamped zero dynamics) still shows its structure
+    lo = min(float(np.nanmin(r)), 1.0 - 1e-9)
+    hi = max(min(float(np.nanmax(r)), vmax), 1.0 + 1e-9)
+    levels = np.unique(np.concatenate([np.linspace(lo, 1.0, 11), np.linspace(1.0, hi, 11)]))
+    cs = ax.contourf(x, y, np.clip(r, lo, hi), levels=levels, cmap="RdBu_r", norm=TwoSlopeNorm(1.0, lo, hi))
+    cb = fig.colorbar(cs, ax=ax, label="spectral radius of the one-sample map")
+    cb.set_ticks([lo, 1.0, hi])
     if np.any(r < 1.0):
         ax.contourf(x, y, (r < 1.0).astype(float), levels=[0.5, 1.5], colors="none", hatches=["//"])
     if np.nanmin(r) < 1.0 < np.nanmax(r):
-        ax.contour(x, y, r, levels=[1.0], colors="w", linewidths=2.0)
+        ax.contour(x, y, r, levels=[1.0], colors="k", linewidths=1.5)
     for label, (px, py) in (points or {}).items():
         ax.plot([px], [py], "r*", ms=12, label=label)
     if points:

@@ -35,12 +35,13 @@ autodiff of the constrained dynamics; the zero-dynamics eigenvalues from the lin
 $\{\varphi = 0, \varphi' = 0, \sigma^{(j)} = 0,\ j < r_i\}$.
 '''),
 ("code", r'''
-names = ["crane", "cartpole"] if SMALL else list(models.available())
+names = ["cartpole"] if SMALL else list(models.available())   # CI (SMALL): one model
 t0 = time.perf_counter()
+structures = {}
 for name in names:
     ex = models.get(name)
     for task, servo in ex.tasks.items():
-        ts_ = jaxctc.task_structure(ex.model, servo, ex.q0, ex.qd0)
+        ts_ = structures[name, task] = jaxctc.task_structure(ex.model, servo, ex.q0, ex.qd0)
         print(f"{name:>13} / {task:<13} {ts_}")
 print(f"({time.perf_counter() - t0:.1f} s, compilation included)")
 '''),
@@ -59,10 +60,10 @@ model's docstring): the eigenvalues are $\pm\sqrt{6 S g / (\bar m L^2)}$, real, 
 non-minimum phase, and *more* unstable the lighter the bar.
 '''),
 ("code", r'''
-m_bars = [0.05, 0.2] if SMALL else [0.02, 0.05, 0.1, 0.2, 0.5, 1.0]
+m_bars = [0.2] if SMALL else [0.0, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0]
 L, m_tip, g = 0.5, 0.3, 9.81
 rows = []
-for mb in [0.0] + m_bars:
+for mb in m_bars:
     cp = models.get("cartpole", m_bar=mb)
     s = jaxctc.task_structure(cp.model, cp.tasks["noncollocated"], cp.q0, cp.qd0)
     closed = np.sqrt(6 * (mb / 2 + m_tip) * L * g / (mb * L**2)) if mb > 0 else np.nan
@@ -71,8 +72,8 @@ for mb in [0.0] + m_bars:
           f"eigenvalues {np.round(s.zero_dynamics_eigenvalues, 6)}, minimum phase {s.minimum_phase}, "
           f"closed form +-{closed:.6f}")
 fig = plot.figure((6.0, 3.4)); ax = fig.subplots()
-mb_ = np.array([r[0] for r in rows[1:]]); lam_ = np.array([r[3].real.max() for r in rows[1:]])
-fine = np.geomspace(min(mb_), max(mb_), 100)
+mb_ = np.array([r[0] for r in rows if r[0] > 0]); lam_ = np.array([r[3].real.max() for r in rows if r[0] > 0])
+fine = np.geomspace(min(mb_) / 1.5, max(mb_) * 1.5, 100)
 ax.loglog(fine, np.sqrt(6 * (fine / 2 + m_tip) * L * g / (fine * L**2)), "-", label="closed form sqrt(6 S g / (m_bar L^2))")
 ax.loglog(mb_, lam_, "o", label="task_structure: unstable eigenvalue")
 ax.set_xlabel("bar mass m_bar [kg]"); ax.set_ylabel("unstable zero-dynamics eigenvalue [1/s]")
@@ -119,8 +120,8 @@ for ax, delay in zip(axes, (0, 1)):
 fig
 '''),
 ("md", r'''
-One sample of computational delay shrinks the stable region to about a third: the classic price of a digital
-controller that needs a sample to compute.
+One sample of computational delay shrinks the stable region to a small fraction of the undelayed one (the shares
+printed above): the classic price of a digital controller that needs a sample to compute.
 
 ## 4. Stability charts of `LagrangeCTC` on the crane
 
@@ -135,9 +136,10 @@ def make_crane(k_alpha, k_beta):
 N = 12 if SMALL else 80
 ka, kb = np.linspace(1.0, 300.0, N), np.linspace(1.0, 20000.0, N)
 charts = {}
-fig = plot.figure((10.5, 8.0)); axes = fig.subplots(2, 2)
+delays = (0,) if SMALL else (0, 1)   # CI (SMALL): one compilation
+fig = plot.figure((10.5, 4.0 * len(delays))); axes = np.asarray(fig.subplots(len(delays), 2)).reshape(len(delays), 2).T
 for i, dt in enumerate((0.005, 0.02)):
-    for j, delay in enumerate((0, 1)):
+    for j, delay in enumerate(delays):
         t0 = time.perf_counter()
         ch = charts[dt, delay] = jaxctc.stability_chart(crane.model, make_crane, crane.q0, crane.qd0, 0.0, dt,
                                                         {"k_alpha": ka, "k_beta": kb}, delay=delay)
@@ -157,7 +159,8 @@ so the stable (hatched) region is bounded from below too. The multipliers at one
 s = jaxctc.sampled_stability(crane.model, make_crane(20.0, 100.0), crane.q0, crane.qd0, 0.0, 0.01)
 print(s)
 print("multipliers:", np.round(s.multipliers, 5))
-print("exp(zero-dynamics eigenvalue * dt):", np.round(np.exp(jaxctc.task_structure(crane.model, crane.servo, crane.q0, crane.qd0).zero_dynamics_eigenvalues * 0.01), 5))
+zd = structures.get(("crane", "general")) or jaxctc.task_structure(crane.model, crane.servo, crane.q0, crane.qd0)
+print("exp(zero-dynamics eigenvalue * dt):", np.round(np.exp(zd.zero_dynamics_eigenvalues * 0.01), 5))
 '''),
 ("md", r'''
 ## 5. A tuned gain pair on the chart
@@ -167,10 +170,13 @@ multipliers. Where do its gains land on the 10 ms chart of the exact-model loop?
 '''),
 ("code", r'''
 from jaxctc.models import crane_servo_problem
-prob = crane_servo_problem(**(dict(n_train=2, n_val=2, t_final=0.5) if SMALL else {}))
-res = prob.run(steps=3 if SMALL else 30)
-k_tuned = {k.split(".")[-1]: float(np.asarray(v).ravel()[0]) for k, v in res.gains.items()}
-k_init = {k.split(".")[-1]: float(np.asarray(v).ravel()[0]) for k, v in res.initial_gains.items()}
+prob = crane_servo_problem()
+k_init = {k.split(".")[-1]: float(np.asarray(getattr(prob.controller, k.split(".")[-1]))) for k in prob.params_to_tune}
+if SMALL:   # CI: the tuning itself is notebook 4's test; here only the chart and its markers
+    k_tuned = dict(k_init)
+else:
+    res = prob.run(steps=30)
+    k_tuned = {k.split(".")[-1]: float(np.asarray(v).ravel()[0]) for k, v in res.gains.items()}
 print("initial", k_init, "-> tuned", k_tuned)
 dt = float(prob.ts[1] - prob.ts[0])
 N = 12 if SMALL else 80

@@ -24,13 +24,24 @@ M1, M2, M3 = 1.0, 2.0, 1.5
 K1, K2 = 40.0, 60.0
 
 
+_K = jnp.array([[K1, -K1, 0.0], [-K1, K1 + K2, -K2], [0.0, -K2, K2]])
+
+
+def _chain_forces(q, qd, t, p):
+    return _K @ q
+
+
+def _output(q, t, p):
+    return jnp.stack([p["c"] @ q])
+
+
+_CHAIN = jaxctc.Model(mass=jnp.diag(jnp.array([M1, M2, M3])), forces=_chain_forces, inputs=jnp.array([[1.0], [0.0], [0.0]]))
+
+
 def chain_with_output(c):
-    """Three masses M1, M2, M3, springs K1 (1-2), K2 (2-3), force on mass 1; output c . x."""
-    K = jnp.array([[K1, -K1, 0.0], [-K1, K1 + K2, -K2], [0.0, -K2, K2]])
-    model = jaxctc.Model(mass=jnp.diag(jnp.array([M1, M2, M3])), forces=lambda q, qd, t, p: K @ q,
-                         inputs=jnp.array([[1.0], [0.0], [0.0]]))
-    cv = jnp.asarray(c, jnp.float64)
-    return model, jaxctc.ServoConstraint(lambda q, t, p: jnp.stack([cv @ q]))
+    """Three masses M1, M2, M3, springs K1 (1-2), K2 (2-3), force on mass 1; output c . x (the
+    weights are servo params, so the three tests share their compilations)."""
+    return _CHAIN, jaxctc.ServoConstraint(_output, {"c": jnp.asarray(c, jnp.float64)})
 
 
 def zeros_from_quadratic_in_s2(a2, a1, a0):
@@ -230,14 +241,21 @@ def pendulum_loop():
     return model, ctrl, ts, q0, qd0
 
 
-def test_closed_loop_delay_is_a_one_sample_shift(pendulum_loop):
+@pytest.fixture(scope="module")
+def pendulum_rollouts(pendulum_loop):
+    """closed_loop without and with one sample of delay (each eager call compiles its loop once)."""
+    model, ctrl, ts, q0, qd0 = pendulum_loop
+    with warnings.catch_warnings():  # no zero dynamics here (internal dimension 0): no warning
+        warnings.simplefilter("error", jaxctc.NonMinimumPhaseWarning)
+        return {d: jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=d) for d in (0, 1)}
+
+
+def test_closed_loop_delay_is_a_one_sample_shift(pendulum_loop, pendulum_rollouts):
     """closed_loop(delay=1) applies on [t_k, t_k+1) the controller's output computed at t_k-1 (at
     t_0: its output at the start): recompute the controller at the recorded states, shift by one
     sample, and the open-loop `simulate` with those inputs reproduces the rollout."""
     model, ctrl, ts, q0, qd0 = pendulum_loop
-    with warnings.catch_warnings():  # no zero dynamics here (internal dimension 0): no warning
-        warnings.simplefilter("error", jaxctc.NonMinimumPhaseWarning)
-        roll = jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=1)
+    roll = pendulum_rollouts[1]
     dt = float(ts[1] - ts[0])
     step = jax.jit(jax.vmap(lambda q, qd, t: ctrl.step((), q, qd, t, dt).u))  # one compile, every sample
     computed = np.asarray(step(roll.q, roll.qd, ts))
@@ -246,19 +264,33 @@ def test_closed_loop_delay_is_a_one_sample_shift(pendulum_loop):
     sim = jaxctc.simulate(model, q0, qd0, ts, jnp.asarray(shifted))
     np.testing.assert_allclose(np.asarray(sim.q), np.asarray(roll.q), rtol=0, atol=1e-12)
     # and the delay matters: the undelayed loop applies computed[k] itself
-    roll0 = jaxctc.closed_loop(model, ctrl, q0, qd0, ts)
+    roll0 = pendulum_rollouts[0]
     assert float(jnp.max(jnp.abs(roll0.q - roll.q))) > 1e-4
     with pytest.raises(ValueError, match="argument 'delay' must be 0 or 1"):
         jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=2)
 
 
-def test_evaluate_passes_delay_through(pendulum_loop):
+def test_evaluate_passes_delay_through(pendulum_loop, pendulum_rollouts):
     """evaluate(delay=1) runs closed_loop(delay=1) per task (same inputs as the single run)."""
     model, ctrl, ts, q0, qd0 = pendulum_loop
     tasks = jaxctc.TaskSet(q0=jnp.stack([q0, q0]), qd0=jnp.stack([qd0, qd0]))
     res = jaxctc.evaluate(model, ctrl, tasks, ts, delay=1, keep=[0], progress=False)
-    single = jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=1)
+    single = pendulum_rollouts[1]
     np.testing.assert_allclose(np.asarray(res.trajectory(0).u), np.asarray(single.u), rtol=0, atol=1e-12)
+
+
+def test_tune_passes_delay_through(pendulum_loop, pendulum_rollouts):
+    """tune's objective (`tuning_objective`, the loss `tune` descends) with delay=1 is the tracking
+    loss of closed_loop(delay=1), not of the undelayed loop."""
+    from jaxctc._tune import tuning_objective
+
+    model, ctrl, ts, q0, qd0 = pendulum_loop
+    tasks = jaxctc.TaskSet(q0=q0[None], qd0=qd0[None])
+    want = {d: float(jaxctc.tracking_loss(r)) for d, r in pendulum_rollouts.items()}
+    _, theta0, _, batch_loss, data = tuning_objective(jaxctc.Plant(model), ctrl, tasks, ts,
+                                                      params_to_tune=["controller.k_beta"], delay=1)
+    got = float(batch_loss(theta0, data)[0])
+    assert abs(got - want[1]) <= 1e-12 * want[1] and abs(want[1] - want[0]) > 1e-3 * want[0]
 
 
 # ------------------------------------------------------------------------------------------------
