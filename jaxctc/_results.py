@@ -8,8 +8,8 @@ what is wrong.  `BatchResult.save` refuses to replace a result file of another r
 ``overwrite=True``.
 
 A checkpoint folder (`open_checkpoint`) holds ``manifest.json`` (the fingerprint of the
-evaluation, its run id, and under "finished" for every finished chunk the sha256 of its file, its row count and
-its kept tasks), one ``chunk_<i>.npz`` per finished chunk (its metrics under their bare names,
+evaluation, its run id, and under "finished" for every finished chunk the sha256 of its file, its
+row count and its kept tasks), one ``chunk_<i>.npz`` per finished chunk (its metrics under their bare names,
 its kept tasks under the same ``kept`` and ``trajectory/`` keys as a result file, and
 ``chunk.json``: run id, fingerprint, index, rows) and ``lock``, which the writing process holds
 with an exclusive `fcntl.flock` for as long as it runs (the kernel releases it when the process
