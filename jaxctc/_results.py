@@ -73,6 +73,9 @@ class ResultFileError(ValueError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self):  # picklable (e.g. across multiprocessing) despite the two-part constructor
+        return type(self), (self.path, self.problem)
+
 
 def new_run_id() -> str:
     """A fresh run id (random, 16 hex digits) for one evaluation."""
