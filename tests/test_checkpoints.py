@@ -46,24 +46,35 @@ def ex():
     return jaxctc.models.get("planar_arm")
 
 
+@pytest.fixture(scope="module")
+def tasks(ex):
+    return TaskSet.sample(ex, N_TASKS, SEED, servo=ex.servo, target_radius=0.1, param_spread=0.1)
+
+
 @pytest.fixture
-def cli(ex, monkeypatch):
-    """`jaxctc._cli.main` in this process, on the same example object as `cfg` (models.get builds
-    new model functions on every call, which would compile the evaluation again)."""
-    real = jaxctc.models.get
+def cli(ex, tasks, monkeypatch):
+    """`jaxctc._cli.main` in this process, on the same example and task objects as `cfg`
+    (models.get builds new model functions on every call, which would compile the evaluation
+    again; the sampler compiles per call too).  The subprocess tests run the real thing."""
+    real_get, real_sample = jaxctc.models.get, TaskSet.sample.__func__
 
     def get(name, **kw):
-        return ex if (name, kw) == ("planar_arm", {}) else real(name, **kw)
+        return ex if (name, kw) == ("planar_arm", {}) else real_get(name, **kw)
+
+    def sample(cls, example, n, seed=0, **kw):
+        same = example is ex and (n, seed, kw) == (N_TASKS, SEED, dict(servo=ex.servo, target_radius=0.1,
+                                                                         param_spread=0.1))
+        return tasks if same else real_sample(cls, example, n, seed, **kw)
 
     monkeypatch.setattr(jaxctc.models, "get", get)
+    monkeypatch.setattr(TaskSet, "sample", classmethod(sample))
     return main
 
 
 @pytest.fixture(scope="module")
-def cfg(ex):
+def cfg(ex, tasks):
     """The evaluation `jaxctc evaluate` builds from CLI (see jaxctc/_cli.py, _run_batch)."""
     ts = np.arange(int(round(HORIZON / DT)) + 1) * DT  # = the CLI's jnp.arange(n + 1) * dt
-    tasks = TaskSet.sample(ex, N_TASKS, SEED, servo=ex.servo, target_radius=0.1, param_spread=0.1)
     plant, ctrl = jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, ex.servo)
 
     def run(**kw):
