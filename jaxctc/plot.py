@@ -405,8 +405,9 @@ def plot_stability_chart(chart, *, ax=None, points=None, title: Optional[str] = 
         ax.contourf(x, y, (r < 1.0).astype(float), levels=[0.5, 1.5], colors="none", hatches=["//"])
     if np.nanmin(r) < 1.0 < np.nanmax(r):
         ax.contour(x, y, r, levels=[1.0], colors="k", linewidths=1.5)
-    for label, (px, py) in (points or {}).items():
-        ax.plot([px], [py], "r*", ms=12, label=label)
+    for i, (label, (px, py)) in enumerate((points or {}).items()):
+        ax.plot([px], [py], ("o", "*", "s", "D")[i % 4], color=("k", "r", "m", "c")[i % 4], ms=9 if i % 4 else 7,
+                mec="w", label=label)
     if points:
         ax.legend(fontsize=8, loc="upper right")
     ax.set_xlabel(chart.names[0])

@@ -313,18 +313,11 @@ def test_cli_stability(tmp_path, capsys):
     assert (out / "stability_chart.png").stat().st_size > 1000
     capsys.readouterr()
     for argv, needle in [(["--model", "nope"], "unknown model 'nope'"),
-                         (["--grid", "k_alpha=1:2:3", "k_zeta=1:2:3"], "--grid needs two different names"),
-                         (["--grid", "k_alpha=1:2", "k_beta=1:2:3"], "expected NAME=a:b:n")]:
-        with pytest.raises(SystemExit) if "NAME" in needle else _returns() as ctx:
-            rc = main(["stability", *argv, "--out", str(out)])
+                         (["--grid", "k_alpha=1:2:3", "k_zeta=1:2:3"], "--grid needs two different names")]:
+        assert main(["stability", *argv, "--out", str(out)]) == 2
         err = capsys.readouterr().err
-        code = ctx.value.code if hasattr(ctx, "value") else rc
-        assert code == 2 and needle in err and err.count("\n") == 1, (argv, err)
-
-
-class _returns:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+        assert needle in err and err.count("\n") == 1, (argv, err)
+    with pytest.raises(SystemExit) as exc:  # argparse's own check of NAME=a:b:n, also one line, code 2
+        main(["stability", "--grid", "k_alpha=1:2", "k_beta=1:2:3", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "expected NAME=a:b:n" in err and err.count("\n") == 1
