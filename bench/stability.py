@@ -12,14 +12,18 @@ import numpy as np
 import jaxctc
 
 
-def _make(k_alpha, k_beta, _ex=[]):  # module level: the compiled chart is reused between calls
-    if not _ex:
-        _ex.append(jaxctc.models.get("crane"))
-    return jaxctc.LagrangeCTC(_ex[0].model, _ex[0].servo, k_alpha=k_alpha, k_beta=k_beta)
+_CRANE = []  # the example, built once outside any trace (run)
+
+
+def _make(k_alpha, k_beta):  # module level: the compiled chart is reused between calls
+    ex = _CRANE[0]
+    return jaxctc.LagrangeCTC(ex.model, ex.servo, k_alpha=k_alpha, k_beta=k_beta)
 
 
 def run(smoke: bool, reps: int, failures: list) -> dict:
-    ex = jaxctc.models.get("crane")
+    if not _CRANE:
+        _CRANE.append(jaxctc.models.get("crane"))
+    ex = _CRANE[0]
     n = 10 if smoke else 100
     grid = {"k_alpha": np.linspace(1.0, 300.0, n), "k_beta": np.linspace(1.0, 20000.0, n)}
 
