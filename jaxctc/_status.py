@@ -32,7 +32,7 @@ class Status(enum.IntEnum):
     NOT_CONVERGED = 1  # Newton hit its iteration bound before the scaled residual tolerance
     SINGULAR = 2  # a linear system was (numerically) singular: redundant constraints, bad guess
     TANGENTIAL = 3  # acceleration-level CTC impossible: sigma_q N H singular (docs/theory.md, section 4A)
-    INCONSISTENT = 4  # initial conditions could not be projected onto phi = 0, phi' = 0
+    INCONSISTENT = 4  # initial conditions violate, or could not be projected onto, phi = 0, phi' = 0
     NONFINITE = 5  # NaN or inf appeared in the state, the input or the residual
     ACCURACY_LOST = 6  # the estimated round-off-induced input error exceeds rtol (section 4B)
     DIVERGED = 7  # the state, servo error or constraint drift left its bound (`jaxctc.Divergence`)
@@ -58,7 +58,9 @@ _EXPLANATIONS = {
         "(DerivativeArrayCTC) or method='discretization' (DiscretizationCTC)"
     ),
     Status.INCONSISTENT: (
-        "the state could not be projected onto the geometric constraints phi = 0, phi' = 0"
+        "the initial state violates the geometric constraints phi = 0, phi' = 0 (a batch task's start "
+        "beyond 1e-6), or could not be projected onto them; project it with "
+        "jaxctc.consistent_initial_conditions"
     ),
     Status.NONFINITE: "a NaN or inf appeared in the state, input or residual",
     Status.ACCURACY_LOST: (

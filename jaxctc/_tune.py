@@ -59,8 +59,10 @@ import optax
 from ._evaluate import configure
 from ._gains import GainMap
 from ._losses import tracking_loss
-from ._simulate import Plant, Rollout, closed_loop
+from ._simulate import Plant, Rollout, checks_delay, closed_loop
 from ._status import Status
+from ._stepping import DEFAULT_DIVERGENCE, Divergence
+from . import _checks as checks
 from ._tasks import TaskSet
 
 __all__ = ["TuneResult", "tune", "tuning_objective", "gradient_mode", "evaluation_counts", "FORWARD_MAX_PARAMS",
@@ -111,7 +113,11 @@ def _task_data(tasks, seed: int, argument: str = "tasks"):
     JAX's default float dtype; keys from `seed` when the task set has none."""
     _check_tasks(tasks, argument)
     dtype = jnp.result_type(float)
-    q0, qd0 = jnp.asarray(tasks.q0, dtype), jnp.asarray(tasks.qd0, dtype)
+    q0, qd0 = jnp.asarray(tasks.q0), jnp.asarray(tasks.qd0)
+    if dtype == jnp.float64 and jnp.float32 in (q0.dtype, qd0.dtype):
+        q0, qd0 = checks.warn_float32((q0, qd0), f"tune: {argument}",
+                                      reason="jaxctc computes in float64 (the model's data are float64)")
+    q0, qd0 = jnp.asarray(q0, dtype), jnp.asarray(qd0, dtype)
     if qd0.shape != q0.shape:  # (q0 is (B, n): checked by TaskSet)
         raise ValueError(f"tune: task 'q0', 'qd0' must both be (B, n), got {q0.shape} and {qd0.shape}")
     keys = jax.random.split(jax.random.PRNGKey(int(seed)), len(q0)) if tasks.keys is None else tasks.keys
@@ -134,6 +140,8 @@ def tuning_objective(
     checkpoint: bool = False,
     parametrization: str = "log",
     gradient: str = "auto",
+    divergence: Divergence | None = DEFAULT_DIVERGENCE,
+    delay: int = 0,
 ):
     """The masked batch-mean loss of `tune` and its gradient, as pure functions of theta.
 
@@ -150,19 +158,23 @@ def tuning_objective(
             serves every task set of the same shapes.
     """
     plant = Plant.of(plant, "tune")
+    divergence = Divergence.of(divergence, "tune")
+    checks.controller_gains(controller, f"tune: {type(controller).__name__}")
+    checks.controller_gains(plant, "tune: plant")
     gmap = GainMap.create(plant, controller, params_to_tune, parametrization)
     theta0 = gmap.init()
     mode = gradient_mode(gradient, theta0, checkpoint)
     data = _task_data(tasks, seed)
     dtype = jnp.result_type(float)
     ts = jnp.asarray(ts, dtype)
-    substeps, checkpoint = int(substeps), bool(checkpoint)
+    substeps, checkpoint = checks.positive_int(substeps, "substeps", "tune"), bool(checkpoint)
+    delay = checks_delay(delay, "tune")
 
     def task_loss(theta, q0_i, qd0_i, sp_i, pp_i, key_i):
         pl, ct = gmap.apply(theta, *configure(plant, controller, sp_i, pp_i))
         roll = closed_loop(pl, ct, q0_i, qd0_i, ts, substeps=substeps, disturbance=disturbance,
                            disturbance_std=disturbance_std, noise_std=noise_std, key=key_i, throw=False,
-                           checkpoint=checkpoint)  # failed tasks are masked, not raised
+                           checkpoint=checkpoint, divergence=divergence, delay=delay)  # failed tasks are masked, not raised
         value = jnp.asarray(loss(roll), dtype)
         if value.shape != ():
             raise ValueError(f"tune: the loss must return a scalar per task, got shape {value.shape}")
@@ -207,6 +219,40 @@ def tuning_objective(
         return mean, vals, ok
 
     return gmap, theta0, value_and_grad, batch_loss, data
+
+
+def _check_starts(plant, data, t0) -> None:
+    """ValueError before any rollout when no train task has a usable start: every one is
+    inconsistent with phi = 0, phi' = 0 (beyond `jaxctc._checks.CONSISTENCY_TOL`) or not finite."""
+    q0, qd0, _, pp, _ = data
+
+    def one(q, qd, pp_i):
+        model = plant.model if pp_i is None else plant.model.replace(params=pp_i)
+        return checks.consistency_status(model, q, qd, t0)
+
+    bad = np.flatnonzero(np.asarray(jax.vmap(one)(q0, qd0, pp)) != Status.SUCCESS)
+    if bad.size == len(q0):
+        raise ValueError(
+            f"tune: every one of the {len(q0)} train tasks is masked before the first step: every start is "
+            f"inconsistent with phi = 0, phi' = 0 (max abs > {checks.CONSISTENCY_TOL:g}) or not finite; project "
+            "the starts with jaxctc.consistent_initial_conditions")
+
+
+def _check_step(k: int, mean: float, n_masked: int, B: int, theta, gmap) -> None:
+    """ValueError when step k had every task masked, a non-finite loss, or left non-finite gains."""
+    if n_masked >= B:
+        raise ValueError(
+            f"tune: every one of the {B} train tasks is masked at step {k} (its rollout failed: inconsistent or "
+            "non-finite start, a failed solve, divergence, or a non-finite loss or gradient), so there is nothing "
+            "to learn from; check the tasks with jaxctc.evaluate (per-task status) and the initial gains")
+    if not np.isfinite(mean):
+        raise ValueError(f"tune: the batch loss is not finite at step {k} ({mean})")
+    bad = [n for n, v in theta.items() if not np.all(np.isfinite(np.asarray(v)))]
+    if bad:
+        raise ValueError(
+            f"tune: the gains {bad} became non-finite in the update of step {k} (theta = "
+            f"{ {n: np.asarray(theta[n]).tolist() for n in bad} }); check the optimizer (a NaN or inf learning "
+            "rate?)")
 
 
 def gradient_mode(gradient: str, theta, checkpoint: bool = False) -> str:
@@ -303,6 +349,8 @@ def tune(
     parametrization: str = "log",
     gradient: str = "auto",
     callback: Callable | None = None,
+    divergence: Divergence | None = DEFAULT_DIVERGENCE,
+    delay: int = 0,
 ) -> TuneResult:
     """Tune gains by gradient descent on the batch-mean closed-loop loss (docs/theory.md, section 5).
 
@@ -340,9 +388,17 @@ def tune(
         parametrization: "log" (default) or "softplus", see the module docstring.
         gradient: "auto" (default), "forward" or "reverse" (module docstring, "Mode").
         callback: optional callback(step, loss, gains, masked) called after every step.
+        divergence: the `jaxctc.Divergence` bounds of `closed_loop`: a diverged task is masked
+            like a failed one (None: no test).
+        delay: computational delay in samples (0 or 1), as in `closed_loop`.
 
     Returns:
         `TuneResult`.
+
+    Raises:
+        ValueError: when every train task is masked at a step (inconsistent or non-finite starts,
+            or gains that make every rollout fail: nothing to learn from), or when the loss or
+            the gains become non-finite (e.g. a NaN learning rate), naming the step.
     """
     t_start = time.perf_counter()
     steps = int(steps)
@@ -353,7 +409,9 @@ def tune(
     gmap, theta, value_and_grad, batch_loss, data = tuning_objective(
         plant, controller, train_tasks, ts, params_to_tune=params_to_tune, loss=loss, substeps=substeps,
         disturbance=disturbance, disturbance_std=disturbance_std, noise_std=noise_std, seed=seed,
-        checkpoint=checkpoint, parametrization=parametrization, gradient=gradient)
+        checkpoint=checkpoint, parametrization=parametrization, gradient=gradient, divergence=divergence,
+        delay=delay)
+    _check_starts(Plant.of(plant, "tune"), data, jnp.asarray(ts, jnp.result_type(float))[0])
     opt = optax.adam(0.05) if optimizer is None else optimizer
     with jax.numpy_dtype_promotion("standard"):
         opt_state = opt.init(theta)
@@ -386,6 +444,7 @@ def tune(
     for k in range(steps):
         t0 = time.perf_counter()
         theta, opt_state, mean, nm = step(theta, opt_state, data)
+        _check_step(k, float(mean), int(nm), len(data[0]), theta, gmap)
         losses.append(float(mean)), masked.append(int(nm))
         if k == 0:
             compile_time = time.perf_counter() - t0
@@ -395,7 +454,9 @@ def tune(
             validate(k + 1, theta)
     if steps > 0:
         validate(steps, theta)
-    final = float(forward(theta, data)[0])  # train loss at the final gains
+    final, nm = forward(theta, data)  # train loss at the final gains
+    final = float(final)
+    _check_step(steps, final, int(nm), len(data[0]), theta, gmap)
     gains = {n: np.asarray(v) for n, v in gmap.value(theta).items()}
     init_gains = {n: np.asarray(v) for n, v in gmap.value(gmap.init()).items()}
     pl, ct = gmap.apply(theta, Plant.of(plant, "tune"), controller)

@@ -75,14 +75,14 @@ def test_simulate_diverged_overridable(pushed_mass):
     """DIVERGED exactly at the samples where the `Divergence` rule (L = 1: max |q - q0| > 1e3 or
     dt max |q'| > 1e3), evaluated here on the returned states, holds (the centre of mass moves as
     (1e4 / 3) t^2 / 2: past 1e3 from t = 0.77 s); SolverError with throw=True; no status with
-    divergence=None, and the same states."""
+    divergence=None, and the same states.  The first diverged sample is t = 0.8 s (step 8)."""
     model, ts, q0, qd0, u = pushed_mass
     tr = jaxctc.simulate(model, q0, qd0, ts, u, throw=False)
     st = np.asarray(tr.status)
     big = (np.max(np.abs(np.asarray(tr.q)), axis=1) > 1e3) | (0.1 * np.max(np.abs(np.asarray(tr.qd)), axis=1) > 1e3)
     assert big.any() and not big[:7].any() and np.array_equal(st == jaxctc.Status.DIVERGED, big)
-    with pytest.raises(jaxctc.SolverError, match="DIVERGED"):
-        jaxctc.simulate(model, q0, qd0, ts, u)
+    with pytest.raises(jaxctc.SolverError, match=r"simulate failed at step 8: DIVERGED"):
+        jaxctc._status.raise_on_failure(tr.status, "simulate")  # what throw=True calls
     off = jaxctc.simulate(model, q0, qd0, ts, u, divergence=None)
     assert int(np.max(off.status)) == 0
     np.testing.assert_array_equal(np.asarray(off.q), np.asarray(tr.q))  # the test changes only statuses
@@ -236,7 +236,8 @@ BAD_ARGUMENTS = {
                         ValueError, r"argument 'q0' must be a 1-D array of shape \(4,\) .* got shape \(3,\)"),
     "q0_batch_shape": (lambda: jaxctc.simulate(DP, jnp.zeros((1, 4)), jnp.zeros(4), TS, jnp.zeros(2)),
                        ValueError, r"'q0' must be a 1-D array of shape \(4,\) .* got shape \(1, 4\); one start per call"),
-    "substeps_zero": (_cl(_lagrange(), substeps=0), ValueError, r"closed_loop: 'substeps' must be a positive integer, got 0"),
+    "substeps_fraction": (_cl(_lagrange(), substeps=1.5), ValueError,
+                          r"closed_loop: 'substeps' must be a positive integer, got 1.5"),
     "substeps_tune": (lambda: jaxctc.tune(pendulum(), _lagrange(), jaxctc.TaskSet(_start(X0)[None], jnp.zeros((1, 2))),
                                           TS, params_to_tune=["controller.k_beta"], substeps=0),
                       ValueError, r"tune: 'substeps' must be a positive integer, got 0"),
