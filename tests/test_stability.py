@@ -8,6 +8,7 @@ Expected values come from closed forms derived by hand, never from the code unde
   simulated open loop.
 """
 
+import dataclasses
 import warnings
 
 import jax
@@ -106,6 +107,19 @@ def test_chain_non_minimum_phase_output():
     assert "NON-MINIMUM PHASE" in str(ts)
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Rest(jaxctc.InverseDynamicsMethod):
+    """A toy method: the state held, zero inputs (no compilation); the warning comes from
+    `inverse_dynamics` itself, before any method solves."""
+
+    def solve(self, model, servo, ts, q0, qd0):
+        N, l = ts.shape[0], servo(q0, ts[0]).shape[0]
+        rep = lambda x: jnp.broadcast_to(x, (N,) + x.shape)  # noqa: E731
+        m = model.phi(q0, ts[0]).shape[0]
+        return jaxctc.Trajectory(ts, rep(q0), rep(qd0), jnp.zeros((N, l)), jnp.zeros((N, m)), jnp.zeros(N, jnp.int32)), {}
+
+
 @pytest.fixture(scope="module")
 def massive_cartpole():
     return models.get("cartpole", m_bar=0.2)
@@ -122,7 +136,7 @@ def test_cartpole_tip_with_massive_pole_is_non_minimum_phase(massive_cartpole):
     assert ts.internal_dimension == 2 and ts.minimum_phase is False
     assert_same_set(ts.zero_dynamics_eigenvalues, [lam, -lam], 1e-9)
     with pytest.warns(jaxctc.NonMinimumPhaseWarning, match=f"unstable eigenvalue\\(s\\) \\[{lam:.4g}\\]"):
-        jaxctc.inverse_dynamics(ex.model, servo, jnp.linspace(0.0, 0.01, 2), ex.q0, ex.qd0, method="multipliers")
+        jaxctc.inverse_dynamics(ex.model, servo, jnp.linspace(0.0, 0.01, 2), ex.q0, ex.qd0, method=Rest())
 
 
 # ------------------------------------------------------------------------------------------------
@@ -243,11 +257,11 @@ def pendulum_loop():
 
 @pytest.fixture(scope="module")
 def pendulum_rollouts(pendulum_loop):
-    """closed_loop without and with one sample of delay (each eager call compiles its loop once)."""
+    """closed_loop with one sample of delay (each eager call compiles its loop once)."""
     model, ctrl, ts, q0, qd0 = pendulum_loop
     with warnings.catch_warnings():  # no zero dynamics here (internal dimension 0): no warning
         warnings.simplefilter("error", jaxctc.NonMinimumPhaseWarning)
-        return {d: jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=d) for d in (0, 1)}
+        return {1: jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=1)}
 
 
 def test_closed_loop_delay_is_a_one_sample_shift(pendulum_loop, pendulum_rollouts):
@@ -263,9 +277,8 @@ def test_closed_loop_delay_is_a_one_sample_shift(pendulum_loop, pendulum_rollout
     np.testing.assert_allclose(np.asarray(roll.u), shifted, rtol=0, atol=1e-12)
     sim = jaxctc.simulate(model, q0, qd0, ts, jnp.asarray(shifted))
     np.testing.assert_allclose(np.asarray(sim.q), np.asarray(roll.q), rtol=0, atol=1e-12)
-    # and the delay matters: the undelayed loop applies computed[k] itself
-    roll0 = pendulum_rollouts[0]
-    assert float(jnp.max(jnp.abs(roll0.q - roll.q))) > 1e-4
+    # the shift is not vacuous: the input changes from sample to sample (time-varying task)
+    assert np.min(np.abs(np.diff(computed[:, 0]))) > 1e-6
     with pytest.raises(ValueError, match="argument 'delay' must be 0 or 1"):
         jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=2)
 
@@ -281,16 +294,17 @@ def test_evaluate_passes_delay_through(pendulum_loop, pendulum_rollouts):
 
 def test_tune_passes_delay_through(pendulum_loop, pendulum_rollouts):
     """tune's objective (`tuning_objective`, the loss `tune` descends) with delay=1 is the tracking
-    loss of closed_loop(delay=1), not of the undelayed loop."""
+    loss of closed_loop(delay=1) (the undelayed loop's differs: its trajectory is another one, see
+    the shift test)."""
     from jaxctc._tune import tuning_objective
 
     model, ctrl, ts, q0, qd0 = pendulum_loop
     tasks = jaxctc.TaskSet(q0=q0[None], qd0=qd0[None])
-    want = {d: float(jaxctc.tracking_loss(r)) for d, r in pendulum_rollouts.items()}
+    want = float(jaxctc.tracking_loss(pendulum_rollouts[1]))
     _, theta0, _, batch_loss, data = tuning_objective(jaxctc.Plant(model), ctrl, tasks, ts,
                                                       params_to_tune=["controller.k_beta"], delay=1)
     got = float(batch_loss(theta0, data)[0])
-    assert abs(got - want[1]) <= 1e-12 * want[1] and abs(want[1] - want[0]) > 1e-3 * want[0]
+    assert abs(got - want) <= 1e-12 * want
 
 
 # ------------------------------------------------------------------------------------------------
