@@ -99,3 +99,34 @@ def markdown(w4: dict) -> list[str]:
         cells = [("-" if v is None else f"{v * 1e3:.1f} ms") for v in tt.values()]
         L.append(f"| {name} | " + " | ".join(cells) + " |")
     return L
+
+
+def main(argv=None):
+    """`python -m bench.w4 [--smoke]`: W4 alone (the full `python -m bench` runs it too); writes
+    bench/results/w4-<time>.json and prints the markdown table."""
+    import argparse
+    import json
+    import os
+
+    ap = argparse.ArgumentParser(prog="python -m bench.w4")
+    ap.add_argument("--smoke", action="store_true")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    try:
+        import casadi as ca
+    except ImportError:
+        ca = None
+    failures: list = []
+    out = run(args.smoke, ca, os.cpu_count() or 1, 1 if args.smoke else 3, failures)
+    folder = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, time.strftime("w4-%Y%m%d-%H%M%S.json"))
+    with open(path, "w") as f:
+        json.dump(dict(W4=out, failures=failures), f, indent=1)
+    print("\n".join(markdown(out)))
+    print(f"\nwritten {path}; failures: {failures or 'none'}")
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

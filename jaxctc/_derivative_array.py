@@ -333,8 +333,10 @@ class DerivativeArrayCTC(Controller):
         (3.31) with K_alpha = K_i1, K_beta = K_i0), and, when r_i < r = max r_i, the same equation
         differentiated up to order r (so the error obeys the same law and the extra derivatives
         of u that the other outputs need are determined: e.g. the trolley crane, r = (4, 2)).
-    and applies u = u^(0).  With an exact model the servo error obeys the linear law above (up to
-    the zero-order hold).  For r_i = 2 for all outputs it is `LagrangeCTC`.
+    and applies u = u^(0).  The input derivatives u^(1..r-2), which the held input does not have,
+    start at zero and are kept of minimum norm (zero-order-hold closure): u^(0) is then
+    determined also where an output's lower-order coupling is weak but nonzero.  With an exact
+    model the servo error obeys the linear law above (up to the zero-order hold).  For r_i = 2 for all outputs it is `LagrangeCTC`.
 
     Arguments:
         model, servo: the controller's model and the task.
@@ -415,8 +417,9 @@ class DerivativeArrayCTC(Controller):
 
         Returns:
             `ControlOutput(u, new_state, status)`: u = u^(0); status SUCCESS, NOT_CONVERGED,
-            NONFINITE, or SINGULAR when the array does not determine u^(0) (then u is the
-            minimum-norm choice with the free coefficients at their predicted values).
+            NONFINITE, or SINGULAR when the array does not determine u^(0) even with the
+            zero-order-hold closure (u^(1..r-2) of minimum norm, docs/theory.md section 4D); then
+            u is the minimum-norm choice.
         """
         q, qd, t = _prepare(q, qd, t)
         rdeg = tuple(self.relative_degree or state.relative_degree)
@@ -424,7 +427,17 @@ class DerivativeArrayCTC(Controller):
         F = _ctc_residual(lay, rdeg, self.mode)
         args = (self.model, self.servo, q, qd, t, self._gains(rdeg, q.dtype), jnp.asarray(self.alpha, q.dtype),
                 jnp.asarray(self.beta, q.dtype))
-        sol = _solve(F, args, lay.shift(state.y, t - state.t), _Opts(self.tol, self.max_iter, lay.u_cols, None))
+        # zero-order-hold closure: the held input has u^(1..r-2) = 0 over the sample, so the
+        # predictor's input derivatives are zeroed and the solve keeps them of minimum norm
+        # (lexicographic block); u^(0) is then determined also where an output's coupling at a
+        # lower order is weak but nonzero (the cart-pole tip near the vertical)
+        y0 = lay.shift(state.y, t - state.t)
+        a, b = lay.u_cols
+        k = y0.shape[0]
+        if b < k:
+            y0 = y0.at[b:].set(0.0)
+        opts = _Opts(self.tol, self.max_iter, (a, b), (b, k), lex=True) if b < k else _Opts(self.tol, self.max_iter, (a, b), None)
+        sol = _solve(F, args, y0, opts)
         u = lay.split(sol.z)[2][0]
         return ControlOutput(u, DerivativeArrayState(sol.z, t, rdeg), sol.status)
 

@@ -172,11 +172,13 @@ class Discretization(InverseDynamicsMethod):
         align: report each input at the time it acts.  Backward Euler lags a quantity that
             reaches sigma through r time derivatives by r/2 samples, so the forces (lam) are
             shifted by one sample and each input u_j by r_j / 2 samples, r_j its relative degree
-            (the lowest derivative of sigma in which u_j appears: 2 when it acts at acceleration
-            level, 4 for a tangential force).  BDF2 has no lag: nothing is shifted.
+            (the lowest derivative of sigma in which u_j appears, `input_relative_degree`: 2
+            when it acts at acceleration level, 4 for a force through a cable, 2k at the end of a
+            chain of k springs).  BDF2 has no lag: nothing is shifted.
         rtol: the accuracy monitor's tolerance: a step whose estimated input error (truncation +
             round-off noise, `input_error_estimate`) exceeds rtol times the input's peak over the
-            grid gets `Status.ACCURACY_LOST` (None: no monitor).
+            grid (a lower bound of it: max |u| - estimated error) gets `Status.ACCURACY_LOST`, as
+            does a step whose estimate is unavailable (next to a failed solve); None: no monitor.
 
     Needs a uniform grid.  The stats hold the Newton iterations, the scaled pivot ratio and the
     estimated input errors per step (`error_truncation`, `error_noise`, (N, l)).
@@ -213,9 +215,14 @@ class Discretization(InverseDynamicsMethod):
         if self.rtol is not None:
             # the estimates are meaningful only where every solve in their stencil succeeded
             solved = _stencil((status == Status.SUCCESS).astype(u.dtype)[:, None], (1.0,) * 5)[:, 0] == 5.0
-            peak = jnp.max(jnp.where(solved[:, None], jnp.abs(u), 0.0), axis=0)
-            lost = jnp.any((trunc + noise > self.rtol * peak[None, :]) & (peak[None, :] > 0), axis=1) & solved
-            status = jnp.where(lost, Status.ACCURACY_LOST, status).astype(jnp.int32)
+            # the peak of the exact input is at least |u| - (estimated error) at every sample: a
+            # lower bound, so a noise-dominated u cannot inflate the reference of rtol
+            peak = jnp.max(jnp.where(solved[:, None], jnp.maximum(jnp.abs(u) - trunc - noise, 0.0), 0.0), axis=0)
+            used = jnp.max(jnp.abs(u), axis=0) > 0
+            lost = jnp.any((trunc + noise > self.rtol * peak[None, :]) & used[None, :], axis=1) & solved
+            # a sample next to a failed solve has no estimate: its accuracy is unknown, never SUCCESS
+            unknown = ~solved & (status == Status.SUCCESS)
+            status = jnp.where(lost | unknown, Status.ACCURACY_LOST, status).astype(jnp.int32)
         return Trajectory(ts, q, qd, u, lam, status), stats
 
 
@@ -282,12 +289,40 @@ def _extrapolate_start(x: Array, s) -> Array:
     return jnp.where((d < 0) & (s >= 0), ext, x)
 
 
-def input_relative_degree(model: Model, servo: ServoConstraint, q0, qd0, t0) -> Array:
-    """(l,) relative degree of each input (the lowest derivative of sigma in which it appears);
-    traceable."""
-    from ._multipliers import coupling
+def input_relative_degree(model: Model, servo: ServoConstraint, q0, qd0, t0, *, max_order: int = 8):
+    """(l,) relative degree of each INPUT: the lowest derivative of sigma in which u_j appears
+    (in any output; docs/theory.md, section 4D).
 
-    return jnp.where(coupling(model, servo, q0, t0).column_coupled, 2, 4)  # TODO: by autodiff
+    Level 2 from the coupling matrix sigma_q N H (`coupling`: a column that is nonzero); the
+    inputs it leaves out are found by autodiff at concrete values (`_taylor._input_sensitivity`,
+    d sigma^(k) / du0 along the constrained motion under the static inputs, the test of
+    `relative_degree` taken per column, truncation orders 4, 6, ... up to `max_order`; an input
+    that reaches no output by then gets `max_order`).  Under jit (traced q0) only the level-2 test
+    is possible (the Taylor sensitivities would be compiled into every trace): inputs it leaves
+    out are taken as relative degree 4, the mechanical case (a force acting through a cable or a
+    spring).
+    """
+    from ._multipliers import coupling
+    from ._taylor import RELATIVE_DEGREE_RTOL, _concrete, _input_sensitivity, _prepare, _static_guess
+
+    col = coupling(model, servo, q0, t0).column_coupled
+    if not _concrete(q0, qd0, t0, model, servo):
+        return jnp.where(col, 2, 4)
+    col = np.asarray(col)
+    deg = np.where(col, 2, max_order)
+    if col.all():
+        return deg
+    q0, qd0, t0 = _prepare(q0, qd0, t0)
+    u0 = _static_guess(model, q0, qd0, t0)[1]
+    for K in range(4, max(4, int(max_order)) + 1, 2):
+        D, scale = (np.asarray(x) for x in _input_sensitivity(model, servo, q0, qd0, t0, u0, K=K, mode="jet"))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hit = np.any(np.abs(D) > RELATIVE_DEGREE_RTOL * np.where(scale > 0, scale, np.inf)[:, :, None], axis=1)
+        first = np.where(hit.any(axis=0), np.argmax(hit, axis=0), max_order)
+        deg = np.where(col, 2, first)
+        if hit.any(axis=0).all():
+            break
+    return deg
 
 
 def input_shifts(model: Model, servo: ServoConstraint, q0, qd0, t0) -> Array:

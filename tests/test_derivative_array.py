@@ -351,10 +351,13 @@ def test_ctc_trolley_closed_loop(trolley):
 
 def test_ctc_cartpole_tip_closed_loop(examples):
     """Cart-pole tip (m_bar = 0, r = 4 at the vertical start): the closed loop tracks the tip
-    (servo error <= 1e-4 m) with an input within 5 % of the derivative-array inverse dynamics.
-    Off the vertical the tip's first-appearance relative degree is 2 with a weak coupling
-    (~ sin^2 theta): the order-4 equation then leaves u^(0) not fully determined (status
-    SINGULAR), the free coefficients held at their predicted values."""
+    (servo error <= 1e-4 m) with an input within 5 % of the derivative-array inverse dynamics,
+    and SUCCESS at every sample.  Off the vertical the tip's first-appearance relative degree is
+    2 with a weak coupling (~ sin^2 theta), so the order-4 equation alone leaves u^(0) traded
+    against u^(1), u^(2) (the old controller reported SINGULAR at ~80 % of the samples); the
+    zero-order-hold closure (the held input has u^(1..2) = 0 over the sample) determines it.
+    (Not compared with an "exact" input: this task's exact inputs are not unique, the internal
+    pendulum mode has a frequency ~ sqrt(g / L) / |theta| that is unbounded at the vertical.)"""
     ex = examples["cartpole"]
     servo = ex.tasks["noncollocated"]
     ts = jnp.asarray(1e-3 * np.arange(301))
@@ -365,7 +368,7 @@ def test_ctc_cartpole_tip_closed_loop(examples):
     roll, u = jax.tree_util.tree_map(np.asarray, (roll, u))
     assert float(np.max(np.abs(roll.servo_error))) <= 1e-4
     assert float(np.max(np.abs(roll.u - u))) <= 0.05 * float(np.max(np.abs(u)))
-    assert set(np.unique(np.asarray(roll.status)).tolist()) <= {Status.SUCCESS, Status.SINGULAR}
+    assert np.all(np.asarray(roll.status) == Status.SUCCESS)
 
 
 # ------------------------------------------------------------------------------------------------
