@@ -92,6 +92,43 @@ def test_no_success_with_error_above_rtol(runs, scheme):
         assert np.all((st == 0) | (st == jaxctc.Status.ACCURACY_LOST))  # Newton itself never failed
 
 
+def test_no_success_with_error_above_rtol_on_a_wild_task():
+    """Two-spring chain (relative degree 6, `models_for_tests.mass_chain`: exact input by hand from
+    the chain equations) whose monomial task is used on [0, 5] s, beyond its move on [1, 4] s, where
+    the degree-13 polynomial grows like t^13 and some Newton solves fail: no sample claims SUCCESS
+    with an error above 1 % of the exact input's peak.  (Before the monitor's peak was a lower
+    bound and a step next to a failed solve lost its SUCCESS, samples with errors 1e6 x the peak
+    were SUCCESS at 4 ms.)  Also: the input's relative degree by autodiff is 6 (BE lags it 3
+    samples)."""
+    import sys, os
+
+    sys.path.insert(0, os.path.dirname(__file__))
+    from models_for_tests import mass_chain
+
+    from jaxctc._discretization import input_relative_degree, input_shifts
+
+    model, servo, exact = mass_chain()
+    e0 = exact(0.0)
+    q0, qd0 = jnp.asarray(e0["q"]), jnp.asarray(e0["qd"])
+    assert input_relative_degree(model, servo, q0, qd0, 0.0).tolist() == [6]
+    assert np.asarray(input_shifts(model, servo, q0, qd0, 0.0)).tolist() == [3]
+    f = jax.jit(lambda ts: jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method="discretization", throw=False))
+    for h in (16e-3, 4e-3):
+        ts = jnp.arange(int(round(5.0 / h)) + 1, dtype=float) * h
+        tr = f(ts)
+        ue = np.array([exact(float(t))["u"] for t in np.asarray(ts)])
+        err = np.max(_rel_error(np.asarray(tr.u), ue), axis=1)
+        assert not np.any((err > 0.01) & (np.asarray(tr.status) == jaxctc.Status.SUCCESS)), h
+
+
+def test_trolley_input_relative_degrees(trolley):
+    """Per input, by autodiff (hand derivation in test_derivative_array.test_relative_degree_trolley):
+    the trolley force reaches the load at order 4, the winch (tension) at order 2."""
+    from jaxctc._discretization import input_relative_degree
+
+    assert input_relative_degree(trolley.model, trolley.servo, trolley.q0, trolley.qd0, 0.0).tolist() == [4, 2]
+
+
 def test_monitor_off_and_success_band(runs):
     """Where the error is well below rtol (BDF2 at 2 ms away from the kinks) most samples succeed."""
     ts, u, ue, st = runs["bdf2", 2e-3]
