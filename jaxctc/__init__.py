@@ -77,6 +77,7 @@ from ._controller import ControlOutput as ControlOutput, Controller as Controlle
 # batches and tuning
 from ._tasks import TaskSet as TaskSet  # noqa: E402
 from ._evaluate import BatchResult as BatchResult, evaluate as evaluate, load as load  # noqa: E402
+from ._evaluate import DEFAULT_SETTLE_TOL as DEFAULT_SETTLE_TOL  # noqa: E402
 from ._results import ResultFileError as ResultFileError  # noqa: E402
 from ._losses import (  # noqa: E402
     constraint_drift_loss as constraint_drift_loss,
@@ -125,6 +126,7 @@ __all__ = [
     "SolverError",
     "StabilityChart",
     "Status",
+    "DEFAULT_SETTLE_TOL",
     "Divergence",
     "TaskSet",
     "TaskStructure",

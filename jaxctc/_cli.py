@@ -38,6 +38,11 @@ class _OneLineError(Exception):
     pass
 
 
+class UsageError(ValueError):
+    """A mistake in the arguments (unknown model or task, a controller the task cannot use, an
+    unwritable output folder, ...): one line on stderr and exit code 2, as argparse's errors."""
+
+
 class _Parser(argparse.ArgumentParser):
     """ArgumentParser whose usage errors are one line on stderr (no usage dump)."""
 
@@ -71,7 +76,29 @@ _nonneg_float = _number(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
 # shared pieces
 
 
-CONTROLLERS = ("lagrange", "discretization")
+CONTROLLERS = ("auto", "lagrange", "derivative_array", "discretization")
+
+#: fallbacks of the per-model defaults (`jaxctc.models.Example.cli_defaults`)
+FALLBACK_DEFAULTS = {"disturbance": 0.0, "noise": 0.0, "dt": 0.005}
+
+
+def _defaults_help(model_names=None) -> str:
+    """The per-model defaults of evaluate (an epilog for --help), read from the stored examples'
+    metadata without building any model."""
+    import importlib
+
+    import jaxctc.models
+
+    lines = ["per-model defaults (used where the option is not given; 'jaxctc models' lists the tasks):"]
+    for name in model_names or jaxctc.models.available():
+        mod = importlib.import_module(f"jaxctc.models.{name}")
+        d = dict(FALLBACK_DEFAULTS, **getattr(mod, "CLI_DEFAULTS", {}))
+        gains = "; ".join(f"{c}: " + ", ".join(f"{k}={v:g}" for k, v in g.items())
+                          for c, g in d.get("gains", {}).items())
+        lines.append(f"  {name}: --disturbance {d['disturbance']:g} --noise {d['noise']:g} --dt {d['dt']:g}"
+                     + (f" --horizon {d['horizon']:g}" if "horizon" in d else " --horizon t_final")
+                     + (f"; gains {gains}" if gains else ""))
+    return "\n".join(lines)
 
 
 def _writable_dir(path: str) -> str:
@@ -83,7 +110,7 @@ def _writable_dir(path: str) -> str:
             fh.write("")
         os.unlink(probe)
     except OSError as e:
-        raise OSError(f"output folder {path!r} is not writable: {e.strerror or e}") from None
+        raise UsageError(f"output folder {path!r} is not writable: {e.strerror or e}") from None
     return path
 
 
@@ -93,8 +120,9 @@ def _add_run_options(p: argparse.ArgumentParser, *, tasks: int, horizon: Optiona
     p.add_argument("--seed", type=int, default=0, help="seed of the task sampler (default 0)")
     p.add_argument("--out", default=out, help=f"output folder (default {out})")
     p.add_argument("--horizon", type=_positive_float, default=horizon,
-                   help="simulated time in s (default: " + ("the model's t_final" if horizon is None else f"{horizon}") + ")")
-    p.add_argument("--dt", type=_positive_float, default=dt, help=f"control sample time in s (default {dt})")
+                   help="simulated time in s (default: " + ("the model's, below" if horizon is None else f"{horizon}") + ")")
+    p.add_argument("--dt", type=_positive_float, default=dt,
+                   help="control sample time in s (default: " + ("the model's, below" if dt is None else f"{dt}") + ")")
     p.add_argument("--substeps", type=_positive_int, default=substeps,
                    help=f"plant RK4 steps per sample (default {substeps})")
     p.add_argument("--chunk-size", type=_positive_int, default=None, help="tasks per jitted call (default 64)")
@@ -102,17 +130,96 @@ def _add_run_options(p: argparse.ArgumentParser, *, tasks: int, horizon: Optiona
                    help="radius of the random targets around the default target (default 0.1)")
     p.add_argument("--param-spread", type=_nonneg_float, default=0.1,
                    help="plant masses/inertias scaled by U[1-s, 1+s] (default 0.1)")
-    p.add_argument("--disturbance", type=_nonneg_float, default=0.2,
-                   help="std of the random generalised disturbance force, held per sample (default 0.2)")
-    p.add_argument("--noise", type=_nonneg_float, default=0.0, help="std of measurement noise on q, qd (default 0)")
-    p.add_argument("--settle-tol", type=_positive_float, default=0.01,
-                   help="settling threshold on |servo error| (default 0.01, task units)")
+    p.add_argument("--disturbance", type=_nonneg_float, default=None,
+                   help="std of the random generalised disturbance force, held per sample (default: the model's, below)")
+    p.add_argument("--noise", type=_nonneg_float, default=None,
+                   help="std of measurement noise on q, qd (default: the model's, below)")
+    p.add_argument("--gain", action="append", type=_gain, default=[], metavar="NAME=VALUE",
+                   help="a controller gain, e.g. k_alpha=30 (repeatable; default: the model's, below, else the "
+                        "controller's own defaults)")
+    from ._evaluate import DEFAULT_SETTLE_TOL
+
+    p.add_argument("--settle-tol", type=_positive_float, default=DEFAULT_SETTLE_TOL,
+                   help=f"settling threshold on |servo error| (default {DEFAULT_SETTLE_TOL:g}, task units; "
+                        "jaxctc.DEFAULT_SETTLE_TOL)")
     p.add_argument("--keep", type=_nonneg_int, default=keep, help=f"tasks whose trajectories are stored (default {keep})")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT/checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace an OUT/result.npz written by another run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (several hosts)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="with --distributed: the coordinator's address (default: JAX_COORDINATOR_ADDRESS or cluster detection)")
+    p.add_argument("--num-processes", type=_positive_int, default=None, help="with --distributed: number of processes")
+    p.add_argument("--process-id", type=_nonneg_int, default=None, help="with --distributed: this process's index")
+
+
+class _Compiling:
+    """The "compiling ..." phase of a command: one line when it starts, one with the elapsed
+    time when the first compiled call returned (the progress bar, labelled "compiling" meanwhile,
+    shows the running time)."""
+
+    _t0: Optional[float] = None
+
+    @classmethod
+    def start(cls, what: str) -> None:
+        cls._t0 = time.perf_counter()
+        print(f"{what} ...", flush=True)
+
+    @classmethod
+    def stop(cls) -> None:
+        if cls._t0 is not None:
+            from tqdm.auto import tqdm
+
+            tqdm.write(f"  compiled and ran the first call in {time.perf_counter() - cls._t0:.1f} s", file=sys.stdout)
+        cls._t0 = None
+
+
+def _gain(text: str):
+    """NAME=VALUE -> (NAME, float)."""
+    name, eq, value = text.partition("=")
+    try:
+        if not eq or not name.isidentifier():
+            raise ValueError
+        return name, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE (e.g. k_alpha=30), got {text!r}") from None
+
+
+def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, say=print):
+    """The controller `name` ("auto" chooses from the task's stored structure) for the task."""
+    import dataclasses
+
+    from ._derivative_array import DerivativeArrayCTC
+    from ._discretization import DiscretizationCTC
+    from ._multipliers import LagrangeCTC
+    from ._status import Status
+
+    info = ex.task_info(task) if task in ex.structure else None
+    if name == "auto":
+        if info is None:
+            raise UsageError(f"--controller auto: model {ex.name!r} stores no structure of task {task!r}; "
+                             f"name a controller")
+        name = info["controller"]
+        say(f"controller: auto -> {name} ({ex.name}/{task}: {info['why']})")
+    if name == "lagrange" and info is not None and info["realisation"] != "orthogonal":
+        raise UsageError(f"--controller lagrange cannot run task {task!r} of model {ex.name!r} ({info['realisation']} "
+                         f"realisation, relative degrees {tuple(info['relative_degree'])}): TANGENTIAL: "
+                         f"{Status.TANGENTIAL.explanation}; or use --controller auto")
+    cls = {"lagrange": LagrangeCTC, "derivative_array": DerivativeArrayCTC, "discretization": DiscretizationCTC}[name]
+    fields = {f.name for f in dataclasses.fields(cls)}
+    kw = {k: v for k, v in dict(ex.cli_defaults.get("gains", {}).get(name, {})).items()}
+    kw.update(gains)
+    bad = [k for k in kw if k not in fields or k in ("model", "servo")]
+    if bad:
+        raise UsageError(f"--gain {', '.join(bad)}: not a gain of {cls.__name__}")
+    if name == "discretization":
+        kw["dt"] = dt
+    if name == "derivative_array" and info is not None:
+        kw["relative_degree"] = tuple(int(r) for r in info["relative_degree"])
+    if name == "derivative_array" and info is None:
+        return DerivativeArrayCTC.for_task(ex.model, servo, ex.q0, ex.qd0, 0.0, **kw)
+    return cls(ex.model, servo, **{k: (float(v) if not isinstance(v, (tuple, int)) else v) for k, v in kw.items()})
 
 
 def _run_batch(args, *, model_name: str, controller_name: str, task_form: Optional[str] = None) -> int:
@@ -123,17 +230,15 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     if not args.overwrite:  # before any work: a result of another run is in the way (a resumed run may replace its own)
         check_overwrite(result_path, checkpoint_run_id(ckdir) if args.resume else None, "--overwrite")
     if args.param_spread >= 1:
-        raise ValueError(f"--param-spread must be < 1, got {args.param_spread}")
+        raise UsageError(f"--param-spread must be < 1, got {args.param_spread}")
     import jax
 
     if args.distributed:
-        jax.distributed.initialize()
+        _distributed_init(args)
     import jax.numpy as jnp
 
     import jaxctc
     import jaxctc.models
-    from ._discretization import DiscretizationCTC
-    from ._multipliers import LagrangeCTC
     from ._evaluate import evaluate
     from ._simulate import Plant
     from ._tasks import TaskSet
@@ -142,31 +247,38 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     servo = ex.servo
     if task_form is not None:
         if task_form not in ex.tasks:
-            raise ValueError(f"model {model_name!r} has no task {task_form!r}; tasks: {list(ex.tasks)}")
+            raise UsageError(f"model {model_name!r} has no task {task_form!r}; tasks: {list(ex.tasks)}")
         servo = ex.tasks[task_form]
-    horizon = ex.t_final if args.horizon is None else args.horizon
-    n_steps = int(round(horizon / args.dt))
+    task = _task_name(ex, servo)
+    d = dict(FALLBACK_DEFAULTS, horizon=ex.t_final, **ex.cli_defaults)  # the model's defaults, then the options
+    dt, horizon = (d["dt"] if args.dt is None else args.dt), (d["horizon"] if args.horizon is None else args.horizon)
+    disturbance, noise = (d["disturbance"] if args.disturbance is None else args.disturbance,
+                          d["noise"] if args.noise is None else args.noise)
+    n_steps = int(round(horizon / dt))
     if n_steps < 2:
-        raise ValueError(f"--horizon {horizon} with --dt {args.dt} gives fewer than 2 samples")
-    _check_memory(n_steps + 1, min(args.tasks, args.chunk_size or 64), ex.dims, horizon, args.dt)
-    ts = jnp.arange(n_steps + 1, dtype=float) * args.dt  # (float: also under strict dtype promotion)
+        raise UsageError(f"--horizon {horizon} with --dt {dt} gives fewer than 2 samples")
+    _check_memory(n_steps + 1, min(args.tasks, args.chunk_size or 64), ex.dims, horizon, dt)
+    say = print if jax.process_index() == 0 else (lambda *a: None)
+    controller = _make_controller(controller_name, ex, servo, task, dict(args.gain), dt, say)
+    say(f"model {ex.name}/{task}: {args.tasks} tasks, horizon {horizon:g} s, dt {dt:g} s, disturbance {disturbance:g}, "
+        f"noise {noise:g}, settle_tol {args.settle_tol:g}")
+    ts = jnp.arange(n_steps + 1, dtype=float) * dt  # (float: also under strict dtype promotion)
     t0 = time.perf_counter()
     tasks = TaskSet.sample(ex, args.tasks, args.seed, servo=servo, target_radius=args.target_radius,
                            param_spread=args.param_spread)
-    if controller_name == "lagrange":
-        controller = LagrangeCTC(ex.model, servo)
-    elif controller_name == "discretization":
-        controller = DiscretizationCTC(ex.model, servo, dt=args.dt)
-    else:
-        raise ValueError(f"unknown controller {controller_name!r}; choose from {list(CONTROLLERS)}")
     keep = list(range(min(args.keep, args.tasks)))
-    result = evaluate(
-        Plant(ex.model), controller, tasks, ts, substeps=args.substeps, disturbance_std=args.disturbance,
-        noise_std=args.noise, chunk_size=args.chunk_size, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
-        checkpoint=ckdir, resume=args.resume,
-        metadata=dict(model=ex.name, task=_task_name(ex, servo), seed=args.seed, command=" ".join(sys.argv[1:]) or None,
-                      input_names=list(ex.model.name_of("u", ex.dims.l))),
-    )
+    if jax.process_index() == 0:
+        _Compiling.start(f"compiling the closed loop of {type(controller).__name__} on {ex.name} (first chunk)")
+    try:
+        result = evaluate(
+            Plant(ex.model), controller, tasks, ts, substeps=args.substeps, disturbance_std=disturbance,
+            noise_std=noise, chunk_size=args.chunk_size, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
+            checkpoint=ckdir, resume=args.resume,
+            metadata=dict(model=ex.name, task=task, seed=args.seed, command=" ".join(sys.argv[1:]) or None,
+                          input_names=list(ex.model.name_of("u", ex.dims.l))),
+            on_chunk=lambda i, n: _Compiling.stop())
+    finally:
+        _Compiling.stop()
     wall = time.perf_counter() - t0
     if jax.process_index() != 0:
         return 0
@@ -179,7 +291,28 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     if not args.no_plots:
         for p in _plots(result, out):
             print(f"plot:   {p}")
+    if not result.ok.any():
+        sys.stderr.write(f"jaxctc: error: every task failed ({len(result)} of {len(result)}); see the status counts "
+                         f"above\n")
+        return EXIT_ERROR
     return 0
+
+
+def _distributed_init(args) -> None:
+    """jax.distributed.initialize from --coordinator/--num-processes/--process-id (else JAX's
+    environment variables / cluster detection); on CPU with gloo collectives."""
+    import jax
+
+    if os.environ.get("JAXCTC_CPU_COLLECTIVES", "gloo") != "none":  # cross-process CPU arrays need collectives
+        jax.config.update("jax_cpu_collectives_implementation", os.environ.get("JAXCTC_CPU_COLLECTIVES", "gloo"))
+    kw = {}
+    if args.coordinator is not None:
+        kw["coordinator_address"] = args.coordinator
+    if args.num_processes is not None:
+        kw["num_processes"] = args.num_processes
+    if args.process_id is not None:
+        kw["process_id"] = args.process_id
+    jax.distributed.initialize(**kw)
 
 
 def _physical_memory() -> float:
@@ -252,7 +385,7 @@ def _plots(result, out: str) -> list[str]:
 
 
 def _demo_args(p):
-    _add_run_options(p, tasks=256, horizon=3.5, dt=0.005, substeps=2, out="jaxctc-out", keep=4)
+    _add_run_options(p, tasks=256, horizon=3.5, dt=0.005, substeps=2, out=os.path.join("jaxctc-out", "demo"), keep=4)
     p.set_defaults(overwrite=True)  # the demo replaces its own earlier output (evaluate refuses without --overwrite)
 
 
@@ -263,16 +396,20 @@ def _demo_run(args) -> int:
 
 def _evaluate_args(p):
     p.add_argument("--model", required=True, help="example model (see 'jaxctc models')")
-    p.add_argument("--controller", default="lagrange", choices=CONTROLLERS, help="controller (default lagrange)")
+    p.add_argument("--controller", default="auto", choices=CONTROLLERS,
+                   help="controller (default auto: lagrange (LagrangeCTC) when the task's realisation is "
+                        "orthogonal, derivative_array (DerivativeArrayCTC) otherwise; see 'jaxctc models')")
     p.add_argument("--task", default=None, help="task form of the model (default: its default task)")
-    _add_run_options(p, tasks=64, horizon=None, dt=0.005, substeps=1, out="jaxctc-out", keep=2)
+    _add_run_options(p, tasks=64, horizon=None, dt=None, substeps=1, out=os.path.join("jaxctc-out", "evaluate"), keep=2)
+    p.epilog = _defaults_help()
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
 
 
 def _evaluate_run(args) -> int:
     import jaxctc.models
 
     if args.model not in jaxctc.models.available():
-        raise ValueError(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
+        raise UsageError(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
     return _run_batch(args, model_name=args.model, controller_name=args.controller, task_form=args.task)
 
 
@@ -281,34 +418,50 @@ def _models_args(p):
 
 
 def _models_run(args) -> int:
-    import jaxctc.models
+    """The table of the shipped models and tasks from the metadata stored in each model's module
+    (DIMS, DEFAULT_TASK, STRUCTURE; `Example.structure`): no model is built, nothing compiled."""
+    import importlib
+    import inspect
 
-    head = f"{'model':<15}{'n':>3}{'m':>3}{'l':>3}{'DoF':>5}  {'actuation':<15}{'t_final':>8}  default task (other forms)"
+    import jaxctc.models
+    from .models._base import task_info
+
+    head = (f"{'model':<15}{'n':>3}{'m':>3}{'l':>3}{'DoF':>5}  {'actuation':<15}{'t_final':>8}  {'task':<15}"
+            f"{'realisation':<12}{'rel. degrees':<14}auto controller")
     print(head)
     print("-" * len(head))
     for name in jaxctc.models.available():
-        ex = jaxctc.models.get(name)
-        d = ex.dims
-        act = "underactuated" if d.underactuated else ("fully actuated" if d.dof == d.l else "overactuated")
-        default = _task_name(ex, ex.servo)
-        others = [k for k in ex.tasks if k != default]
-        print(f"{name:<15}{d.n:>3}{d.m:>3}{d.l:>3}{d.dof:>5}  {act:<15}{ex.t_final:>8.2f}  {default}"
-              + (f" ({', '.join(others)})" if others else ""))
+        mod = importlib.import_module(f"jaxctc.models.{name}")
+        (n, m, l), dof = mod.DIMS, mod.DIMS[0] - mod.DIMS[1]
+        t_final = inspect.signature(getattr(mod, name)).parameters["t_final"].default
+        act = "underactuated" if l < dof else ("fully actuated" if dof == l else "overactuated")
+        for j, (task, entry) in enumerate(mod.STRUCTURE.items()):
+            info = task_info(entry)
+            label = task + (" *" if task == mod.DEFAULT_TASK else "")
+            rd = ",".join(str(r) for r in info["relative_degree"])
+            left = f"{name:<15}{n:>3}{m:>3}{l:>3}{dof:>5}  {act:<15}{t_final:>8.2f}  " if j == 0 else " " * 56
+            print(f"{left}{label:<15}{info['realisation']:<12}{rd:<14}{info['controller']}")
+    print("* default task.  auto: LagrangeCTC for an orthogonal realisation, DerivativeArrayCTC for a "
+          "tangential or mixed one (a relative degree > 2; docs/theory.md, section 4D)")
     return 0
 
 
 def _tune_args(p):
     p.add_argument("--model", default="crane", help="example model (see 'jaxctc models'; default crane)")
-    p.add_argument("--controller", default="lagrange", choices=CONTROLLERS + ("baumgarte",),
+    p.add_argument("--controller", default="auto", choices=("auto", "lagrange", "discretization", "baumgarte"),
                    help="'lagrange' (K_alpha, K_beta), 'discretization' (K_P, K_D), or 'baumgarte' "
-                        "(plant alpha, beta; crane only, tuning problem 1)")
-    p.add_argument("--tasks", type=_positive_int, default=6, help="number of train tasks (same number held out)")
+                        "(plant alpha, beta; crane only, tuning problem 1); default auto: lagrange for an orthogonal "
+                        "default task, discretization otherwise")
+    p.add_argument("--tasks", type=_positive_int, default=6,
+                   help="number of train tasks (same number held out; default 6)")
     p.add_argument("--steps", type=_nonneg_int, default=30, help="optimiser steps (default 30)")
-    p.add_argument("--lr", type=_positive_float, default=0.1, help="adam learning rate (on log gains)")
+    p.add_argument("--lr", type=_positive_float, default=0.1, help="adam learning rate (on log gains; default 0.1)")
     p.add_argument("--t-final", type=_positive_float, default=1.5, help="rollout horizon in s (default 1.5)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the train/validation tasks (default 0)")
     p.add_argument("--checkpoint", action="store_true", help="jax.checkpoint the rollout scan body")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", default=os.path.join("jaxctc-out", "tune"),
+                   help="output folder (default jaxctc-out/tune)")
     p.add_argument("--overwrite", action="store_true", help="replace the files of an earlier tuning run in OUT")
 
 
@@ -330,15 +483,42 @@ def _tune_run(args) -> int:
     from . import plot
     from .models import baumgarte_problem, servo_problem
 
+    import jaxctc.models
+
+    if args.model not in jaxctc.models.available():
+        raise UsageError(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
+    if args.controller == "auto":
+        from .models._base import task_info
+
+        mod = __import__(f"jaxctc.models.{args.model}", fromlist=["STRUCTURE"])
+        info = task_info(mod.STRUCTURE[mod.DEFAULT_TASK])
+        args.controller = "lagrange" if info["controller"] == "lagrange" else "discretization"
+        print(f"controller: auto -> {args.controller} ({args.model}/{mod.DEFAULT_TASK}: {info['why']})")
     if args.controller == "baumgarte":
         if args.model != "crane":
-            raise ValueError("--controller baumgarte is defined for --model crane only")
+            raise UsageError("--controller baumgarte is defined for --model crane only")
         prob = baumgarte_problem(n_train=args.tasks, n_val=args.tasks, t_final=args.t_final, seed=args.seed)
     else:
         prob = servo_problem(args.model, args.controller, n_train=args.tasks, n_val=args.tasks,
                              t_final=args.t_final, seed=args.seed)
-    res = prob.run(steps=args.steps, optimizer=optax.adam(args.lr), checkpoint=bool(args.checkpoint),
-                   val_every=max(1, args.steps // 10))
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=args.steps, unit="step", desc="tune (compiling)", disable=args.no_progress, leave=False)
+    _Compiling.start("tune: compiling (validation forward pass, then the gradient step)")
+
+    def callback(k, loss, gains, masked):
+        if k == 0:
+            _Compiling.stop()
+            bar.set_description_str("tune", refresh=False)
+        bar.set_postfix(loss=f"{loss:.4g}", masked=masked, refresh=False)
+        bar.update(1)
+
+    try:
+        res = prob.run(steps=args.steps, optimizer=optax.adam(args.lr), checkpoint=bool(args.checkpoint),
+                       val_every=max(1, args.steps // 10), callback=callback)
+    finally:
+        _Compiling.stop()
+        bar.close()
     summary = dict(model=args.model, controller=args.controller, problem=prob.description,
                    params_to_tune=list(prob.params_to_tune), loss=repr(prob.loss), **res.to_dict())
     with open(os.path.join(out, "gains.json"), "w") as f:
@@ -346,9 +526,10 @@ def _tune_run(args) -> int:
     with open(os.path.join(out, "history.json"), "w") as f:
         json.dump(summary, f, indent=2)
     with open(os.path.join(out, "history.csv"), "w") as f:
-        f.write("step,train_loss,masked\n")
+        f.write("step,train_loss,masked,val_loss\n")  # val_loss: at the same gains, every val_every steps
+        val = dict(zip(res.val_steps.tolist(), res.val_history.tolist()))
         for k, (v, m) in enumerate(zip(res.loss_history, res.masked)):
-            f.write(f"{k},{v:.12e},{m}\n")
+            f.write(f"{k},{v:.12e},{m}," + (f"{val[k]:.12e}" if k in val else "") + "\n")
     plot.plot_tuning(res, title=prob.description).savefig(os.path.join(out, "loss.png"), dpi=100)
     print(f"jaxctc tune: {prob.description}")
     for k, v in res.gains.items():
@@ -356,7 +537,8 @@ def _tune_run(args) -> int:
     print(f"  train loss {res.loss_history[0] if res.loss_history.size else res.final_loss:.4g} -> {res.final_loss:.4g}"
           + (f", validation {res.val_initial:.4g} -> {res.val_final:.4g} (x{res.val_factor:.2f})"
              if res.val_history.size else "")
-          + f", masked tasks (max per step) {int(res.masked.max()) if res.masked.size else 0}, {res.wall_time:.1f} s")
+          + f", masked tasks (max per step) {int(res.masked.max()) if res.masked.size else 0}, {res.wall_time:.1f} s "
+          f"(of which compilation and first runs {res.compile_time:.1f} s)")
     print(f"  wrote {out}/gains.json, history.json, history.csv, loss.png")
     return 0
 
@@ -387,7 +569,7 @@ def _grid_axis(text: str):
 
 def _stability_args(p):
     p.add_argument("--model", default="crane", help="example model (see 'jaxctc models'; default crane)")
-    p.add_argument("--controller", default="lagrange", choices=CONTROLLERS, help="controller (default lagrange)")
+    p.add_argument("--controller", default="lagrange", choices=tuple(STABILITY_GAINS), help="controller (default lagrange)")
     p.add_argument("--task", default=None, help="task form of the model (default: its default task)")
     p.add_argument("--grid", nargs=2, type=_grid_axis, metavar="NAME=a:b:n",
                    default=[_grid_axis("k_alpha=1:80:40"), _grid_axis("k_beta=1:1600:40")],
@@ -396,7 +578,8 @@ def _stability_args(p):
     p.add_argument("--dt", type=_positive_float, default=0.01, help="control sample time in s (default 0.01)")
     p.add_argument("--delay", type=int, choices=(0, 1), default=0, help="computational delay in samples (default 0)")
     p.add_argument("--substeps", type=_positive_int, default=1, help="plant RK4 steps per sample (default 1)")
-    p.add_argument("--out", default="jaxctc-out", help="output folder (default jaxctc-out)")
+    p.add_argument("--out", default=os.path.join("jaxctc-out", "stability"),
+                   help="output folder (default jaxctc-out/stability)")
 
 
 def _make_stability_controller(cls, model, servo, **gains):
@@ -477,6 +660,34 @@ def _file_backend() -> None:
     matplotlib.use("Agg")
 
 
+def cache_dir() -> Optional[str]:
+    """The folder of JAX's persistent compilation cache the command line uses: $JAXCTC_CACHE_DIR,
+    else $XDG_CACHE_HOME/jaxctc/jax (~/.cache/jaxctc/jax); None when JAXCTC_NO_CACHE=1."""
+    if os.environ.get("JAXCTC_NO_CACHE", "") not in ("", "0"):
+        return None
+    if os.environ.get("JAXCTC_CACHE_DIR"):
+        return os.environ["JAXCTC_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxctc", "jax")
+
+
+def _enable_cache() -> Optional[str]:
+    """Turn on JAX's persistent compilation cache in `cache_dir()` (command line only: importing
+    jaxctc never does); a second run of the same command loads its executables from disk."""
+    path = cache_dir()
+    if path is None:
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None  # no cache rather than no run
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser with one subparser per entry of `SUBCOMMANDS`."""
     parser = _Parser(prog="jaxctc", description="Computed torque control in redundant coordinates: batch tools.")
@@ -500,6 +711,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return EXIT_USAGE
     prog = f"jaxctc {args.command}"
     _file_backend()
+    if args.command != "models":
+        _enable_cache()
     try:
         from ._status import SolverError
 
@@ -510,6 +723,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     try:
         return int(args._run(args) or 0)
+    except UsageError as e:  # a mistake in the arguments: as argparse's errors
+        sys.stderr.write(f"{prog}: error: {' '.join(str(e).split())} (see '{prog} --help')\n")
+        return EXIT_USAGE
     except ResultFileError as e:  # a bad or busy result/checkpoint file, or one in the way: one line, usage code
         sys.stderr.write(f"{prog}: error: {' '.join(str(e).split())}\n")
         return EXIT_USAGE

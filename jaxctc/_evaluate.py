@@ -62,8 +62,9 @@ __all__ = ["evaluate", "BatchResult", "load", "METRICS", "configure", "DEFAULT_S
 Array = jax.Array
 
 #: Default settling threshold on |servo error| (2-norm over the l servo-constraints, in the
-#: task's units, e.g. metres).
-DEFAULT_SETTLE_TOL = 1e-3
+#: task's units, e.g. metres): the one default of `evaluate`, the command line's --settle-tol
+#: and the plots' threshold lines.
+DEFAULT_SETTLE_TOL = 1e-2
 
 
 # ------------------------------------------------------------------------------------------------
@@ -99,18 +100,37 @@ def _u_peak(r, tol):
     return jnp.max(jnp.abs(r.u), axis=0)
 
 
-def _settling(r, tol):
-    """First time after which |servo error| stays below tol (inf if it never does)."""
+def _settling(r, tol, t_end=None):
+    """Settling time after the end of the reference motion t_end: the first sample time after
+    which |servo error| stays below tol, minus t_end, clipped at 0 (0: inside the band from t_end
+    on; inf: still outside at the last sample).  t_end None: the first sample time."""
     above = ~(_servo_norm(r) < tol)  # NaN counts as above
     N = above.shape[0]
     idx = jnp.arange(N)
     last_above = jnp.max(jnp.where(above, idx, -1))
     k = last_above + 1
-    return jnp.where(k < N, r.t[jnp.minimum(k, N - 1)], jnp.inf)
+    t_end = r.t[0] if t_end is None else t_end
+    return jnp.where(k < N, jnp.maximum(r.t[jnp.minimum(k, N - 1)] - t_end, 0.0), jnp.inf)
+
+
+_settling.motion_end = True  # called with the task's end of motion (`motion_end`)
+
+
+def motion_end(servo_params, t0):
+    """End time of a task's reference motion: the largest entry of servo_params["T"] (the
+    rest-to-rest tasks of `jaxctc.models`, which start at t = 0), else t0."""
+    if isinstance(servo_params, Mapping) and "T" in servo_params:
+        return jnp.max(jnp.asarray(servo_params["T"]))
+    return t0
 
 
 def _status(r, tol):
-    return jnp.max(r.status).astype(jnp.int32)
+    """The worst step status, except that a run whose first failing step is TANGENTIAL reports
+    TANGENTIAL: the controller cannot produce the input there (a structural cause, docs/theory.md
+    section 4A), and the NaN input that follows makes every later step NONFINITE."""
+    bad = r.status != 0
+    first = r.status[jnp.argmax(bad)]
+    return jnp.where(first == Status.TANGENTIAL, first, jnp.max(r.status)).astype(jnp.int32)
 
 
 def _first_failure(r, tol):
@@ -126,8 +146,10 @@ METRICS: dict[str, tuple[Callable, str]] = {
     "servo_final": (_final, "|sigma(q, t)| at the last sample"),
     "constraint_max": (_constraint_max, "max over time and constraints of |phi(q, t)| of the plant"),
     "u_peak": (_u_peak, "max over time of |u_i| per input, (l,)"),
-    "settling_time": (_settling, "first time after which |sigma| stays below settle_tol (inf: never)"),
-    "status": (_status, "worst step status (jaxctc.Status code, 0 = success)"),
+    "settling_time": (_settling, "time after the end of the reference motion (servo params 'T') until |sigma| "
+                                 "stays below settle_tol (0: already inside; inf: never)"),
+    "status": (_status, "worst step status (jaxctc.Status code, 0 = success); TANGENTIAL when the first failing "
+                        "step is TANGENTIAL"),
     "first_failure": (_first_failure, "index of the first failing step (-1: none)"),
 }
 _ALWAYS = ("status", "first_failure")
@@ -173,7 +195,9 @@ def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, dis
         roll = closed_loop(pl, ct, q0, qd0, ts, substeps=substeps, disturbance=disturbance,
                            disturbance_std=d_std, noise_std=n_std, key=key, unroll=unroll,
                            divergence=divergence, delay=delay, throw=False)  # per-task status: a failing task must not stop the batch
-        return {name: fn(roll, settle_tol) for name, fn in metrics}, roll
+        t_end = motion_end(ct.servo.params, ts[0])
+        return {name: (fn(roll, settle_tol, t_end) if getattr(fn, "motion_end", False) else fn(roll, settle_tol))
+                for name, fn in metrics}, roll
 
     out, rolls = jax.vmap(one)(q0, qd0, sp, pp, keys)
     if sharding is not None:
@@ -392,7 +416,8 @@ def evaluate(
 
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=B, unit="task", desc="evaluate", disable=not progress or not is_main, leave=False)
+    # labelled "compiling" (with tqdm's elapsed time) until the first computed chunk returns
+    bar = tqdm(total=B, unit="task", desc="evaluate (compiling)", disable=not progress or not is_main, leave=False)
     bar.update(sum(min(chunk, B - i * chunk) for i in done))
     try:
         for i in range(n_chunks):
@@ -416,6 +441,7 @@ def evaluate(
             done[i] = res
             if ckpt is not None:
                 save_chunk(ckpt, i, res)
+            bar.set_description_str("evaluate", refresh=False)
             bar.update(hi - lo)
             if on_chunk is not None:
                 on_chunk(i, n_chunks)

@@ -284,7 +284,9 @@ class TuneResult:
         masked: (steps,) number of masked train tasks (non-converged / non-finite) per step.
         val_masked: number of masked validation tasks at each validation step.
         wall_time: seconds spent in `tune` (compilation included).
-        compile_time: seconds of the first step (trace + compile + run).
+        compile_time: seconds of the first call of each compiled function: the initial
+            validation (forward pass; trace + compile + one run) and the first gradient step
+            (trace + compile + one step).
         theta: final unconstrained parameters; plant, controller: with the tuned gains set.
     """
 
@@ -438,16 +440,17 @@ def tune(
             v, nm = forward(theta, val_data)
             val_steps.append(k), val_hist.append(float(v)), val_masked.append(int(nm))
 
-    validate(0, theta)
+    t0 = time.perf_counter()
+    validate(0, theta)  # the first call of the forward pass: trace + compile (+ one run)
+    compile_time = time.perf_counter() - t0
     losses, masked = [], []
-    compile_time = 0.0
     for k in range(steps):
         t0 = time.perf_counter()
         theta, opt_state, mean, nm = step(theta, opt_state, data)
         _check_step(k, float(mean), int(nm), len(data[0]), theta, gmap)
         losses.append(float(mean)), masked.append(int(nm))
-        if k == 0:
-            compile_time = time.perf_counter() - t0
+        if k == 0:  # the first gradient step: trace + compile (+ one run)
+            compile_time += time.perf_counter() - t0
         if callback is not None:
             callback(k, float(mean), {n: np.asarray(v) for n, v in gmap.value(theta).items()}, int(nm))
         if val_every and (k + 1) % val_every == 0 and k + 1 < steps:

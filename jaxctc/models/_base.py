@@ -11,7 +11,10 @@ import jax.numpy as jnp
 from .._model import Model, ServoConstraint
 from ..natural import Mechanism
 
-__all__ = ["Example", "smoothstep9", "rest_to_rest"]
+__all__ = ["Example", "smoothstep9", "rest_to_rest", "CLI_DEFAULT_KEYS"]
+
+#: keys of `Example.cli_defaults` (each optional; the command line has a fallback for each)
+CLI_DEFAULT_KEYS = ("disturbance", "noise", "horizon", "dt", "settle_tol", "gains")
 
 Array = jax.Array
 
@@ -32,6 +35,15 @@ class Example:
             ``mechanism.drawing()``).
         description: one paragraph: what it is, its inputs and task.
         extras: model-specific extras (e.g. selector matrices, closed-form exact inputs).
+        structure: {task name: {"relative_degree": (r_1, ..., r_l), "realisation": "orthogonal" |
+            "tangential" | "mixed"}}, the `jaxctc.task_structure` of each task at (q0, qd0, 0)
+            stored as static metadata (no compilation to read it; tests/test_cli.py checks it
+            against `jaxctc.task_structure`).  `jaxctc models` prints it and
+            ``jaxctc evaluate --controller auto`` chooses from it (docs/theory.md, section 4D).
+        cli_defaults: the command line's defaults for this model (`CLI_DEFAULT_KEYS`):
+            "disturbance" and "noise" (std, generalised force / measurement), "horizon" and "dt"
+            (s), "settle_tol" (task units) and "gains" ({controller: {gain name: value}}),
+            chosen so that ``jaxctc evaluate --model NAME`` with defaults succeeds.
     """
 
     name: str
@@ -44,15 +56,49 @@ class Example:
     mechanism: Optional[Mechanism] = None
     description: str = ""
     extras: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    structure: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+    cli_defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def replace(self, **changes) -> "Example":
         """A copy with some fields replaced."""
         return dataclasses.replace(self, **changes)
 
+    def task_info(self, task: Optional[str] = None) -> Mapping[str, Any]:
+        """The stored `structure` entry of task `task` (default: the default task), plus
+        "controller": the one ``--controller auto`` picks ("lagrange" for an orthogonal
+        realisation, "derivative_array" otherwise) and "why" (one line)."""
+        name = self.default_task if task is None else task
+        if name not in self.structure:
+            raise ValueError(f"Example {self.name!r}: no stored structure for task {name!r}; tasks: {list(self.tasks)}")
+        return task_info(self.structure[name])
+
+    @property
+    def default_task(self) -> str:
+        """Name of the default task (the entry of `tasks` that is `servo`)."""
+        for k, v in self.tasks.items():
+            if v is self.servo:
+                return k
+        return "custom"
+
     @property
     def dims(self):
         """`jaxctc.Dims` (n, m, l) of the model at q0."""
         return self.model.dims(self.q0)
+
+
+def task_info(entry: Mapping[str, Any]) -> dict:
+    """A `Example.structure` entry plus "controller", the one ``--controller auto`` picks
+    ("lagrange" for an orthogonal realisation, "derivative_array" otherwise), and "why" (one line)."""
+    info = dict(entry)
+    rd = tuple(info["relative_degree"])
+    if info["realisation"] == "orthogonal":
+        info["controller"] = "lagrange"
+        info["why"] = f"orthogonal realisation, relative degrees {rd}: acceleration-level CTC applies"
+    else:
+        info["controller"] = "derivative_array"
+        info["why"] = (f"{info['realisation']} realisation, relative degrees {rd}: sigma_q N H is singular, "
+                       "LagrangeCTC cannot produce the input")
+    return info
 
 
 def smoothstep9(tau: Array) -> Array:

@@ -21,6 +21,17 @@ def sigma_tip(q, t, ref):
     return q[2:3] - rest_to_rest(t, ref["start"], ref["target"], ref["T"])
 
 
+#: (n, m, l) and the default task, stored for `jaxctc models` (checked by tests/test_cli.py)
+DIMS, DEFAULT_TASK = (4, 2, 1), "collocated"
+
+#: `Example.structure`: task_structure of each task at (q0, qd0, 0) (checked by tests/test_cli.py)
+STRUCTURE = {"collocated": {"relative_degree": (2,), "realisation": "orthogonal"},
+             "noncollocated": {"relative_degree": (4,), "realisation": "tangential"}}
+
+#: `Example.cli_defaults` (the `jaxctc evaluate --model cartpole` defaults)
+CLI_DEFAULTS = {"disturbance": 0.2, "noise": 0.0, "dt": 0.005}
+
+
 def cartpole(
     m_cart: float = 1.0,
     m_bar: float = 0.0,
@@ -89,4 +100,6 @@ def cartpole(
             "Cart on a rail (slider z = 0) with a pendulum bar to a tip point mass; one horizontal "
             "force on the cart; n = 4, m = 2, l = 1.  Default task: cart position (collocated)."
         ),
+        structure=STRUCTURE,
+        cli_defaults=CLI_DEFAULTS,
     )

@@ -69,6 +69,16 @@ def configuration(r, L34, x2=None):
     )
 
 
+#: (n, m, l) and the default task, stored for `jaxctc models` (checked by tests/test_cli.py)
+DIMS, DEFAULT_TASK = (6, 1, 4), "general"
+
+#: `Example.structure`: task_structure of each task at (q0, qd0, 0) (checked by tests/test_cli.py)
+STRUCTURE = {k: {"relative_degree": (2, 2, 2, 2), "realisation": "orthogonal"} for k in ("general", "output", "coordinates")}
+
+#: `Example.cli_defaults` (the `jaxctc evaluate --model crane` defaults)
+CLI_DEFAULTS = {"disturbance": 0.2, "noise": 0.0, "dt": 0.005}
+
+
 def crane(
     m_connector: float = 1.0,
     m_payload: float = 4.0,
@@ -165,4 +175,6 @@ def crane(
             "connector height and payload tilt."
         ),
         extras={"Sc": Sc, "Su": Su, "configuration": configuration, "reference": reference},
+        structure=STRUCTURE,
+        cli_defaults=CLI_DEFAULTS,
     )

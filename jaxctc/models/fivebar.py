@@ -25,6 +25,16 @@ def inverse_kinematics(E, base_A, base_B, crank, distal):
     return jnp.concatenate([C, D, E])
 
 
+#: (n, m, l) and the default task, stored for `jaxctc models` (checked by tests/test_cli.py)
+DIMS, DEFAULT_TASK = (6, 4, 2), "coupler"
+
+#: `Example.structure`: task_structure of each task at (q0, qd0, 0) (checked by tests/test_cli.py)
+STRUCTURE = {"coupler": {"relative_degree": (2, 2), "realisation": "orthogonal"}}
+
+#: `Example.cli_defaults` (the `jaxctc evaluate --model fivebar` defaults)
+CLI_DEFAULTS = {"disturbance": 0.2, "noise": 0.0, "dt": 0.005}
+
+
 def fivebar(
     base: float = 0.2,
     crank: float = 0.25,
@@ -92,4 +102,6 @@ def fivebar(
             "l = 2 (fully actuated).  Task: coupler point E."
         ),
         extras={"inverse_kinematics": inverse_kinematics},
+        structure=STRUCTURE,
+        cli_defaults=CLI_DEFAULTS,
     )

@@ -24,6 +24,16 @@ def inverse_kinematics(tip, L1, L2, base=(0.0, 0.0)):
     return jnp.concatenate([elbow, tip])
 
 
+#: (n, m, l) and the default task, stored for `jaxctc models` (checked by tests/test_cli.py)
+DIMS, DEFAULT_TASK = (4, 2, 2), "tip"
+
+#: `Example.structure`: task_structure of each task at (q0, qd0, 0) (checked by tests/test_cli.py)
+STRUCTURE = {"tip": {"relative_degree": (2, 2), "realisation": "orthogonal"}}
+
+#: `Example.cli_defaults` (the `jaxctc evaluate --model planar_arm` defaults)
+CLI_DEFAULTS = {"disturbance": 0.2, "noise": 0.0, "dt": 0.005}
+
+
 def planar_arm(
     m1: float = 2.0,
     m2: float = 1.0,
@@ -85,4 +95,6 @@ def planar_arm(
             "n = 4, m = 2, l = 2 (fully actuated).  Task: tip position."
         ),
         extras={"inverse_kinematics": inverse_kinematics},
+        structure=STRUCTURE,
+        cli_defaults=CLI_DEFAULTS,
     )

@@ -84,6 +84,16 @@ def exact_inputs(t, params, ref) -> jax.Array:
     return exact_solution(t, params, ref).u
 
 
+#: (n, m, l) and the default task, stored for `jaxctc models` (checked by tests/test_cli.py)
+DIMS, DEFAULT_TASK = (4, 1, 2), "load"
+
+#: `Example.structure`: task_structure of each task at (q0, qd0, 0) (checked by tests/test_cli.py)
+STRUCTURE = {"load": {"relative_degree": (4, 2), "realisation": "mixed"}}
+
+#: `Example.cli_defaults` (the `jaxctc evaluate --model trolley_crane` defaults)
+CLI_DEFAULTS = {"disturbance": 0.2, "noise": 0.0, "dt": 0.005}
+
+
 def trolley_crane(
     m_trolley: float = 5.0,
     m_load: float = 2.0,
@@ -143,4 +153,6 @@ def trolley_crane(
             "(relative degree 4, singular coupling: tangential)."
         ),
         extras={"exact_solution": exact_solution, "exact_inputs": exact_inputs},
+        structure=STRUCTURE,
+        cli_defaults=CLI_DEFAULTS,
     )
