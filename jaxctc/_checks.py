@@ -119,9 +119,9 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
     for name, x in zip(names, (q0, qd0)):
         x = jnp.asarray(x, dtype=q0.dtype)
         if x.ndim != 1 or (n >= 0 and x.shape[0] != n):
-            size = f"({n},) (n = {n} coordinates of the model)" if n >= 0 else "(n,) (one entry per coordinate)"
+            size = f"({n},) (n = {n} coordinates of the model)" if n >= 0 else "(n,) (a 1-D array, one entry per coordinate)"
             hint = "; one start per call (a batch of starts goes into jaxctc.evaluate as a TaskSet)" if x.ndim == 2 else ""
-            raise ValueError(f"{where}: argument '{name}' must be a 1-D array of shape {size}, got shape {x.shape}{hint}")
+            raise ValueError(f"{where}: argument '{name}' must have shape {size}, got shape {x.shape}{hint}")
         if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
             bad = np.flatnonzero(~np.isfinite(np.asarray(x))).tolist()
             raise ValueError(f"{where}: argument '{name}' has non-finite entries at indices {bad}")

@@ -233,9 +233,9 @@ def _fd(model, q, qd, u):
 
 BAD_ARGUMENTS = {
     "q0_wrong_length": (lambda: jaxctc.simulate(DP, jnp.zeros(3), jnp.zeros(4), TS, jnp.zeros(2)),
-                        ValueError, r"argument 'q0' must be a 1-D array of shape \(4,\) .* got shape \(3,\)"),
+                        ValueError, r"argument 'q0' must have shape \(4,\) .* got shape \(3,\)"),
     "q0_batch_shape": (lambda: jaxctc.simulate(DP, jnp.zeros((1, 4)), jnp.zeros(4), TS, jnp.zeros(2)),
-                       ValueError, r"'q0' must be a 1-D array of shape \(4,\) .* got shape \(1, 4\); one start per call"),
+                       ValueError, r"'q0' must have shape \(4,\) .* got shape \(1, 4\); one start per call"),
     "substeps_fraction": (_cl(_lagrange(), substeps=1.5), ValueError,
                           r"closed_loop: 'substeps' must be a positive integer, got 1.5"),
     "substeps_tune": (lambda: jaxctc.tune(pendulum(), _lagrange(), jaxctc.TaskSet(_start(X0)[None], jnp.zeros((1, 2))),
@@ -271,7 +271,7 @@ BAD_ARGUMENTS = {
     "constraints_redundant": (_fd(_redundant(), _start(X0), jnp.zeros(2), jnp.zeros(1)), ValueError,
                               r"phi_q \(2 x 2\) has rank 1 < m = 2 at q: redundant"),
     "forward_q_shape": (_fd(DP, jnp.zeros(3), jnp.zeros(4), jnp.zeros(2)), ValueError,
-                        r"forward_dynamics: argument 'q' must be a 1-D array of shape \(4,\) .* got shape \(3,\)"),
+                        r"forward_dynamics: argument 'q' must have shape \(4,\) .* got shape \(3,\)"),
     "forward_f_ext_shape": (lambda: jaxctc.forward_dynamics(pendulum(), _start(X0), jnp.zeros(2), 0.0, jnp.zeros(1),
                                                             f_ext=jnp.zeros(3)),
                             ValueError, r"'f_ext' must have shape \(2,\) .* got \(3,\)"),
