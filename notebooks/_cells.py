@@ -282,7 +282,11 @@ gives nearly the same input at this step; its accuracy monitor says how far to t
 A caveat that the status makes visible: the tip's relative degree is 4 only with the rod vertical; tilted, the
 force reaches the tip at acceleration level through a weak coupling ($\propto \sin^2\theta$). At such samples the
 array's null-space test cannot certify that $u$ is determined and reports `SINGULAR` rather than `SUCCESS`
-(an open limitation of the current test, not a wrong input reported as good).
+(an open limitation of the current test, not a wrong input reported as good). The task is delicate for a deeper
+reason too: off the vertical its internal pendulum mode oscillates at about $\sqrt{g/L}/|\theta|$, without bound as
+$\theta \to 0$, so its exact inputs are not unique (docs/theory.md, section 4D). The feedback controller below
+(`DerivativeArrayCTC`) holds its input over each sample and sets the input's derivatives accordingly (minimum norm),
+which determines $u$ at every sample: SUCCESS throughout.
 '''),
 ("code", r'''
 trs = {}
