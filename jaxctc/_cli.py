@@ -367,7 +367,8 @@ def _plots(result, out: str) -> list[str]:
             r = result.trajectory(int(task))
             axes[0].semilogy(r.t, np.maximum(np.linalg.norm(r.servo_error, axis=-1), 1e-16), label=f"task {task}")
             axes[1].plot(r.t, r.u[:, 0], color=f"C{j % 10}")
-        axes[0].axhline(result.meta["settle_tol"], color="k", ls=":", lw=0.8)
+        axes[0].axhline(result.meta["settle_tol"], color="k", ls=":", lw=0.8,
+                        label=f"settling threshold {result.meta['settle_tol']:g}")
         axes[0].set_ylabel("|servo error|")
         axes[0].legend(fontsize=7)
         names = result.meta.get("input_names") or ["u0"]
