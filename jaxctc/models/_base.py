@@ -14,7 +14,7 @@ from ..natural import Mechanism
 __all__ = ["Example", "smoothstep9", "rest_to_rest", "CLI_DEFAULT_KEYS"]
 
 #: keys of `Example.cli_defaults` (each optional; the command line has a fallback for each)
-CLI_DEFAULT_KEYS = ("disturbance", "noise", "horizon", "dt", "settle_tol", "gains")
+CLI_DEFAULT_KEYS = ("disturbance", "noise", "horizon", "dt", "gains")
 
 Array = jax.Array
 
@@ -42,8 +42,10 @@ class Example:
             ``jaxctc evaluate --controller auto`` chooses from it (docs/theory.md, section 4D).
         cli_defaults: the command line's defaults for this model (`CLI_DEFAULT_KEYS`):
             "disturbance" and "noise" (std, generalised force / measurement), "horizon" and "dt"
-            (s), "settle_tol" (task units) and "gains" ({controller: {gain name: value}}),
-            chosen so that ``jaxctc evaluate --model NAME`` with defaults succeeds.
+            (s; horizon default: t_final) and "gains" ({controller: {gain name: value}}, controller
+            "lagrange", "derivative_array" or "discretization"), chosen so that
+            ``jaxctc evaluate --model NAME`` with defaults succeeds.  The settling threshold is
+            not per model: `jaxctc.DEFAULT_SETTLE_TOL`.
     """
 
     name: str

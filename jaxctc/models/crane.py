@@ -76,6 +76,8 @@ DIMS, DEFAULT_TASK = (6, 1, 4), "general"
 STRUCTURE = {k: {"relative_degree": (2, 2, 2, 2), "realisation": "orthogonal"} for k in ("general", "output", "coordinates")}
 
 #: `Example.cli_defaults` (the `jaxctc evaluate --model crane` defaults)
+#: disturbance 0.2 N: small against the payload's weight and the cable forces (about 50 N); 16 of 16
+#: tasks SUCCESS, max |sigma| 1.5-18 mm (`jaxctc evaluate --tasks 16`)
 CLI_DEFAULTS = {"disturbance": 0.2, "noise": 0.0, "dt": 0.005}
 
 

@@ -32,6 +32,7 @@ DIMS, DEFAULT_TASK = (6, 4, 2), "coupler"
 STRUCTURE = {"coupler": {"relative_degree": (2, 2), "realisation": "orthogonal"}}
 
 #: `Example.cli_defaults` (the `jaxctc evaluate --model fivebar` defaults)
+#: disturbance 0.2 (N m): 16 of 16 tasks SUCCESS, max |sigma| 1-8 mm (`jaxctc evaluate --tasks 16`)
 CLI_DEFAULTS = {"disturbance": 0.2, "noise": 0.0, "dt": 0.005}
 
 
