@@ -685,7 +685,7 @@ def _enable_cache() -> Optional[str]:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # the small compiles add up
     return path
 
 
