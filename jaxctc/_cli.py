@@ -468,6 +468,10 @@ def _tune_args(p):
 
 def _tune_run(args) -> int:
     """Gradient tuning (`jaxctc.tune`) of a shipped problem: gains.json, history.json, history.csv, loss.png."""
+    import jaxctc.models
+
+    if args.model not in jaxctc.models.available():
+        raise UsageError(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
     out = _writable_dir(args.out)  # checked (created, probe file written and removed) before any work
     if not args.overwrite:
         from ._results import ResultFileError
@@ -484,10 +488,6 @@ def _tune_run(args) -> int:
     from . import plot
     from .models import baumgarte_problem, servo_problem
 
-    import jaxctc.models
-
-    if args.model not in jaxctc.models.available():
-        raise UsageError(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
     if args.controller == "auto":
         from .models._base import task_info
 
