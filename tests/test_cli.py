@@ -125,7 +125,7 @@ def test_stored_structure_is_task_structure(name):
     model module) equals what jaxctc.task_structure derives at (q0, qd0, 0) and the built example."""
     mod = importlib.import_module(f"jaxctc.models.{name}")
     ex = jaxctc.models.get(name)
-    assert tuple(ex.dims) == mod.DIMS and ex.default_task == mod.DEFAULT_TASK
+    assert (ex.dims.n, ex.dims.m, ex.dims.l) == mod.DIMS and ex.default_task == mod.DEFAULT_TASK
     assert list(ex.structure) == list(ex.tasks)
     for task, servo in ex.tasks.items():
         st = jaxctc.task_structure(ex.model, servo, ex.q0, ex.qd0, 0.0)
