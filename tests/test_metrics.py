@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import jaxctc
+import jaxctc.models
 from jaxctc._evaluate import DEFAULT_SETTLE_TOL, METRICS, motion_end
 from jaxctc._simulate import Rollout
 
@@ -106,3 +107,16 @@ def test_status_metric_keeps_the_structural_cause():
     assert metric("status", rollout(z, status=worst)) == S.DIVERGED
     assert metric("first_failure", rollout(z, status=worst)) == 2
     assert metric("status", rollout(z)) == S.SUCCESS and metric("first_failure", rollout(z)) == -1
+
+
+def test_evaluate_reports_tangential_as_tangential():
+    """LagrangeCTC on the cart-pole's tip task (relative degree 4: sigma_q N H = 0, docs/theory.md
+    section 4A): the batch status is TANGENTIAL at step 0 for every task, not the NONFINITE that the
+    NaN input causes afterwards."""
+    ex = jaxctc.models.get("cartpole")
+    servo = ex.tasks["noncollocated"]
+    tasks = jaxctc.TaskSet(q0=jnp.stack([ex.q0, ex.q0]), qd0=jnp.stack([ex.qd0, ex.qd0]))
+    res = jaxctc.evaluate(jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, servo), tasks,
+                          jnp.arange(4, dtype=jnp.float64) * 0.01, metrics=["servo_max"], progress=False)
+    assert res["status"].tolist() == [jaxctc.Status.TANGENTIAL] * 2
+    assert res["first_failure"].tolist() == [0, 0]
