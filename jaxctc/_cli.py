@@ -388,6 +388,8 @@ def _plots(result, out: str) -> list[str]:
 def _demo_args(p):
     _add_run_options(p, tasks=256, horizon=3.5, dt=0.005, substeps=2, out=os.path.join("jaxctc-out", "demo"), keep=4)
     p.set_defaults(overwrite=True)  # the demo replaces its own earlier output (evaluate refuses without --overwrite)
+    p.epilog = _defaults_help(["crane"])
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
 
 
 def _demo_run(args) -> int:
