@@ -1,7 +1,7 @@
 """The `jaxctc` command line: batch evaluation of example tasks, result files and plots.
 
     jaxctc demo [--out DIR] [--tasks N]          crane tasks under LagrangeCTC, summary, plots
-    jaxctc evaluate --model NAME --controller NAME --tasks N --seed S --out DIR [...]
+    jaxctc evaluate --model NAME [--controller auto] --tasks N --seed S --out DIR [...]
     jaxctc models                                 the example models, their sizes and tasks
     jaxctc tune --model NAME --controller NAME --tasks N --steps K --out DIR   gradient gain tuning
 
@@ -12,12 +12,20 @@ those two functions and add a line to the table.
 Plots are written to files: unless MPLBACKEND is set, `main` selects matplotlib's
 non-interactive Agg backend before anything imports pyplot.
 
-Errors in the arguments or the run (unknown model, bad counts, an unwritable folder, a failed
-solve) print one line "jaxctc <cmd>: error: ..." on stderr and exit with a nonzero code.
+Errors print one line "jaxctc <cmd>: error: ..." on stderr.  Exit codes: 0 success; 1 a failed
+run (a solver error) or a batch in which every task failed; 2 every usage error (`UsageError`:
+unknown model or task, bad values, a controller the task cannot use, an unwritable or occupied
+output folder; argparse's own errors too).
+
+`--controller auto` chooses from the task structure stored with each example
+(`Example.structure`, `Example.task_info`): LagrangeCTC for an orthogonal realisation,
+DerivativeArrayCTC otherwise.  Model-dependent defaults come from `Example.cli_defaults`.  The
+command line (never `import jaxctc`) turns on JAX's persistent compilation cache in `cache_dir()`.
 
 Several hosts: run the same `jaxctc evaluate ... --distributed` on every host (with
-JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID set, or under SLURM); the task
-axis is sharded over the devices of all hosts and process 0 writes the files.
+--coordinator/--num-processes/--process-id, or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and
+JAX_PROCESS_ID set, or under SLURM; gloo CPU collectives); the task axis is sharded over the
+devices of all hosts and process 0 writes the files (tests/test_distributed.py).
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ import sys
 import time
 from typing import Callable, NamedTuple, Optional, Sequence
 
-__all__ = ["main", "SUBCOMMANDS", "Subcommand", "build_parser"]
+__all__ = ["main", "SUBCOMMANDS", "Subcommand", "build_parser", "UsageError", "cache_dir"]
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
