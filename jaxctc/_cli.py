@@ -514,8 +514,8 @@ def _tune_run(args) -> int:
                              t_final=args.t_final, seed=args.seed)
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=args.steps, unit="step", desc="tune (compiling)", disable=args.no_progress, leave=False)
     _Compiling.start("tune: compiling (validation forward pass, then the gradient step)")
+    bar = tqdm(total=args.steps, unit="step", desc="tune (compiling)", disable=args.no_progress, leave=False)
 
     def callback(k, loss, gains, masked):
         if k == 0:
