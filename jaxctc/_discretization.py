@@ -177,8 +177,9 @@ class Discretization(InverseDynamicsMethod):
             chain of k springs).  BDF2 has no lag: nothing is shifted.
         rtol: the accuracy monitor's tolerance: a step whose estimated input error (truncation +
             round-off noise, `input_error_estimate`) exceeds rtol times the input's peak over the
-            grid (a lower bound of it: max |u| - estimated error) gets `Status.ACCURACY_LOST`, as
-            does a step whose estimate is unavailable (next to a failed solve); None: no monitor.
+            grid (a lower bound of it: max |u| - estimated error) gets `Status.ACCURACY_LOST`; a
+            step whose estimate is unavailable (within two samples of a failed solve) takes that
+            failure's status; None: no monitor.
 
     Needs a uniform grid.  The stats hold the Newton iterations, the scaled pivot ratio and the
     estimated input errors per step (`error_truncation`, `error_noise`, (N, l)).
@@ -220,9 +221,11 @@ class Discretization(InverseDynamicsMethod):
             peak = jnp.max(jnp.where(solved[:, None], jnp.maximum(jnp.abs(u) - trunc - noise, 0.0), 0.0), axis=0)
             used = jnp.max(jnp.abs(u), axis=0) > 0
             lost = jnp.any((trunc + noise > self.rtol * peak[None, :]) & used[None, :], axis=1) & solved
-            # a sample next to a failed solve has no estimate: its accuracy is unknown, never SUCCESS
+            # a sample next to a failed solve has no estimate (and its input, aligned or
+            # extrapolated, may come from that solve): never SUCCESS; it takes the failure's status
             unknown = ~solved & (status == Status.SUCCESS)
-            status = jnp.where(lost | unknown, Status.ACCURACY_LOST, status).astype(jnp.int32)
+            cause = _window_max(status[:, None], 2)[:, 0]
+            status = jnp.where(unknown, cause, jnp.where(lost, Status.ACCURACY_LOST, status)).astype(jnp.int32)
         return Trajectory(ts, q, qd, u, lam, status), stats
 
 

@@ -4,9 +4,33 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+# One persistent XLA compilation cache for the whole test session (a fresh folder per session,
+# shared through the environment by pytest-xdist workers, the command-line subprocesses and the
+# notebook kernels): identical computations traced from different closures (every
+# `models.get(...)` builds new model functions) or in different processes compile once.  A build
+# cache only: the tests still trace and run everything.
+if "JAXCTC_TEST_CACHE" not in os.environ:
+    import tempfile
+
+    os.environ["JAXCTC_TEST_CACHE"] = tempfile.mkdtemp(prefix="jaxctc-test-xla-cache-")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE"])
+os.environ.setdefault("JAXCTC_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE"])
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 import jaxctc  # noqa: E402,F401
+
+
+def pytest_collection_modifyitems(config, items):
+    """With pytest-xdist's ``--dist loadgroup`` (the README's test command), the tests of one
+    module run in one worker, so a module-scoped fixture (a compiled function shared by the
+    module's tests) is built once; each notebook is its own group (they are independent kernels)."""
+    import pytest
+
+    for item in items:
+        mod = getattr(item, "module", None)
+        name = mod.__name__ if mod is not None else item.nodeid
+        item.add_marker(pytest.mark.xdist_group(item.nodeid if name.endswith("test_notebooks") else name))

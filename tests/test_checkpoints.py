@@ -139,7 +139,9 @@ def writing(writer):
     """Wait until the writer is in the middle of chunk 2 (it prints WRITING)."""
     k = writer["proc"]
     if not writer.get("writing"):
-        line = k.stdout.readline().strip()  # blocks until the line, or "" if the process ended
+        line = None
+        while line not in ("WRITING", ""):  # the CLI's own report lines come first
+            line = k.stdout.readline().strip()  # blocks until a line, or "" if the process ended
         assert line == "WRITING", f"rc {k.poll()}: {k.stderr.read()[-3000:] if k.poll() is not None else ''}"
         writer["writing"] = True
     assert k.poll() is None, "the writer process has ended"

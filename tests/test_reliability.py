@@ -136,7 +136,9 @@ def test_newton_not_converging_reported(crane):
     ts = jnp.linspace(0, 0.05, 6)
     tr = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, max_iter=1, tol=1e-15, throw=False)
     assert np.all(np.asarray(tr.status[1:]) == jaxctc.Status.NOT_CONVERGED)
-    with pytest.raises(jaxctc.SolverError, match=r"failed at step 1: NOT_CONVERGED.*max_iter"):
+    # step 0's input is backward Euler's aligned output of the first solve (step 1), so the accuracy
+    # monitor gives it that solve's status too
+    with pytest.raises(jaxctc.SolverError, match=r"failed at step [01]: NOT_CONVERGED.*max_iter"):
         jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, max_iter=1, tol=1e-15)
 
 
