@@ -34,8 +34,8 @@ def _best(fn, reps):
 
 def run(smoke: bool, ca, n_cores: int, reps: int, failures: list) -> dict:
     tc = jaxctc.models.get("trolley_crane")
-    horizon = 1.0 if smoke else tc.t_final
-    steps = (16e-3, 8e-3) if smoke else (16e-3, 8e-3, 4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4)
+    horizon = 0.5 if smoke else tc.t_final
+    steps = (16e-3,) if smoke else (16e-3, 8e-3, 4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4)
     exact = jax.jit(jax.vmap(lambda t: exact_inputs(t, tc.model.params, tc.servo.params)))
     methods = {
         "derivative_array": jaxctc.DerivativeArray(),
