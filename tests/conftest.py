@@ -27,10 +27,12 @@ import jaxctc  # noqa: E402,F401
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist's ``--dist loadgroup`` (the README's test command), the tests of one
     module run in one worker, so a module-scoped fixture (a compiled function shared by the
-    module's tests) is built once; each notebook is its own group (they are independent kernels)."""
+    module's tests) is built once.  Independent heavy tests are their own groups, so they spread
+    over the workers: each notebook (its own kernel) and the slow command-line runs."""
     import pytest
 
     for item in items:
         mod = getattr(item, "module", None)
         name = mod.__name__ if mod is not None else item.nodeid
-        item.add_marker(pytest.mark.xdist_group(item.nodeid if name.endswith("test_notebooks") else name))
+        alone = name.endswith("test_notebooks") or (name.endswith("test_cli") and item.get_closest_marker("slow"))
+        item.add_marker(pytest.mark.xdist_group(item.nodeid if alone else name))

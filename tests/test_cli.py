@@ -217,7 +217,9 @@ def test_cache_folder_switch(monkeypatch, tmp_path):
     monkeypatch.setenv("JAXCTC_NO_CACHE", "1")
     assert cache_dir() is None
     out = subprocess.run([sys.executable, "-c", "import jax, jaxctc; print(jax.config.jax_compilation_cache_dir)"],
-                         capture_output=True, text=True, timeout=120, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+                         capture_output=True, text=True, timeout=120,
+                         env={**{k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"},  # conftest's
+                              "JAX_PLATFORMS": "cpu"})
     assert out.stdout.strip() == "None", out.stdout + out.stderr
 
 
