@@ -50,7 +50,6 @@ from . import _checks as checks
 from ._controller import Controller
 from ._dynamics import formulation
 from ._model import Model
-from ._multipliers import LagrangeCTC, coupling
 from ._results import (FORMAT_VERSION, TRAJECTORY, BatchResult, ResultFileError, json_default, load, new_run_id,
                        open_checkpoint, save_chunk)
 from ._simulate import Plant, Rollout, checks_delay, closed_loop
@@ -150,7 +149,7 @@ METRICS: dict[str, tuple[Callable, str]] = {
     "settling_time": (_settling, "time after the end of the reference motion (servo params 'T') until |sigma| "
                                  "stays below settle_tol (0: already inside; inf: never)"),
     "status": (_status, "worst step status (jaxctc.Status code, 0 = success); TANGENTIAL when the first failing "
-                        "step is TANGENTIAL or, under LagrangeCTC, the coupling is singular at the start"),
+                        "step is TANGENTIAL (the structural cause)"),
     "first_failure": (_first_failure, "index of the first failing step (-1: none)"),
 }
 _ALWAYS = ("status", "first_failure")
@@ -199,11 +198,6 @@ def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, dis
         t_end = motion_end(ct.servo.params, ts[0])
         out = {name: (fn(roll, settle_tol, t_end) if getattr(fn, "motion_end", False) else fn(roll, settle_tol))
                for name, fn in metrics}
-        if isinstance(ct, LagrangeCTC) and "status" in out:
-            # the structural cause first: a coupling sigma_q N H singular at the start (tangential,
-            # docs/theory.md section 4A) is TANGENTIAL, not the NONFINITE its NaN input gives the plant
-            tangential = coupling(ct.model, ct.servo, q0, ts[0]).tangential
-            out["status"] = jnp.where(tangential, jnp.int32(Status.TANGENTIAL), out["status"]).astype(jnp.int32)
         return out, roll
 
     out, rolls = jax.vmap(one)(q0, qd0, sp, pp, keys)

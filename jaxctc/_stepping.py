@@ -13,7 +13,8 @@ sections 3 and 5).  At each grid time t_k:
    multipliers, or a solve whose status counts);
 3. the step's status is the sample's, worsened by the first stage's (``aux_status``), DIVERGED
    where the ``diverged`` test (built from a `Divergence`) says the sampled state, servo error or
-   constraint drift left its bound, and NONFINITE once the state or the hold is not finite.
+   constraint drift left its bound, and NONFINITE once the state is not finite, or the hold is
+   not finite although the sample reported no failure (a failed sample keeps its own status).
 
 Everything is one `lax.scan`: it jits, vmaps and differentiates.
 """
@@ -223,7 +224,10 @@ def time_loop(
             st = jnp.maximum(st, jnp.asarray(aux_status(aux), jnp.int32))
         if diverged is not None:
             st = jnp.where(diverged(t, dt, s.q, s.qd, s.record), Status.DIVERGED, st)
-        st = jnp.where(_finite(s.q, s.qd, s.hold), st, Status.NONFINITE).astype(jnp.int32)
+        # NONFINITE once the state is not finite, or the hold is not finite without a failure of the
+        # sample's own (a sample that failed, e.g. TANGENTIAL, is the cause of its NaN hold)
+        finite = _finite(s.q, s.qd) & (_finite(s.hold) | (jnp.asarray(s.status) != Status.SUCCESS))
+        st = jnp.where(finite, st, Status.NONFINITE).astype(jnp.int32)
         return (qn, qdn, s.carry), (s.q, s.qd, s.record, aux, st)
 
     body = jax.checkpoint(step, prevent_cse=False) if checkpoint else step
