@@ -297,35 +297,26 @@ def input_relative_degree(model: Model, servo: ServoConstraint, q0, qd0, t0, *, 
     (in any output; docs/theory.md, section 4D).
 
     Level 2 from the coupling matrix sigma_q N H (`coupling`: a column that is nonzero); the
-    inputs it leaves out are found by autodiff at concrete values (`_taylor._input_sensitivity`,
+    inputs it leaves out are found by autodiff at concrete values (`_taylor._sensitivities`,
     d sigma^(k) / du0 along the constrained motion under the static inputs, the test of
-    `relative_degree` taken per column, truncation orders 4, 6, ... up to `max_order`; an input
+    `relative_degree` taken per column, `_taylor._input_appearance`, truncation orders 2, 4, ...
+    up to `max_order`; an input
     that reaches no output by then gets `max_order`).  Under jit (traced q0) only the level-2 test
     is possible (the Taylor sensitivities would be compiled into every trace): inputs it leaves
     out are taken as relative degree 4, the mechanical case (a force acting through a cable or a
     spring).
     """
     from ._multipliers import coupling
-    from ._taylor import RELATIVE_DEGREE_RTOL, _concrete, _input_sensitivity, _prepare, _static_guess
+    from ._taylor import _concrete, _input_appearance, _sensitivities
 
     col = coupling(model, servo, q0, t0).column_coupled
     if not _concrete(q0, qd0, t0, model, servo):
         return jnp.where(col, 2, 4)
     col = np.asarray(col)
-    deg = np.where(col, 2, max_order)
     if col.all():
-        return deg
-    q0, qd0, t0 = _prepare(q0, qd0, t0)
-    u0 = _static_guess(model, q0, qd0, t0)[1]
-    for K in range(4, max(4, int(max_order)) + 1, 2):
-        D, scale = (np.asarray(x) for x in _input_sensitivity(model, servo, q0, qd0, t0, u0, K=K, mode="jet"))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            hit = np.any(np.abs(D) > RELATIVE_DEGREE_RTOL * np.where(scale > 0, scale, np.inf)[:, :, None], axis=1)
-        first = np.where(hit.any(axis=0), np.argmax(hit, axis=0), max_order)
-        deg = np.where(col, 2, first)
-        if hit.any(axis=0).all():
-            break
-    return deg
+        return np.full(col.shape, 2)
+    first = _input_appearance(*_sensitivities(model, servo, q0, qd0, t0, max_order, None, "jet", per_input=True))
+    return np.where(col, 2, np.where(first >= 0, first, max_order))
 
 
 def input_shifts(model: Model, servo: ServoConstraint, q0, qd0, t0) -> Array:

@@ -225,7 +225,7 @@ def _prepare(q, qd, t):
     return q, jnp.asarray(qd, q.dtype), jnp.asarray(t, q.dtype)
 
 
-def _sensitivities(model, servo, q, qd, t, max_order, u, mode):
+def _sensitivities(model, servo, q, qd, t, max_order, u, mode, *, per_input: bool = False):
     q, qd, t = _prepare(q, qd, t)
     if not _concrete(q, qd, t, u):
         raise ValueError("relative_degree / task_structure need concrete (not traced) q, qd, t")
@@ -235,15 +235,26 @@ def _sensitivities(model, servo, q, qd, t, max_order, u, mode):
     mo = int(max_order)
     for K in sorted({min(k, mo) for k in (*range(2, mo + 2, 2), mo)}):
         D, scale = (np.asarray(x) for x in _input_sensitivity(model, servo, q, qd, t, u0, K=K, mode=mode))
-        if np.all(_first_appearance(D, scale) >= 0):
+        if np.all((_input_appearance if per_input else _first_appearance)(D, scale) >= 0):
             break
     return D, scale
 
 
+def _first_index(hit):
+    """Per column of hit (K+1, k): the first row that is True, -1 for none."""
+    return np.where(hit.any(axis=0), np.argmax(hit, axis=0), -1)
+
+
 def _first_appearance(D, scale):
+    """Per output i: the first order at which d sigma_i^(k) / du0 (all inputs) is nonzero."""
     mag = np.linalg.norm(D, axis=2)  # (K+1, l)
-    hit = (mag > RELATIVE_DEGREE_RTOL * scale) & (scale > 0)
-    return np.array([int(np.argmax(hit[:, i])) if hit[:, i].any() else -1 for i in range(D.shape[1])])
+    return _first_index((mag > RELATIVE_DEGREE_RTOL * scale) & (scale > 0))
+
+
+def _input_appearance(D, scale):
+    """Per input j: the first order at which d sigma_i^(k) / du0_j is nonzero for some output i."""
+    hit = (np.abs(D) > RELATIVE_DEGREE_RTOL * scale[:, :, None]) & (scale[:, :, None] > 0)
+    return _first_index(np.any(hit, axis=1))
 
 
 def relative_degree(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_order: int = 8, u=None,
