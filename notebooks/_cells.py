@@ -502,22 +502,27 @@ Keep float64 (jaxctc's default).
 # ------------------------------------------------------------------------------------------------
 NB3 = [
 ("md", r'''
-# 3. Many crane tasks at once: where does the controller fail?
+# 3. Many crane tasks at once: which tasks miss the tolerance, and which gains meet it?
 
 One closed loop tells little about a controller. `jaxctc.TaskSet.sample` draws many tasks around the crane's
 default one (reference targets, plant masses and inertias), and `jaxctc.evaluate` runs all their closed loops
 as one `jax.vmap`-ed, `jax.jit`-ed computation (in chunks, sharded over the devices), keeping per-task metrics,
 a per-task status, and the full trajectories of a few tasks. Everything here is the crane of Fig. 3.1 with the
 task (3.16) and `LagrangeCTC` (3.31).
+
+The plan: run a first gain pair on 512 tasks, find that most tasks miss a 1 cm tolerance, explain the error
+from the model mismatch with a formula that predicts each task's error, choose the gains from that formula,
+and check which tasks still fail and why. (Numbers quoted in the text are those of the full-size run, 512 tasks;
+the tests run a 24-task version.)
 '''),
 ("code", COMMON),
 ("md", r'''
 ## Sample the tasks
 
 Targets of the rest-to-rest reference $(x_C, z_C, h_{cc}, \alpha)$ uniformly in a ball of radius 0.4 (metres and
-radians) around the default target; plant masses and inertias each scaled by a factor in $[0.7, 1.3]$ (the
-controller keeps the nominal model: mismatch). Every task starts on its reference ($\phi = 0$, $\sigma = 0$);
-unreachable targets are redrawn.
+radians) around the default target; the plant's payload mass, connector mass and payload inertia each scaled by
+an independent factor in $[0.7, 1.3]$ (the controller keeps the nominal model: mismatch). Every task starts on
+its reference ($\phi = 0$, $\sigma = 0$); unreachable targets are redrawn.
 '''),
 ("code", r'''
 crane = models.get("crane")
@@ -526,20 +531,24 @@ t0 = time.perf_counter()
 tasks = jaxctc.TaskSet.sample(crane, B, seed=0, target_radius=0.4, param_spread=0.3)
 print(f"{len(tasks)} tasks sampled in {time.perf_counter() - t0:.1f} s;", tasks.info)
 target = np.asarray(tasks.servo_params["target"])
-mass_ratio = np.asarray(tasks.plant_params["m_payload"]) / float(crane.model.params["m_payload"])
+nominal = crane.model.params
+mass_ratio = np.asarray(tasks.plant_params["m_payload"]) / float(nominal["m_payload"])
+connector_ratio = np.asarray(tasks.plant_params["m_P2"]) / float(nominal["m_P2"])
+d_p, d_c = mass_ratio - 1.0, connector_ratio - 1.0   # relative mass mismatch of payload and connector
 '''),
 ("md", r'''
-## Evaluate them in closed loop
+## Evaluate them in closed loop: the first gains
 
 Sample time 20 ms, one RK4 substep, servo gains $K_\alpha = 20$, $K_\beta = 100$ (3.31). The coarse step is deliberate:
 it makes the differences between tasks visible.
 '''),
 ("code", r'''
-ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo, k_alpha=20.0, k_beta=100.0)
 dt = 0.02
 ts = jnp.arange(0.0, (2.0 if SMALL else crane.t_final) + dt / 2, dt)
+def ctc(k_alpha, k_beta):
+    return jaxctc.LagrangeCTC(crane.model, crane.servo, k_alpha=float(k_alpha), k_beta=float(k_beta))
 t0 = time.perf_counter()
-result = jaxctc.evaluate(crane.model, ctrl, tasks, ts, keep=[0, 1], progress=False, metadata={"notebook": "03"})
+result = jaxctc.evaluate(crane.model, ctc(20.0, 100.0), tasks, ts, keep=[0, 1], progress=False, metadata={"notebook": "03"})
 print(f"evaluated {len(result)} closed loops of {ts.size} samples in {time.perf_counter() - t0:.1f} s (compilation included)\n")
 print(result.summary())
 '''),
@@ -560,48 +569,194 @@ plot.plot_error_distribution(result)
 ## Error against task parameters
 
 Which tasks are hard? The RMS servo error against the payload-mass mismatch (the controller computes its inputs
-with the nominal payload mass) and, as a heat map, against the target's horizontal position and tilt.
+with the nominal masses) and, as a heat map, against the payload and connector mass ratios together; then against
+the target's position.
 '''),
 ("code", r'''
 plot.plot_error_vs_parameter(result, mass_ratio, "plant payload mass / model payload mass",
-                             values2=target[:, 3], name2="target tilt alpha [rad]", bins=4 if SMALL else 10)
+                             values2=connector_ratio, name2="plant connector mass / model connector mass", bins=4 if SMALL else 10)
 '''),
 ("code", r'''
 plot.plot_error_vs_parameter(result, target[:, 0], "target x_C [m]", metric="servo_max",
                              values2=target[:, 1], name2="target z_C [m]", bins=4 if SMALL else 10)
 '''),
 ("md", r'''
-Without mismatch the error would be the discretisation error of the 20 ms zero-order hold; with it, the
-controller's feed-forward of gravity is wrong by about $\Delta m\, g$, and a law without integral action keeps a
-steady error of order $\Delta m g / (m K_\beta)$, mostly in the vertical direction. A controller "fails" here in the sense of a missed tolerance rather than a solver failure (all
-statuses above are `SUCCESS`); count the tasks beyond 1 cm and compare the two explanations:
+All statuses are `SUCCESS`: a controller "fails" here in the sense of a missed tolerance, not of a solver
+failure. The error grows with the payload-mass mismatch (left), is largest in the corners of the heat map where
+payload and connector masses are off in opposite directions (right), and hardly depends on the target (the second
+figure).
+
+## Why: the steady error of a law without integral action
+
+Take a task at rest on its target, $\dot\sigma = 0$. The controller solves its *model* for the inputs $u$ that
+give $\ddot\sigma = -K_\beta\sigma$ (3.31); the plant, with the same $u$ and its own masses, is at rest. Subtract the
+two equations of motion (3.1): the inputs (cable tensions, fan) cancel, and what remains is that the model
+accelerates, under the difference of the weights, as a free body would: the payload by $\delta_p g$ and the
+connector by $\delta_c g$ upwards, $\delta = m_{plant}/m_{model} - 1$ (a heavier plant needs more lift than the model
+thinks; the bar-length constraint (3.14) is not loaded by a uniform vertical acceleration, and the inertia does not
+enter at rest). With $z_C$ the payload centre and $h_{cc} = z_2 - z_C$:
+
+$$\sigma_\infty = \frac{g}{K_\beta}\,\bigl(0,\; -\delta_p,\; \delta_p - \delta_c,\; 0\bigr),\qquad
+|\sigma_\infty| = \frac{g}{K_\beta}\sqrt{\delta_p^2 + (\delta_p - \delta_c)^2}.$$
+
+So the error is the familiar $\Delta m\, g / (m K_\beta)$ in $z_C$, *plus* a connector-height error that is largest
+when payload and connector masses are off in opposite directions: at the corner $\delta_p = -\delta_c = \pm 0.3$ of the
+sampled box it is $\sqrt{0.3^2 + 0.6^2} = 0.67$ times $g/K_\beta$, twice the payload term alone. It does not depend on the
+target. Check it against the run (the kept tasks' final error vector, and the final error of every task):
 '''),
 ("code", r'''
+g = float(nominal["g"])
+def predicted(k_beta):
+    """(B,) predicted steady |sigma| and (B, 4) its components, from the masses of each task."""
+    vec = g / k_beta * np.stack([0 * d_p, -d_p, d_p - d_c, 0 * d_p], axis=1)
+    return np.linalg.norm(vec, axis=1), vec
 tol = 0.01
+pred, vec = predicted(100.0)
+for i in (0, 1):
+    print(f"task {i}: final sigma {np.asarray(result.trajectory(i).servo_error)[-1]} m\n        predicted    {vec[i]} m")
+ratio = np.asarray(result["servo_final"]) / pred
+print(f"all tasks: final |sigma| / predicted in [{ratio.min():.4f}, {ratio.max():.4f}]")
+ratio = np.asarray(result["servo_max"]) / pred
+print(f"max over time |sigma| / predicted: median {np.median(ratio):.3f}, 99th percentile {np.percentile(ratio, 99):.3f}")
+dist = np.linalg.norm(target - np.asarray(crane.servo.params["target"]), axis=1)
+print(f"correlation of servo_max with the prediction: {np.corrcoef(pred, result['servo_max'])[0, 1]:.4f}, "
+      f"with the target's distance from the default target: {np.corrcoef(dist, result['servo_max'])[0, 1]:.2f}")
 bad = np.asarray(result["servo_max"]) > tol
-dev = np.abs(mass_ratio - 1.0)
-print(f"{bad.sum()} of {len(result)} tasks exceed |sigma| = {tol * 100:.0f} cm at some time")
-print(f"correlation of servo_rms with |payload mass ratio - 1|: {np.corrcoef(dev, result['servo_rms'])[0, 1]:.2f}, "
-      f"with the target distance: {np.corrcoef(np.linalg.norm(target - np.asarray(crane.servo.params['target']), axis=1), result['servo_rms'])[0, 1]:.2f}")
-for label, sel in (("above", bad), ("below", ~bad)):
-    if sel.any():
-        print(f"  tasks {label} tolerance: |mass ratio - 1| in [{dev[sel].min():.2f}, {dev[sel].max():.2f}]")
-worst = int(np.argmax(result["servo_rms"]))
-print("worst task:", worst, "| RMS error", float(result["servo_rms"][worst]), "| payload mass ratio", float(mass_ratio[worst]))
+print(f"{bad.sum()} of {len(result)} tasks exceed |sigma| = {tol * 100:.0f} cm at some time; "
+      f"predicted steady |sigma| > {tol * 100:.0f} cm for {(pred > tol).sum()}")
 '''),
 ("md", r'''
+At the end of the run the prediction holds to 0.04 % for every task. The maximum over time is a little larger
+(median +2 %, 99th percentile +12 %): the transient of the move and of the mismatch's onset at $t = 0$ adds to the
+steady part; the largest ratios belong to tasks whose mismatch is almost zero, where the transient is all there is.
+With $K_\beta = 100$ the worst sampled task is predicted at $0.666\, g/K_\beta = 6.5$ cm and measures 6.7 cm (the table
+below): 473 of the 512 tasks miss 1 cm, all but one of them predicted to.
+
+## Choosing the gains
+
+The error falls like $1/K_\beta$; $K_\alpha = 2\sqrt{K_\beta}$ keeps the continuous error dynamics
+$\ddot\sigma + K_\alpha\dot\sigma + K_\beta\sigma = 0$ critically damped. Two designs for a 1 cm tolerance:
+
+- **B, the payload rule** $\Delta m\, g/(m K_\beta)$, the usual estimate: the worst payload mismatch 0.3 needs
+  $K_\beta \ge 0.3\, g / 1\,\mathrm{cm} = 294$; with some margin $K_\beta = 400$, $K_\alpha = 40$.
+- **C, the complete estimate** above: $K_\beta \ge 0.67\, g / 1\,\mathrm{cm} = 658$; $K_\beta = 700$, $K_\alpha = 52.9$.
+
+Can the 20 ms sample time carry these gains? For the double integrator sampled with zero-order hold (the CTC
+loop of each servo-constraint with an exact model; docs/theory.md section 8, notebook 5) the multipliers depend on
+$a = K_\alpha\Delta t$, $b = K_\beta \Delta t^2$ only; with $a = 2\sqrt b$ they are real for every $b$, the loop is
+stable iff $\sqrt b < 1$ ($K_\beta < 1/\Delta t^2 = 2500$), and both multipliers are non-negative (no sample-to-sample
+ringing) iff $\sqrt b \le 2 - \sqrt 2$, their product $1 - 2\sqrt b + b/2$ being zero there: $K_\beta \le 858$ at 20 ms.
+Both designs are inside, so the sample time can stay. `jaxctc.sampled_stability` checks the crane itself (exact
+model, at rest at the start): its servo multipliers next to the double integrator's, and the spectral radius,
+which is set by the undamped internal swing of the payload (multipliers at $|z| \approx 1$, notebook 5).
+'''),
+("code", r'''
+designs = {"A: first (K_beta = 100)": (20.0, 100.0),
+           "B: payload rule (K_beta = 400)": (2 * np.sqrt(400.0), 400.0),
+           "C: complete estimate (K_beta = 700)": (2 * np.sqrt(700.0), 700.0)}
+print(f"K_beta needed for 1 cm: payload rule {0.3 * g / tol:.0f}, complete estimate {np.hypot(0.3, 0.6) * g / tol:.0f}")
+for name, (ka, kb) in designs.items():
+    a, b = ka * dt, kb * dt**2
+    di = np.sort(np.roots([1.0, -(2 - a - b / 2), 1 - a + b / 2]).real)[::-1]
+    s = jaxctc.sampled_stability(crane.model, ctc(ka, kb), crane.q0, crane.qd0, 0.0, dt)
+    real = np.sort(s.multipliers[np.abs(s.multipliers.imag) < 1e-9].real)[::-1]
+    print(f"{name:36s} K_alpha = {ka:5.1f}: a = {a:.3f}, b = {b:.3f} | double integrator {np.round(di, 3)} | "
+          f"crane: servo multipliers {np.round(real[[0, -1]], 3)}, spectral radius {s.spectral_radius:.6f} "
+          f"({'stable' if s.stable else 'UNSTABLE'})")
+'''),
+("md", r'''
+The crane's servo multipliers are the double integrator's to within 0.01. The first gains are, strictly,
+*unstable* at 20 ms: the internal swing's multiplier sits just outside the unit circle (1.000064 per sample, an
+amplitude growth of $1.000064^{200} - 1 = 1.3$ % over the 4 s run; harmless here, not over minutes), while both new
+designs pull it just inside.
+
+Evaluate both designs on the same tasks. The gains are array leaves of the controller, so the compiled batch of the
+first run is reused (the times below are the runs alone).
+'''),
+("code", r'''
+results = {"A: first (K_beta = 100)": result}
+for name, (ka, kb) in list(designs.items())[1:]:
+    t0 = time.perf_counter()
+    results[name] = jaxctc.evaluate(crane.model, ctc(ka, kb), tasks, ts, keep=[0, 1], progress=False, metadata={"notebook": "03"})
+    print(f"{name}: {len(tasks)} closed loops in {time.perf_counter() - t0:.2f} s")
+print(f"\n{'gains':36s} {'statuses':>16s} {'meet 1 cm':>12s} {'max |sigma| [mm]':>17s} {'predicted > 1 cm':>17s}")
+for name, r in results.items():
+    sm = np.asarray(r["servo_max"])
+    print(f"{name:36s} {str(r.status_counts()):>16s} {np.sum(sm <= tol):5d} ({np.mean(sm <= tol):4.0%}) "
+          f"{sm.max() * 1e3:17.2f} {np.sum(predicted(designs[name][1])[0] > tol):17d}")
+'''),
+("md", r'''
+## The failures, task by task
+
+The left panel puts every task's measured maximum error against its predicted steady error, for the three gain
+sets: the points lie on (just above) the line, so the formula explains which tasks fail. The right panel shows
+design B's tasks in the plane of the two mass mismatches: the payload rule only guards against $|\delta_p|$ (its
+limit, $|\delta_p| = 0.41$ for $K_\beta = 400$, lies outside the box), the failures lie beyond the ellipse
+$\sqrt{\delta_p^2 + (\delta_p - \delta_c)^2} = K_\beta\cdot 1\,\mathrm{cm}/g = 0.41$ of the complete estimate, i.e. in
+the corners where payload and connector are off in *opposite* directions (a heavy payload under a light
+connector or the reverse): the connector-height error $|\delta_p - \delta_c|\, g/K_\beta$ is what they miss.
+'''),
+("code", r'''
+kb_B = designs["B: payload rule (K_beta = 400)"][1]
+rB = results["B: payload rule (K_beta = 400)"]
+smB = np.asarray(rB["servo_max"]); failB = smB > tol
+predB = predicted(kb_B)[0]
+fig = plot.figure((11.0, 4.3)); ax, ax2 = fig.subplots(1, 2)
+for (name, r), mk in zip(results.items(), ("o", "s", "^")):
+    ax.loglog(predicted(designs[name][1])[0], np.asarray(r["servo_max"]), mk, ms=3, alpha=0.5, label=name)
+lim = np.array([1e-5, 0.1])
+ax.loglog(lim, lim, "k-", lw=0.8, label="prediction")
+ax.axhline(tol, color="tab:red", ls="--", lw=0.8, label="tolerance 1 cm"); ax.axvline(tol, color="tab:red", ls=":", lw=0.8)
+ax.set_xlabel("predicted steady |sigma| = g/K_beta sqrt(d_p^2 + (d_p - d_c)^2) [m]"); ax.set_ylabel("measured max |sigma| [m]")
+ax.set_xlim(1e-5, 0.1); ax.set_ylim(1e-5, 0.1); ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=7)
+ax2.scatter(d_p[~failB], d_c[~failB], s=10, alpha=0.6, label=f"meets 1 cm ({(~failB).sum()})")
+ax2.scatter(d_p[failB], d_c[failB], s=18, marker="x", color="tab:red", label=f"misses 1 cm ({failB.sum()})")
+th = np.linspace(0, 2 * np.pi, 400); rr = kb_B * tol / g
+x_e, y_e = rr * np.cos(th), rr * np.sin(th)          # d_p = x, d_p - d_c = y on the circle of radius rr
+ax2.plot(x_e, x_e - y_e, "k-", lw=0.8, label="predicted |sigma| = 1 cm")
+ax2.set_xlim(-0.32, 0.32); ax2.set_ylim(-0.32, 0.32); ax2.set_aspect("equal")
+ax2.set_xlabel("payload mismatch d_p = m_plant/m_model - 1"); ax2.set_ylabel("connector mismatch d_c")
+ax2.legend(fontsize=7, loc="upper right"); ax2.grid(True, alpha=0.3)
+ax2.set_title("design B: which tasks miss 1 cm", fontsize=10)
+fig.tight_layout()
+opposite = np.sign(d_p) != np.sign(d_c)
+print(f"design B: {failB.sum()} of {len(rB)} tasks miss 1 cm; {np.sum(failB & (predB > tol))} of them are predicted to "
+      f"(steady error > 1 cm); the rest, {np.sum(failB & (predB <= tol))}, are predicted within "
+      f"{(tol - predB[failB & (predB <= tol)]).max() * 1e3 if np.any(failB & (predB <= tol)) else 0:.2f} mm of it and pushed over by the transient")
+print(f"          {np.sum(failB & opposite)} of the {failB.sum()} have payload and connector mismatches of opposite sign; "
+      f"|d_p - d_c| of the failing tasks >= {np.abs(d_p - d_c)[failB].min() if failB.any() else np.nan:.2f} "
+      f"(all tasks: up to {np.abs(d_p - d_c).max():.2f}); predicted tasks the run passes: {np.sum(~failB & (predB > tol))}")
+order = np.argsort(-smB)[:5]
+print("\nworst five under design B:   task   d_p     d_c    predicted [mm]  measured [mm]")
+for i in order:
+    print(f"{'':28s}{i:5d} {d_p[i]:+.3f}  {d_c[i]:+.3f}  {predB[i] * 1e3:12.2f}  {smB[i] * 1e3:13.2f}")
+smC = np.asarray(results["C: complete estimate (K_beta = 700)"]["servo_max"]); w = int(np.argmax(smC))
+print(f"design C's worst task: {w} (d_p {d_p[w]:+.3f}, d_c {d_c[w]:+.3f}): predicted "
+      f"{predicted(designs['C: complete estimate (K_beta = 700)'][1])[0][w] * 1e3:.2f} mm, measured {smC[w] * 1e3:.2f} mm")
+fig
+'''),
+("md", r'''
+So the remaining failures of design B are understood: 79 of its 85 failing tasks are predicted by the complete
+estimate, the other 6 are predicted within 0.37 mm of the tolerance and pushed over by the transient (a few per
+cent, above), and 83 of the 85 have payload and connector mass errors of opposite sign. Design C, chosen from the
+complete estimate, meets 1 cm on all 512 tasks at the same 20 ms; its worst task (task 105, printed
+above) is predicted at 9.1 mm and measures 9.6 mm. Beyond this, higher $K_\beta$ buys less error only until the sample time ($K_\beta \lesssim 860$ for
+non-negative multipliers at 20 ms, $< 2500$ for stability), measurement noise and input rates (not modelled here)
+stop it; a law with integral action removes the steady error altogether.
+
 ## Save, reload, look at a kept trajectory
 
 `BatchResult.save` writes one `.npz` (metrics, the kept trajectories and JSON metadata: versions, controller
-gains, grid, seed, ...) atomically; `jaxctc.load` reads it back.
+gains, grid, seed, ...) atomically; `jaxctc.load` reads it back. Here: design C.
 '''),
 ("code", r'''
-path = result.save(os.path.join(OUT, "crane_batch.npz"))
+final = results["C: complete estimate (K_beta = 700)"]
+path = final.save(os.path.join(OUT, "crane_batch.npz"))
 back = jaxctc.load(path)
 print(path, f"{os.path.getsize(path) / 1e3:.0f} kB")
-print("same metrics:", all(np.array_equal(back[k], result[k]) for k in result.metrics))
+print("same metrics:", all(np.array_equal(back[k], final[k]) for k in final.metrics))
 print("meta:", {k: back.meta[k] for k in ("model", "tasks", "controller", "seed", "notebook")})
-plot.plot_errors(back.trajectory(0), crane.model, title="task 0 (reloaded)")
+plot.plot_errors(back.trajectory(0), crane.model, title="task 0, design C (reloaded)")
 '''),
 ]
 
