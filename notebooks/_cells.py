@@ -776,26 +776,111 @@ Two tuning problems ship with the example models (`jaxctc.models`):
    minimising the drift of the bar-length constraint (3.14);
 2. `crane_servo_problem()`: `LagrangeCTC`'s $K_\alpha, K_\beta$ (3.31) under a ±20 % mass mismatch, a push and a
    random disturbance, minimising tracking error plus a small input-rate penalty.
+
+The second improves its validation loss by more than an order of magnitude, the first by about a third. After each
+run the notebook explains the factor: what the loss measures, what the gains can and cannot change, checked by
+evaluating the loss away from the tuned point. (Numbers quoted in the text are those of the full-size run; the
+tests run a smaller one: fewer tasks and steps, a 0.5 s horizon, coarser grids.)
 '''),
 ("code", COMMON),
 ("code", r'''
+import dataclasses
 from jaxctc.models import baumgarte_problem, crane_servo_problem
 size = dict(n_train=2, n_val=2, t_final=0.5) if SMALL else {}
-steps_b, steps_s = (6, 4) if SMALL else (30, 30)
+steps_b, steps_s = (6, 10) if SMALL else (30, 30)   # SMALL: one compile each all the same; more Baumgarte steps overshoot on 2 tasks
 '''),
 ("md", r'''
 ## 1. Baumgarte gains of the plant integrator (3.27)
+
+The plant integrates the index-1 form (3.28), in which the bar-length constraint obeys
+$\ddot\phi + 2\alpha\dot\phi + \beta^2\phi = 0$ (default $\alpha = \beta = 10$). The exact solution keeps $\phi = 0$; the
+numerical one drifts. The loss is $10^{12}$ times the time mean of $\phi^2$ over tasks that start with random
+consistent velocities (the bar swings and turns); $\phi = |P_3P_4|^2 - L^2 \approx 2L\,\Delta L$, so a loss of 0.46 is an RMS
+length error of $\sqrt{0.46\cdot 10^{-12}}/(2L) = 0.56\ \mu$m for $L = 0.6$ m.
 '''),
 ("code", r'''
 prob_b = baumgarte_problem(**size)
 print(prob_b.description, "| train tasks:", len(prob_b.train_tasks), "| samples:", prob_b.ts.size)
 res_b = prob_b.run(steps=steps_b)
 print(f"tuned in {res_b.wall_time:.1f} s: {res_b.initial_gains} -> { {k: float(v) for k, v in res_b.gains.items()} }")
-print(f"validation loss {res_b.val_initial:.3e} -> {res_b.val_final:.3e} (x{res_b.val_factor:.1f} lower)")
+print(f"validation loss {res_b.val_initial:.3e} -> {res_b.val_final:.3e} (x{res_b.val_factor:.2f} lower)")
+L34 = float(prob_b.plant.model.params["L_payload"])
+print(f"RMS bar-length error {np.sqrt(res_b.val_initial * 1e-12) / (2 * L34) * 1e6:.2f} -> "
+      f"{np.sqrt(res_b.val_final * 1e-12) / (2 * L34) * 1e6:.2f} micrometres")
 plot.plot_tuning(res_b, title="Baumgarte alpha, beta: constraint-drift loss")
 '''),
 ("md", r'''
+### Why only a modest factor: the step, not the gains, sets the drift
+
+Each RK4 step leaves a local truncation error in $(q, \dot q)$, largest for the fastest motions of the loop (the
+payload's swing at about 11 rad/s, the servo and Baumgarte modes at about 10 s$^{-1}$: $\omega h \approx 0.2$ at 20 ms),
+and part of it lands in $(\phi, \dot\phi)$. The Baumgarte terms
+do not prevent that error; they only make it decay (time constant $1/\alpha = 0.1$ s, five steps, at the default)
+instead of accumulating. Faster decay helps only until the stabilisation itself is no longer resolved by the step:
+for $\beta \ll \alpha$ the fast root of $s^2 + 2\alpha s + \beta^2$ is $\approx -2\alpha$, and RK4 is stable on the negative real
+axis only for $|s h| < 2.785$, i.e. $\alpha < 2.785/(2h) \approx 70\ \mathrm{s}^{-1}$ at $h = 20$ ms. So the best gains can
+remove the accumulation, never the one-step error, and the attainable factor is small. Two checks, both with the
+public `closed_loop` and the problem's own loss on the validation tasks, each one `jax.jit`-ed, `jax.vmap`-ed call:
+the loss over a grid of $(\alpha, \beta)$ (is there a much better point that the descent missed?), and the loss with the
+plant's RK4 step halved and quartered (`substeps` = 2, 4; the controller still samples at 20 ms).
+'''),
+("code", r'''
+val_b = prob_b.val_tasks
+def drift_losses(substeps):
+    """jitted (G,) alpha, (G,) beta -> (G,) validation-mean loss of the Baumgarte problem."""
+    @jax.jit
+    def losses(alpha, beta):
+        def one(a, b, q0, qd0):
+            r = jaxctc.closed_loop(dataclasses.replace(prob_b.plant, alpha=a, beta=b), prob_b.controller, q0, qd0,
+                                   prob_b.ts, substeps=substeps, throw=False)
+            return prob_b.loss(r)
+        per_task = lambda a, b: jax.vmap(lambda q0, qd0: one(a, b, q0, qd0))(val_b.q0, val_b.qd0)
+        return jnp.mean(jax.vmap(per_task)(alpha, beta), axis=1)
+    return losses
+g_ab = np.geomspace(2.0, 80.0, 4 if SMALL else 12)
+A_, B_ = np.meshgrid(g_ab, g_ab)            # A_: alpha along columns, B_: beta along rows
+t0 = time.perf_counter()
+grid = np.asarray(drift_losses(1)(jnp.asarray(A_.ravel()), jnp.asarray(B_.ravel()))).reshape(A_.shape)
+print(f"{grid.size} gain pairs x {len(val_b)} tasks in {time.perf_counter() - t0:.1f} s (compilation included)")
+ib = np.unravel_index(np.nanargmin(grid), grid.shape)
+print(f"best grid point alpha = {A_[ib]:.1f}, beta = {B_[ib]:.1f}: loss {grid[ib]:.3e}, x{res_b.val_initial / grid[ib]:.2f} "
+      f"below the default (tuned: x{res_b.val_factor:.2f})")
+print(f"alpha = {g_ab[-1]:.0f}, beta = {g_ab[0]:.0f} (fast root -2 alpha: s h = {-2 * g_ab[-1] * 0.02:.1f}): loss {grid[0, -1]:.1e}")
+gains = {"default": (10.0, 10.0), "tuned": tuple(float(res_b.gains[k]) for k in ("plant.alpha", "plant.beta"))}
+fine = {}
+for s in (() if SMALL else (2, 4)):   # SMALL (the tests): the grid only, each substeps value is one more compilation
+    fine[s] = np.asarray(drift_losses(s)(jnp.asarray([g[0] for g in gains.values()]), jnp.asarray([g[1] for g in gains.values()])))
+print(f"\n{'plant step':>12s} " + " ".join(f"{k + ' gains':>15s}" for k in gains))
+print(f"{'20 ms':>12s} {res_b.val_initial:15.3e} {res_b.val_final:15.3e}")
+for s, v in fine.items():
+    print(f"{20 / s:9.0f} ms " + " ".join(f"{x:15.3e}" for x in v) + f"   (x{res_b.val_initial / v[0]:.0f} below 20 ms, default gains)")
+fig = plot.figure((6.2, 4.4)); ax = fig.subplots()
+im = ax.pcolormesh(g_ab, g_ab, np.log10(np.clip(grid, 1e-3, 1e3)), cmap="viridis", shading="nearest")
+fig.colorbar(im, ax=ax, label="log10 validation loss (clipped to [-3, 3])")
+ax.plot(*gains["default"], "wo", label="default"); ax.plot(*gains["tuned"], "r*", ms=12, label="tuned")
+ax.plot(A_[ib], B_[ib], "ws", mfc="none", label="best grid point")
+ax.set_xscale("log"); ax.set_yscale("log"); ax.set_xlabel("alpha [1/s]"); ax.set_ylabel("beta [1/s]")
+import matplotlib.ticker as mticker
+for axis in (ax.xaxis, ax.yaxis):
+    axis.set_major_locator(mticker.FixedLocator([2, 5, 10, 20, 50])); axis.set_major_formatter(mticker.ScalarFormatter())
+    axis.set_minor_formatter(mticker.NullFormatter())
+ax.legend(fontsize=8); ax.set_title("Baumgarte drift loss at a 20 ms RK4 step", fontsize=10)
+fig
+'''),
+("md", r'''
+The grid confirms that the descent did not miss much: the best of the 144 points is only 1.41 times below the
+default, the tuned gains (30 steps) 1.31 times. The loss grows quickly away from the valley, and in the corner of
+large $\alpha$ and small $\beta$ the stabilisation itself is unstable under RK4 (the diverged corner of the map, $1.2\cdot 10^{240}$).
+Halving the plant step instead lowers the loss 321 times, and halving it again $91706/321 = 286$ times more: about
+$2^8 = 256$ per halving, i.e. $\phi \propto h^4$, RK4's order. The drift is the integrator's truncation error; $\alpha, \beta$ only
+decide how much of it is carried over from step to step. (At 0.56 µm the drift was harmless to begin with.)
+
 ## 2. Servo gains of `LagrangeCTC` (3.31) under mismatch and disturbance
+
+The loss is $10^4$ times the time mean of $|\sigma|^2$ (so it reads in cm$^2$: a loss of 6.4 is an RMS servo error of
+about 2.5 cm), plus $3\cdot 10^{-5}$ times the time mean of $|\Delta u/\Delta t|^2$, an input-rate penalty against aggressive
+gains; sampled at 10 ms for 1.5 s, on tasks with masses off by up to 20 %, a 5 N push at 0.3 s on each free point's
+$x$ and a random held force.
 '''),
 ("code", r'''
 prob_s = crane_servo_problem(**size)
@@ -806,38 +891,112 @@ print(f"validation loss {res_s.val_initial:.3e} -> {res_s.val_final:.3e} (x{res_
 plot.plot_tuning(res_s, title="servo gains K_alpha, K_beta: tracking loss")
 '''),
 ("md", r'''
-## Before and after on a held-out task
+### Why the servo loss falls so much, and what stops it
 
-The same closed loop with the initial and the tuned servo gains on the first validation task (plant masses of
-that task, the push and the disturbance of the tuning problem). The controller is a pytree whose gains are array
-leaves, so one jitted function serves both gain sets (one compilation).
+Without integral action, a constant unmodelled force leaves a constant servo error inversely proportional to
+$K_\beta$ (notebook 3 derives it: the model accelerates under the force difference as a free body would, and (3.31)
+turns that acceleration into $\sigma = -\ddot\sigma_{model}/K_\beta$). Here there are two such forces, the weight error
+of payload and connector and, after 0.3 s, the push (10 N on the 4 kg payload: $x_C$ off by $2.5\ \mathrm{m\,s^{-2}}/K_\beta$):
+
+$$\sigma_\infty \approx \frac{1}{K_\beta}\bigl(2.5\ \mathrm{m\,s^{-2}}\cdot[t > 0.3\,\mathrm{s}],\; -g\,\delta_p,\; g(\delta_p - \delta_c),\; 0\bigr).$$
+
+So the tracking term falls like $1/K_\beta^2$. The next cell evaluates, on the validation tasks, both loss terms at
+the initial and the tuned gains and along the ray $K_\alpha = c\sqrt{K_\beta}$ through the tuned gains (damping ratio
+$c/2$), and the time mean of $|\sigma_\infty|^2$ above as the static estimate of the tracking term. One jitted, vmapped
+function of the public `closed_loop` and loss functions; it also returns the error histories for the figure after it.
 '''),
 ("code", r'''
 val = prob_s.val_tasks
-task = val.task(0)
-plant0 = prob_s.plant.model.replace(params=task["plant_params"])
-
 @jax.jit
-def rollout(ctrl):
-    return jaxctc.closed_loop(plant0, ctrl, task["q0"], task["qd0"], prob_s.ts, disturbance=prob_s.disturbance,
-                              disturbance_std=prob_s.disturbance_std, key=task["key"])
+def servo_terms(k_alpha, k_beta):
+    """(G,) gains -> (G, B, 3) [tracking_loss, input_rate_loss, the problem's loss] per validation task, (G, B, N) |sigma|(t)."""
+    def one(ka, kb, q0, qd0, sp, pp, key):
+        plant = dataclasses.replace(prob_s.plant, model=prob_s.plant.model.replace(params=pp))
+        ctrl = dataclasses.replace(prob_s.controller, k_alpha=ka, k_beta=kb, servo=prob_s.controller.servo.replace(params=sp))
+        r = jaxctc.closed_loop(plant, ctrl, q0, qd0, prob_s.ts, substeps=prob_s.substeps, disturbance=prob_s.disturbance,
+                               disturbance_std=prob_s.disturbance_std, key=key, throw=False)
+        return jnp.stack([jaxctc.tracking_loss(r), jaxctc.input_rate_loss(r), prob_s.loss(r)]), jnp.linalg.norm(r.servo_error, axis=1)
+    per_gain = lambda ka, kb: jax.vmap(lambda *task: one(ka, kb, *task))(val.q0, val.qd0, val.servo_params, val.plant_params, val.keys)
+    return jax.vmap(per_gain)(k_alpha, k_beta)
+w_track, w_rate = 1e4, 1e4 * 3e-9     # the problem's loss: 1e4 * (tracking_loss + 3e-9 * input_rate_loss) (its docstring)
+ka0, kb0 = (float(res_s.initial_gains[k]) for k in ("controller.k_alpha", "controller.k_beta"))
+ka1, kb1 = (float(res_s.gains[k]) for k in ("controller.k_alpha", "controller.k_beta"))
+c = ka1 / np.sqrt(kb1)
+ray = np.array([100.0, 400.0, 1600.0] if SMALL else [50.0, 100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0, 6400.0])
+KA, KB = np.r_[ka0, ka1, c * np.sqrt(ray)], np.r_[kb0, kb1, ray]
+t0 = time.perf_counter()
+terms, snorm = (np.asarray(x) for x in servo_terms(jnp.asarray(KA), jnp.asarray(KB)))
+print(f"{KA.size} gain pairs x {len(val)} tasks in {time.perf_counter() - t0:.1f} s (compilation included)")
+track, rate = w_track * terms[..., 0].mean(axis=1), w_rate * terms[..., 1].mean(axis=1)
+print(f"check: the two weighted terms add up to the problem's loss to {np.max(np.abs(track + rate - terms[..., 2].mean(axis=1)) / terms[..., 2].mean(axis=1)):.0e} "
+      f"(relative); the initial and tuned totals equal tune's validation losses to "
+      f"{max(abs(track[0] + rate[0] - res_s.val_initial) / res_s.val_initial, abs(track[1] + rate[1] - res_s.val_final) / res_s.val_final):.0e}")
+g = float(prob_s.plant.model.params["g"]); nom = prob_s.plant.model.params
+d_p = np.asarray(val.plant_params["m_payload"]) / float(nom["m_payload"]) - 1
+d_c = np.asarray(val.plant_params["m_P2"]) / float(nom["m_P2"]) - 1
+t = np.asarray(prob_s.ts); push = 2 * 5.0 / float(nom["m_payload"]) * np.asarray(jax.nn.sigmoid((t - 0.3) / 0.02))
+def static(kb):   # time mean of |sigma_inf|^2 over the validation tasks, times the loss weight
+    return w_track * np.mean(push[None] ** 2 + (g * d_p[:, None]) ** 2 + (g * (d_p - d_c)[:, None]) ** 2) / kb**2
+print(f"\n{'':22s} {'K_alpha':>8s} {'K_beta':>8s} {'tracking':>9s} {'(static)':>9s} {'ratio':>6s} {'rate':>7s} {'total':>7s}  RMS |sigma|")
+for i, (ka, kb) in enumerate(zip(KA, KB)):
+    lab = "initial" if i == 0 else "tuned" if i == 1 else f"ray, zeta = {c / 2:.2f}"
+    print(f"{lab:22s} {ka:8.1f} {kb:8.1f} {track[i]:9.4f} {static(kb):9.4f} {track[i] / static(kb):6.3f} {rate[i]:7.4f} {track[i] + rate[i]:7.4f}  "
+          f"{np.sqrt(track[i] / w_track) * 100:.2f} cm")
+print(f"\ninitial -> tuned: total x{(track[0] + rate[0]) / (track[1] + rate[1]):.1f}; tracking x{track[0] / track[1]:.1f} "
+      f"((K_beta ratio)^2 = {(kb1 / kb0) ** 2:.1f}), rate x{rate[1] / rate[0]:.2f} higher; "
+      f"share of the rate term: {rate[0] / (track[0] + rate[0]):.0%} -> {rate[1] / (track[1] + rate[1]):.0%}")
+j = 2 + int(np.argmin(track[2:] + rate[2:]))
+print(f"lowest total on the ray: K_beta = {KB[j]:.0f}, {track[j] + rate[j]:.4f} (tuned: {track[1] + rate[1]:.4f})")
+dt_s = float(prob_s.ts[1] - prob_s.ts[0])
+print(f"sampled double integrator at {dt_s * 1e3:.0f} ms (docs/theory.md section 8): a = K_alpha dt = {ka1 * dt_s:.2f}, "
+      f"b = K_beta dt^2 = {kb1 * dt_s**2:.3f}; on this ray stable up to K_beta = {(2 / c) ** 2 / dt_s**2:.0f} (a < 2)")
+fig = plot.figure((6.5, 4.0)); ax = fig.subplots()
+r_ = slice(2, None)
+ax.loglog(KB[r_], track[r_], "o-", label="tracking term (measured)")
+ax.loglog(KB[r_], [static(kb) for kb in KB[r_]], "k:", label="static estimate ~ 1/K_beta^2")
+ax.loglog(KB[r_], rate[r_], "s-", label="input-rate term")
+ax.loglog(KB[r_], track[r_] + rate[r_], "-", color="0.3", lw=2, label="total")
+ax.plot([kb0, kb1], [track[0] + rate[0], track[1] + rate[1]], "r*", ms=12, label="initial, tuned")
+ax.set_xlabel(f"K_beta (K_alpha = {c:.2f} sqrt(K_beta))"); ax.set_ylabel("validation loss terms")
+ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=8); ax.set_title("servo loss along the ray through the tuned gains", fontsize=10)
+fig
+'''),
+("md", r'''
+At the initial gains the loss is almost all tracking error (the rate term is about 1 % of it), and that error is
+the static one: the run is 18 % below the estimate at $K_\beta = 100$ (the slow loop takes a while to build the static
+error up, after the start and after the push) and within 0.4 % of it at the tuned gains. Raising $K_\beta$ 6.2 times lowers the tracking term 31 times
+(38 for a pure $1/K_\beta^2$), while the rate term, which grows with the gains (the loop answers the push and the random
+force with faster input changes), grows 2.2 times; at the tuned point the two terms are about equal, which is where a
+$1/K_\beta^2$ term and a growing one balance. Along the ray the total has its minimum near $K_\beta = 800$, about 10 % below
+the tuned point (30 steps of adam(0.1) on the log gains had not quite arrived); beyond it the rate penalty wins.
+The sample time is not what limits the gains here: at 10 ms the tuned gains are far inside the sampled double
+integrator's stable region (on this ray up to $K_\beta \approx 21000$; notebook 5 puts them on the crane's 10 ms chart).
+The tracking term alone keeps falling like $1/K_\beta^2$ along the whole ray (to $K_\beta = 6400$; measured over static
+estimate 0.98 to 1.09 from $K_\beta = 400$ on); it is the input-rate penalty that sets the optimum. Integral action would remove
+the static error itself.
 
-import dataclasses
-before = rollout(dataclasses.replace(prob_s.controller, servo=prob_s.controller.servo.replace(params=task["servo_params"])))
-after = rollout(dataclasses.replace(res_s.controller, servo=res_s.controller.servo.replace(params=task["servo_params"])))
+## Before and after on a held-out task
+
+The error history of the first validation task (its plant masses, the push and the random force of the tuning
+problem), with the initial and the tuned servo gains: the two first rows of the call above.
+'''),
+("code", r'''
 fig = plot.figure((7.0, 3.6)); ax = fig.subplots()
-for r, lab in ((before, "initial gains"), (after, "tuned gains")):
-    e = np.sqrt(np.sum(np.asarray(r.servo_error) ** 2, axis=1))
-    ax.semilogy(np.asarray(r.t), np.maximum(e, 1e-16), label=f"{lab}: RMS {np.sqrt(np.mean(e**2)):.2e}")
+for i, lab in ((0, "initial gains"), (1, "tuned gains")):
+    e = snorm[i, 0]
+    ax.semilogy(t, np.maximum(e, 1e-16), label=f"{lab}: RMS {np.sqrt(np.mean(e**2)):.2e} m")
 ax.axvline(0.3, color="0.5", ls=":", lw=1); ax.text(0.31, ax.get_ylim()[0] * 3, "push", fontsize=8)
-ax.set_xlabel("time t [s]"); ax.set_ylabel("|σ| servo error"); ax.legend(fontsize=8); ax.grid(True, which="both", alpha=0.3)
+ax.set_xlabel("time t [s]"); ax.set_ylabel("|σ| servo error [m]"); ax.legend(fontsize=8); ax.grid(True, which="both", alpha=0.3)
 ax.set_title("held-out task: servo error before and after tuning", fontsize=10)
 fig
 '''),
 ("md", r'''
 **Summary.** Gradient tuning through the whole closed loop (RK4 plant, the controller's hyper-matrix solves) lowers
 the validation loss of both problems; positive gains are guaranteed by the parametrisation, and failing tasks
-would be masked out of the batch mean instead of poisoning it (`TuneResult.masked`).
+would be masked out of the batch mean instead of poisoning it (`TuneResult.masked`). How much it can lower a loss
+depends on what the gains control: the servo gains set a static error $\propto 1/K_\beta$ and are limited only by the
+input-rate penalty (16.5 times lower loss), while the Baumgarte gains act on a drift that the RK4 step sets
+($\propto h^4$): they can only keep it from accumulating (1.31 times lower; a finer step does far more).
 '''),
 ]
 
