@@ -145,3 +145,16 @@ def rollout_function(step_ext: ca.Function, N: int, B: int, n_threads: int):
     X = acc(x0, ts)
     roll = ca.Function("roll", [x0, ts], [X[:, N - 1]])
     return roll.map(B, "thread", n_threads) if B > 1 else roll
+
+
+def rollout_fold(step: ca.Function, N: int):
+    """The strongest CasADi formulation of W1 (the reference column): the whole N-step rollout
+    as one generated C function, ``step.fold(N)`` (x0 (12,), ts (1, N)) -> x_N, so the time loop
+    runs inside the compiled C and only the final state leaves it; compiled like the step (gcc
+    -O3 -march=native).  Returns (external, build info); `batched` maps it over the batch."""
+    return compile_external(step.fold(N), f"crane_fold{N}")
+
+
+def batched(fn: ca.Function, B: int, n_threads: int) -> ca.Function:
+    """`fn` mapped over B columns on n_threads threads (CasADi's thread map), itself for B = 1."""
+    return fn.map(B, "thread", n_threads) if B > 1 else fn

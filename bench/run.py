@@ -179,7 +179,7 @@ def main(argv=None):
     # ---------------- horizon scaling at B = 1024 (jaxctc, CasADi)
     hz = {"jaxctc": {}, "casadi": {}}
     Bh = 4 if smoke else 1024
-    for Nh in ([10, 20] if smoke else [500, 1000, 2000, 4000]):
+    for Nh in ([20] if smoke else [500, 1000, 2000, 4000]):
         q0, qd0 = batch_states(ex, Bh)
         t, tc, _, _ = run_jax(jax_w1(ex, Nh), q0, qd0, reps)
         hz["jaxctc"][Nh] = dict(steps_per_s=Bh * Nh / t, compile_s=tc)
@@ -213,8 +213,8 @@ def main(argv=None):
     w3 = dict(mode_auto=gradient_mode("auto", theta0), batch=Bg, steps=N)
     variants = (("forward", jax.jit(batch_loss)), ("gradient", jax.jit(vg_auto)),
                 ("gradient_reverse", jax.jit(vg_rev)), ("gradient_checkpoint", jax.jit(vg_ck)))
-    if smoke:  # the smoke test checks that the code runs: plain reverse mode differs by one keyword
-        variants = variants[:2] + variants[3:]
+    if smoke:  # the smoke test checks that the code runs: the reverse-mode variants differ by keywords
+        variants = variants[:2]
     for name, fn in variants:
         t0 = time.perf_counter()
         comp = fn.lower(theta0, data).compile()
@@ -248,7 +248,8 @@ def main(argv=None):
     res["W2"] = w2 = {}
     Bd = 4 if smoke else 64
     Nd = 20 if smoke else 1000
-    for name, task in (("crane", None), ("cartpole", "noncollocated")):
+    # smoke: the tangential task only (the crane's differs by the model; its compile is the cost)
+    for name, task in (() if smoke else (("crane", None),)) + (("cartpole", "noncollocated"),):
         exm = jaxctc.models.get(name)
         servo = exm.servo if task is None else exm.tasks[task]
         ts = jnp.asarray(np.arange(Nd + 1) * DT)

@@ -130,7 +130,8 @@ def coupling(model: Model, servo: ServoConstraint, q: Array, t=0.0) -> Coupling:
 
 
 class CTCSolution(NamedTuple):
-    """One solve of the extended hyper-matrix: q'' (n,), lam (m,), u (l,), status, coupling rcond."""
+    """One solve of the extended hyper-matrix: q'' (n,), lam (m,), u (l,), status, coupling rcond
+    (None when not computed: `ctc_accelerations(..., with_rcond=False)`)."""
 
     qdd: Array
     lam: Array
@@ -150,6 +151,7 @@ def ctc_accelerations(
     k_beta=100.0,
     alpha=DEFAULT_ALPHA,
     beta=DEFAULT_BETA,
+    with_rcond: bool = True,
 ) -> CTCSolution:
     """Solve the extended hyper-matrix of docs/theory.md, section 4A at one state for (q'', lam, u).
 
@@ -160,10 +162,17 @@ def ctc_accelerations(
     with b_phi from (3.27) (gains alpha, beta) and b_sigma from (3.31) (gains K_alpha, K_beta,
     scalars or l x l matrices).
 
+    Arguments:
+        with_rcond: compute `CTCSolution.rcond` (static).  False (the controller and the
+            integrated inverse dynamics, whose status comes from the pivots) leaves it None: its
+            unrolled singular values were about 85 % of the traced step (7 000 of 8 200 equations
+            on the crane) although XLA then removed them as dead code, so every trace,
+            transformation and compile paid for them.
+
     Returns:
         `CTCSolution`; status TANGENTIAL when sigma_q N H is singular (then u is not meaningful),
         SINGULAR when A M^-1 A^T is, NONFINITE on NaN/inf.  For m, l <= 8 the status is decided
-        from the scaled pivots of the eliminations (cheap), rcond is always the scaled
+        from the scaled pivots of the eliminations (cheap); rcond (with_rcond=True) is the scaled
         singular-value ratio of `coupling`.
     """
     terms = dynamics_terms(model, q, qd, t, alpha, beta)
@@ -172,7 +181,8 @@ def ctc_accelerations(
     A, S, H, M = terms.phi.jac, sl.jac, terms.H, terms.M
     m, l = A.shape[0], H.shape[1]
     if max(m, l) > _small.UNROLL_MAX:
-        return _ctc_accelerations_lapack(terms, sl, b_sigma)
+        sol = _ctc_accelerations_lapack(terms, sl, b_sigma)
+        return sol if with_rcond else sol._replace(rcond=None)
     # Performance path (docs/theory.md, section 6): M^-1 once (unbatched and loop-invariant for constant M), block
     # elimination of lam with P = A M^-1 A^T (m x m), so that the l x l system left for u is
     # exactly -(sigma_q N H) u = ..., the coupling matrix itself; tiny solves and singular values
@@ -198,11 +208,10 @@ def ctc_accelerations(
         lam = jnp.zeros((0,), q.dtype)
         singular_P = jnp.asarray(False)
     qdd = mm(Minv_H, u) - Minv_C - mm(Minv_At, lam)
-    # status from the pivots of the eliminations just done (a few comparisons); the returned
-    # rcond keeps its singular-value definition and is dead code (removed by XLA) where, as in
-    # `LagrangeCTC.step`, only u and the status are used.
+    # status from the pivots of the eliminations just done (a few comparisons); rcond keeps its
+    # singular-value definition and is traced only when asked for
     tangential = _pivot_tangential(piv_G, S, H, Minv, model.constant_mass)
-    rcond = _coupling_rcond(G, S, H, Minv, model.constant_mass)
+    rcond = _coupling_rcond(G, S, H, Minv, model.constant_mass) if with_rcond else None
     y = jnp.concatenate([lam, u])
     finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(qdd))
     status = jnp.where(
@@ -314,15 +323,17 @@ class Multipliers(InverseDynamicsMethod):
             return Sample(q, qd, (), carry, ok, ())
 
         def accel(q, qd, t, hold):
-            sol = ctc_accelerations(
-                model, servo, q, qd, t, k_alpha=self.k_alpha, k_beta=self.k_beta, alpha=self.alpha, beta=self.beta
-            )
+            sol = ctc_accelerations(model, servo, q, qd, t, k_alpha=self.k_alpha, k_beta=self.k_beta,
+                                    alpha=self.alpha, beta=self.beta, with_rcond=False)
             return sol.qdd, sol
 
         q, qd, _, sol, st = time_loop(
             ts, q0, qd0, (), sample, accel, substeps=self.substeps, aux_status=lambda s: s.status
         )
-        return Trajectory(ts, q, qd, sol.u, sol.lam, st), dict(coupling_rcond=sol.rcond)
+        # the diagnostic once per sample, outside the loop (vectorised LAPACK SVDs, not traced into
+        # every RK4 stage)
+        rcond = jax.vmap(lambda q_, t_: coupling(model, servo, q_, t_).rcond)(q, ts)
+        return Trajectory(ts, q, qd, sol.u, sol.lam, st), dict(coupling_rcond=rcond)
 
 
 @jax.tree_util.register_dataclass
@@ -354,9 +365,8 @@ class LagrangeCTC(Controller):
 
     def step(self, state, q: Array, qd: Array, t, dt) -> ControlOutput:
         """Input for the coming sample from the measured state (q, qd) at time t."""
-        sol = ctc_accelerations(
-            self.model, self.servo, q, qd, t, k_alpha=self.k_alpha, k_beta=self.k_beta, alpha=self.alpha, beta=self.beta
-        )
+        sol = ctc_accelerations(self.model, self.servo, q, qd, t, k_alpha=self.k_alpha, k_beta=self.k_beta,
+                                alpha=self.alpha, beta=self.beta, with_rcond=False)
         return ControlOutput(sol.u, state, sol.status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:

@@ -8,6 +8,7 @@ of arrays: `simulate` jits, vmaps over initial states and `model.params`, and di
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple, Union
 
 import jax
@@ -416,8 +417,28 @@ def closed_loop(
     controller.check(q0, qd0, ts[0], dt0)
     if hasattr(controller, "model"):  # once, eagerly (docs/theory.md, section 8)
         warn_if_non_minimum_phase(controller.model, controller.servo, q0, qd0, ts[0], type(controller).__name__)
+    keys = jax.random.split(key, ts.shape[0]) if random else jnp.zeros((ts.shape[0], 2), jnp.uint32)
+    c0 = controller.init(q0, qd0, ts[0])  # outside the jit: an init may read the concrete start
+    roll = _closed_loop(plant, controller, c0, q0, qd0, ts, keys, disturbance_std, noise_std, substeps=substeps,
+                        disturbance=disturbance, divergence=divergence, checkpoint=checkpoint, unroll=unroll,
+                        delay=delay, random=random)
+    if throw:
+        raise_on_failure(roll.status, "closed_loop")
+    return roll
+
+
+@functools.partial(jax.jit, static_argnames=("substeps", "disturbance", "divergence", "checkpoint", "unroll", "delay",
+                                             "random"))
+def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, disturbance_std, noise_std, *, substeps,
+                 disturbance, divergence, checkpoint, unroll, delay, random) -> Rollout:
+    """The loop of `closed_loop` after its eager checks, one `jax.jit` per configuration (the
+    static arguments, the model's and the controller's callables and static fields, the
+    shapes, the controller state's structure): a second call with other gains, states, grid
+    values or seeds reuses the compiled program, and under an outer jit / vmap / grad it is
+    inlined.  c0: the controller's `init` state."""
+    model = plant.model
     N, n = ts.shape[0], q0.shape[0]
-    keys = jax.random.split(key, N) if random else jnp.zeros((N, 2), jnp.uint32)
+    dt0 = ts[1] - ts[0]
     servo = controller.servo
     use_force = disturbance is not None or random
 
@@ -449,7 +470,6 @@ def closed_loop(
     test = divergence_test(divergence, q0, phi0=model.phi(q0, ts[0]),
                            sigma_ref=jax.vmap(lambda t: servo(q0, t))(ts) if divergence is not None else None)
     diverged = None if test is None else (lambda t, dt, q, qd, rec: test(dt, q, qd, sigma=rec[1], phi=rec[2]))
-    c0 = controller.init(q0, qd0, ts[0])
     if delay:
         c0 = (c0, controller.step(c0, q0, qd0, ts[0], dt0).u)
     q, qd, (u, se, ce), lam, st = time_loop(
@@ -457,10 +477,7 @@ def closed_loop(
     )
     # a traced start is not checked above (no Python branch on values): its step 0 says so
     st = st.at[0].max(checks.consistency_status(model, q0, qd0, ts[0]))
-    roll = Rollout(ts, q, qd, u, lam, se, ce, st)
-    if throw:
-        raise_on_failure(st, "closed_loop")
-    return roll
+    return Rollout(ts, q, qd, u, lam, se, ce, st)
 
 
 def checks_delay(delay, where: str) -> int:

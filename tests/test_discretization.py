@@ -23,16 +23,26 @@ def trolley():
 
 @pytest.fixture(scope="module")
 def runs(trolley):
-    """Inverse dynamics by BE and BDF2 at steps 16 ms ... 0.25 ms: (h, ts, u, exact u, status)."""
+    """Inverse dynamics by BE and BDF2 at steps 16 ms ... 0.25 ms: (h, ts, u, exact u, status) on
+    [0, HORIZON].
+
+    Every step runs on a grid of the same length (that of 0.25 ms over HORIZON; at 16 ms it
+    reaches 77 s, the load at rest after t = 1 s), so each scheme compiles once instead of once
+    per step; the samples on [0, HORIZON] are kept.  The methods are causal, so their inputs
+    there are those of the short grid (measured: bitwise equal); the accuracy monitor sees the
+    longer grid's samples around the cut and its peak over the longer grid, so a few statuses
+    differ from a run on [0, HORIZON] alone: each is still the monitor's verdict on that sample."""
     exact = jax.jit(jax.vmap(lambda t: trolley.extras["exact_inputs"](t, trolley.model.params, trolley.servo.params)))
+    n_grid = int(round(HORIZON / 2.5e-4)) + 1
     out = {}
     for scheme in ("be", "bdf2"):
         f = jax.jit(lambda ts, m=jaxctc.Discretization(scheme=scheme): jaxctc.inverse_dynamics(
             trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=m, throw=False))
         for h in (16e-3, 8e-3, 4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4):
-            ts = jnp.arange(int(round(HORIZON / h)) + 1, dtype=float) * h
-            tr = f(ts)
-            out[scheme, h] = (np.asarray(ts), np.asarray(tr.u), np.asarray(exact(ts)), np.asarray(tr.status))
+            n = int(round(HORIZON / h)) + 1
+            tr = f(jnp.arange(n_grid, dtype=float) * h)
+            ts = jnp.arange(n, dtype=float) * h
+            out[scheme, h] = (np.asarray(ts), np.asarray(tr.u)[:n], np.asarray(exact(ts)), np.asarray(tr.status)[:n])
     return out
 
 

@@ -38,8 +38,16 @@ def available() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))
 
 
+_BUILT: dict = {}
+
+
 def get(name: str, **overrides) -> Example:
     """Build example `name` with keyword overrides of its defaults (see the model's docstring).
+
+    The same name and (hashable) overrides return the same `Example` object: its model and task
+    functions are then the same Python objects, so jit caches (`closed_loop`'s, `evaluate`'s, a
+    user's `jax.jit`) recognise them instead of tracing and compiling again.  Treat an Example
+    as read-only (use ``model.replace(params=...)`` for variants).
 
     Raises:
         ValueError: unknown model name, or an override the model does not accept.
@@ -53,4 +61,11 @@ def get(name: str, **overrides) -> Example:
     bad = [k for k in overrides if k not in accepted]
     if bad:
         raise ValueError(f"jaxctc.models.get: model {name!r} has no option(s) {bad}; options: {accepted}")
-    return fn(**overrides)
+    try:
+        key = (name, tuple(sorted(overrides.items())))
+        hash(key)
+    except TypeError:  # an array override: build afresh
+        return fn(**overrides)
+    if key not in _BUILT:
+        _BUILT[key] = fn(**overrides)
+    return _BUILT[key]
