@@ -102,7 +102,7 @@ def main(argv=None):
             raise ImportError
         import casadi as ca
 
-        from .casadi_impl import CraneCasadi, compile_external, rollout_function
+        from .casadi_impl import CraneCasadi, batched, compile_external, rollout_fold, rollout_function
     except ImportError:
         ca = None
 
@@ -122,7 +122,10 @@ def main(argv=None):
     nb = CraneNumpy(p, r, M)
 
     # ---------------- W1 closed loop
-    w1 = {"jaxctc": {}, "jaxctc_sharded": {}, "casadi": {}, "numpy": {}}
+    # casadi_fold: the strongest CasADi formulation (the reference): the whole rollout generated
+    # as C (step.fold(N)), thread map over the batch.  casadi: the step as generated C, the time
+    # loop in CasADi's virtual machine (mapaccum), thread map.
+    w1 = {"jaxctc": {}, "jaxctc_sharded": {}, "casadi_fold": {}, "casadi": {}, "numpy": {}}
     fj = jax_w1(ex, N)
     fs = jax_w1_sharded(ex, N)
     if ca is not None:
@@ -131,6 +134,8 @@ def main(argv=None):
         ext, cinfo = compile_external(step, "crane_step")
         res["casadi_build"] = {k: v for k, v in cinfo.items() if k != "so"}
         res["casadi_step_instructions"] = int(step.n_instructions())
+        fold, finfo = rollout_fold(step, N)
+        res["casadi_fold_build"] = {k: v for k, v in finfo.items() if k != "so"}
     for B in Bs:
         q0, qd0 = batch_states(ex, B)
         t, tc, (qj, qdj, st), _ = run_jax(fj, q0, qd0, reps)
@@ -152,6 +157,10 @@ def main(argv=None):
             tcas, xf = _best(lambda: np.asarray(roll(x0, tsr)), reps)
             w1["casadi"][B] = dict(s=tcas, steps_per_s=B * N / tcas)
             finals["casadi"] = xf.T
+            rf = batched(fold, B, n_cores)
+            tfold, xff = _best(lambda: np.asarray(rf(x0, tsr)), reps)
+            w1["casadi_fold"][B] = dict(s=tfold, steps_per_s=B * N / tfold, threads=n_cores if B > 1 else 1)
+            finals["casadi_fold"] = xff.T
         for a in finals:
             for b in finals:
                 if a < b:
@@ -159,7 +168,7 @@ def main(argv=None):
                     w1.setdefault("agreement", {})[f"{B}:{a}-{b}"] = d
                     if not d <= 1e-8:
                         failures.append(f"W1 B={B}: {a} and {b} final states differ, rel {d:.2e}")
-        print(f"W1 B={B:5d}: " + "  ".join(f"{k} {w1[k][B]['steps_per_s']:.3g}" for k in ("jaxctc", "jaxctc_sharded", "casadi", "numpy") if B in w1[k]) + " steps/s", flush=True)
+        print(f"W1 B={B:5d}: " + "  ".join(f"{k} {w1[k][B]['steps_per_s']:.3g}" for k in ("jaxctc", "jaxctc_sharded", "casadi_fold", "casadi", "numpy") if B in w1[k]) + " steps/s", flush=True)
     res["W1"] = w1
 
     # flops per step: XLA's count of one unbatched jaxctc step, CasADi's instruction count
@@ -390,20 +399,26 @@ def _write(res, out, smoke):
          f"jax {res['versions']['jax']}, numpy {res['versions']['numpy']}, casadi {res['versions']['casadi']}.  "
          f"Peak (np.dot 2000^2, float64): {res['peak_flops_np_dot'] / 1e9:.1f} GFlop/s.", "",
          f"## W1 closed-loop crane, LagrangeCTC + RK4 plant, dt = 1 ms, {res['settings']['steps']} steps (trajectory-steps/s)", "",
-         "| B | jaxctc (1 device) | jaxctc sharded (1 device per core) | CasADi C (map thread) | NumPy batched | "
-         "jaxctc/CasADi | sharded/CasADi | jaxctc/NumPy | sharded/NumPy | jaxctc compile s |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "Reference: **CasADi fold** = the whole rollout generated as C (`step.fold(N)`: the time loop inside the "
+         "compiled C, only the final state returned, as jaxctc's W1 function returns), gcc -O3 -march=native, "
+         "`map(B, \"thread\", cores)`.  CasADi mapaccum = the step as generated C, the time loop in CasADi's "
+         "virtual machine.", "",
+         "| B | jaxctc (1 device) | jaxctc sharded (1 device per core) | CasADi fold (reference) | CasADi mapaccum | "
+         "NumPy batched | jaxctc/fold | sharded/fold | jaxctc/mapaccum | sharded/NumPy | jaxctc compile s |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for B in Bs:
         j = w1["jaxctc"][B]["steps_per_s"]
         js = w1.get("jaxctc_sharded", {}).get(B, {}).get("steps_per_s")
         c = w1["casadi"].get(B, {}).get("steps_per_s")
+        cf = w1.get("casadi_fold", {}).get(B, {}).get("steps_per_s")
         n = w1["numpy"][B]["steps_per_s"]
-        L.append(f"| {B} | {_fmt(j)} | {_fmt(js)} | {_fmt(c)} | {_fmt(n)} | {_fmt(None if c is None else j / c)} | "
-                 f"{_fmt(None if c is None or js is None else js / c)} | {_fmt(j / n)} | {_fmt(None if js is None else js / n)} | "
+        L.append(f"| {B} | {_fmt(j)} | {_fmt(js)} | {_fmt(cf)} | {_fmt(c)} | {_fmt(n)} | "
+                 f"**{_fmt(None if cf is None else j / cf)}** | **{_fmt(None if cf is None or js is None else js / cf)}** | "
+                 f"{_fmt(None if c is None else j / c)} | {_fmt(None if js is None else js / n)} | "
                  f"{w1['jaxctc'][B]['compile_s']:.1f} |")
     fps = res["flops_per_step"]
     L += ["", f"Flops per step: XLA cost analysis of the jaxctc step {_fmt(fps['xla_jaxctc'])}; CasADi SX instructions "
-          f"of the same step (no status check) {fps['casadi_instructions']}.  Fraction of the np.dot peak at the largest B "
+          f"of the same step (no status check) {fps['casadi_instructions']} (the same SX step in both CasADi columns).  Fraction of the np.dot peak at the largest B "
           "(CasADi instruction count as the flop count): "
           + ", ".join(f"{k} {100 * v[Bs[-1]]:.2f}%" for k, v in res["flop_bound_fraction"].items() if Bs[-1] in v), ""]
     L += ["## Horizon (B = %s)" % ("4" if smoke else "1024"), "", "| steps | jaxctc steps/s | jaxctc compile s | CasADi steps/s |", "|---|---|---|---|"]
@@ -457,7 +472,7 @@ def _write(res, out, smoke):
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(6, 4))
-        for k in ("jaxctc", "jaxctc_sharded", "casadi", "numpy"):
+        for k in ("jaxctc", "jaxctc_sharded", "casadi_fold", "casadi", "numpy"):
             if w1.get(k):
                 xs = sorted(w1[k])
                 ax.loglog(xs, [w1[k][b]["steps_per_s"] for b in xs], "o-", label=k)
