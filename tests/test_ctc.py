@@ -1,6 +1,8 @@
 """Issue 4: inverse dynamics (multipliers / discretization / newton), LagrangeCTC, DiscretizationCTC,
 closed loop.  Horizons are kept short and each jitted function is compiled once per module."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,14 +38,24 @@ def invdyn():
 
 @pytest.fixture(scope="module")
 def crane_pair(crane, invdyn):
-    """multipliers vs discretization on the default crane task over [0, 2 s] at two steps."""
+    """multipliers vs discretization on the default crane task over [0, 2 s] at two steps.
+
+    Both steps run on a 401-sample grid (h = 10 ms then reaches 4 s) and keep the samples on
+    [0, 2 s]: one compile per method instead of two; the methods march forward, so the kept
+    samples are those of the short grid (measured: the same gap, 1.80e-3)."""
     out = {}
     for N in (201, 401):
-        ts = jnp.linspace(0.0, 2.0, N)
+        ts = jnp.arange(401, dtype=float) * (2.0 / (N - 1))
         a = invdyn["multipliers"](crane.model, crane.servo, ts, crane.q0, crane.qd0)
         b = invdyn["discretization"](crane.model, crane.servo, ts, crane.q0, crane.qd0)
-        out[N] = (a, b)
+        out[N] = tuple(_head(x, N) for x in (a, b))
     return out
+
+
+def _head(tr, N):
+    """The first N samples of a trajectory (every per-sample array of it)."""
+    return dataclasses.replace(tr, t=tr.t[:N], q=tr.q[:N], qd=tr.qd[:N], u=tr.u[:N], lam=tr.lam[:N],
+                               status=tr.status[:N], stats={k: v[:N] for k, v in tr.stats.items()})
 
 
 def test_crane_multipliers_vs_discretization(crane_pair):
@@ -61,10 +73,10 @@ def test_crane_multipliers_vs_discretization(crane_pair):
 def test_crane_three_task_forms_same_inputs(crane, crane_pair, invdyn):
     """(3.16), (3.17)-(3.18) and (3.19)-(3.22) give the same u (direct discretization; the
     general form's u is compared with the multipliers method above)."""
-    ts = jnp.linspace(0.0, 2.0, 201)
+    ts = jnp.arange(401, dtype=float) * 0.01  # the grid of crane_pair[201] (same compiled function)
     ref = crane_pair[201][1]
     for form in ("output", "coordinates"):
-        b = invdyn["discretization"](crane.model, crane.tasks[form], ts, crane.q0, crane.qd0)
+        b = _head(invdyn["discretization"](crane.model, crane.tasks[form], ts, crane.q0, crane.qd0), 201)
         assert int(jnp.max(b.status)) == 0
         np.testing.assert_allclose(b.u, ref.u, atol=1e-6 * float(jnp.max(jnp.abs(ref.u))))
 
@@ -163,12 +175,14 @@ def trolley():
 @pytest.fixture(scope="module")
 def trolley_errors(trolley, invdyn):
     """Relative error of the discretization inputs against the closed-form (flat) inputs, at 1000
-    and 2000 steps over the 6 s manoeuvre."""
+    and 2000 steps over the 6 s manoeuvre (both on a 2001-sample grid, the first N samples kept:
+    one compile; measured the same errors as on the short grid)."""
     T = float(trolley.servo.params["T"])
     out = {}
     for N in (1001, 2001):
         ts = jnp.linspace(0.0, T, N)
-        tr = invdyn["discretization"](trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0)
+        tr = _head(invdyn["discretization"](trolley.model, trolley.servo, jnp.arange(2001, dtype=float) * (T / (N - 1)),
+                                            trolley.q0, trolley.qd0), N)
         assert int(jnp.max(tr.status)) == 0
         ue = jax.vmap(lambda t: exact_inputs(t, trolley.model.params, trolley.servo.params))(ts)
         out[N] = np.asarray(jnp.max(jnp.abs(tr.u - ue), axis=0) / jnp.max(jnp.abs(ue), axis=0))
