@@ -15,6 +15,8 @@ if "JAXCTC_TEST_CACHE" not in os.environ:
     os.environ["JAXCTC_TEST_CACHE"] = tempfile.mkdtemp(prefix="jaxctc-test-xla-cache-")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE"])
 os.environ.setdefault("JAXCTC_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE"])
+# every compile is cached, not only those above JAX's 1 s default (as the command line does)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 
