@@ -359,7 +359,7 @@ tc = models.get("trolley_crane", T=1.0, t_final=1.2) if SMALL else models.get("t
 print(tc.description)
 print(jaxctc.task_structure(tc.model, tc.servo, tc.q0, tc.qd0, 0.0))
 exact = jax.jit(jax.vmap(exact_inputs, in_axes=(0, None, None)))
-steps = [0.016, 0.004] if SMALL else [0.016, 0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025]
+steps = [0.016] if SMALL else [0.016, 0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025]   # SMALL (tests): one step; each grid costs a compilation per method
 methods = {"derivative array": jaxctc.DerivativeArray(order=4, integrate=False),
            "BE": jaxctc.Discretization(scheme="be"), "BDF2": jaxctc.Discretization(scheme="bdf2")}
 errs = {name: [] for name in methods}
