@@ -289,3 +289,22 @@ def test_servo_count_must_match_inputs(crane):
     bad = jaxctc.ServoConstraint(lambda q, t, p: q[:2])
     with pytest.raises(ValueError, match="2 servo-constraints but the model has l = 4 inputs"):
         jaxctc.inverse_dynamics(crane.model, bad, jnp.linspace(0, 0.1, 3), crane.q0, crane.qd0)
+
+
+def test_eager_closed_loop_compiles_once_per_configuration(crane):
+    """A second eager closed_loop with other gains and another start reuses the compiled loop
+    (gains and states are data of the one jit per configuration); a static option (substeps) is
+    a new configuration."""
+    from jaxctc._simulate import _closed_loop
+
+    ts = jnp.linspace(0.0, 0.1, 11)
+    runs = []
+    before = _closed_loop._cache_size()
+    for k_beta, dq in ((25.0, 0.0), (64.0, 0.01)):
+        p = jaxctc.consistent_initial_conditions(crane.model, crane.q0 + dq, crane.qd0)
+        runs.append(jaxctc.closed_loop(crane.model, jaxctc.LagrangeCTC(crane.model, crane.servo, k_beta=k_beta),
+                                       p.q, p.qd, ts))
+    assert _closed_loop._cache_size() - before == 1
+    assert not np.allclose(runs[0].u, runs[1].u)  # the second call did use its own gain and start
+    jaxctc.closed_loop(crane.model, jaxctc.LagrangeCTC(crane.model, crane.servo), crane.q0, crane.qd0, ts, substeps=2)
+    assert _closed_loop._cache_size() - before == 2

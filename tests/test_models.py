@@ -45,6 +45,12 @@ def test_registry():
         models.get("nope")
     with pytest.raises(ValueError, match=r"no option\(s\) \['mass'\]"):
         models.get("crane", mass=3.0)
+    # one Example per name and hashable overrides (its functions are then the same objects for
+    # every jit cache); an array override builds a new one
+    assert models.get("crane", m_payload=5.0) is ex and models.get("crane") is not ex
+    assert models.get("crane", m_payload=np.float64(5.0)) is ex
+    arr = models.get("crane", m_payload=jnp.asarray(5.0))
+    assert arr is not ex and float(arr.model.params["m_payload"]) == 5.0
 
 
 @pytest.mark.parametrize("name", ["cartpole", "crane", "fivebar", "planar_arm", "trolley_crane"])
