@@ -260,7 +260,8 @@ report `NONFINITE`); with `throw=True` a `SolverError` points to the derivative 
 '''),
 ("code", r'''
 ts = jnp.linspace(0.0, cp.t_final, 151 if SMALL else 301)
-tr_bad = jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], ts, cp.q0, cp.qd0, method="multipliers", throw=False)
+tr_bad = jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], ts[:5] if SMALL else ts, cp.q0, cp.qd0,
+                                 method="multipliers", throw=False)   # SMALL: the grid of the call below, one compilation
 st = np.asarray(tr_bad.status)
 print("status of the first steps:", [jaxctc.Status(int(s)).name for s in st[:3]])
 try:
