@@ -420,11 +420,27 @@ def closed_loop(
     keys = jax.random.split(key, ts.shape[0]) if random else jnp.zeros((ts.shape[0], 2), jnp.uint32)
     c0 = controller.init(q0, qd0, ts[0])  # outside the jit: an init may read the concrete start
     roll = _closed_loop(plant, controller, c0, q0, qd0, ts, keys, disturbance_std, noise_std, substeps=substeps,
-                        disturbance=disturbance, divergence=divergence, checkpoint=checkpoint, unroll=unroll,
+                        disturbance=None if disturbance is None else _Same(disturbance), divergence=divergence, checkpoint=checkpoint, unroll=unroll,
                         delay=delay, random=random)
     if throw:
         raise_on_failure(roll.status, "closed_loop")
     return roll
+
+
+class _Same:
+    """A static argument compared by identity (a user's disturbance function need not be hashable)."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def __call__(self, *args):
+        return self.fn(*args)
+
+    def __eq__(self, other):
+        return isinstance(other, _Same) and other.fn is self.fn
+
+    def __hash__(self):
+        return id(self.fn)
 
 
 @functools.partial(jax.jit, static_argnames=("substeps", "disturbance", "divergence", "checkpoint", "unroll", "delay",

@@ -306,5 +306,12 @@ def test_eager_closed_loop_compiles_once_per_configuration(crane):
                                        p.q, p.qd, ts))
     assert _closed_loop._cache_size() - before == 1
     assert not np.allclose(runs[0].u, runs[1].u)  # the second call did use its own gain and start
-    jaxctc.closed_loop(crane.model, jaxctc.LagrangeCTC(crane.model, crane.servo), crane.q0, crane.qd0, ts, substeps=2)
+    class Push:  # a disturbance need not be hashable (it is compared by identity)
+        __hash__ = None
+
+        def __call__(self, t):
+            return jnp.full((6,), 0.1) * jnp.sin(t)
+
+    jaxctc.closed_loop(crane.model, jaxctc.LagrangeCTC(crane.model, crane.servo), crane.q0, crane.qd0, ts, substeps=2,
+                       disturbance=Push())
     assert _closed_loop._cache_size() - before == 2
