@@ -396,8 +396,8 @@ The same trolley task in closed loop with an exact model and an exact start, sam
 at $-20$ rad/s) exactly, so with an exact model it stays on the exact input (the remaining error is the zero-order
 hold's). `DiscretizationCTC` imposes a backward-Euler step of the second-order PD law on the servo error, which a
 relative-degree-4 error cannot follow: on this fast (1 s) move its input is smooth but far from the exact one and
-the load lags by centimetres, at 1 ms and at 0.2 ms alike; its round-off monitor has nothing to flag (the input
-is not noisy), the large servo error is the measurement that tells.
+the load lags by centimetres, at 1 ms and at 0.2 ms alike; its round-off monitor flags only a few samples (the
+count printed below: the input is nearly smooth), so the large servo error is the measurement that tells.
 '''),
 ("code", r'''
 dt = 2e-4
