@@ -453,7 +453,7 @@ def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, di
     values or seeds reuses the compiled program, and under an outer jit / vmap / grad it is
     inlined.  c0: the controller's `init` state."""
     model = plant.model
-    N, n = ts.shape[0], q0.shape[0]
+    n = q0.shape[0]
     dt0 = ts[1] - ts[0]
     servo = controller.servo
     use_force = disturbance is not None or random
