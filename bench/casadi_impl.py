@@ -143,8 +143,7 @@ def rollout_function(step_ext: ca.Function, N: int, B: int, n_threads: int):
     x0 = ca.MX.sym("x0", 12)
     ts = ca.MX.sym("ts", 1, N)
     X = acc(x0, ts)
-    roll = ca.Function("roll", [x0, ts], [X[:, N - 1]])
-    return roll.map(B, "thread", n_threads) if B > 1 else roll
+    return batched(ca.Function("roll", [x0, ts], [X[:, N - 1]]), B, n_threads)
 
 
 def rollout_fold(step: ca.Function, N: int):

@@ -1,8 +1,6 @@
 """Issue 4: inverse dynamics (multipliers / discretization / newton), LagrangeCTC, DiscretizationCTC,
 closed loop.  Horizons are kept short and each jitted function is compiled once per module."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,9 +51,8 @@ def crane_pair(crane, invdyn):
 
 
 def _head(tr, N):
-    """The first N samples of a trajectory (every per-sample array of it)."""
-    return dataclasses.replace(tr, t=tr.t[:N], q=tr.q[:N], qd=tr.qd[:N], u=tr.u[:N], lam=tr.lam[:N],
-                               status=tr.status[:N], stats={k: v[:N] for k, v in tr.stats.items()})
+    """The first N samples of a trajectory (every leaf of it is per sample)."""
+    return jax.tree_util.tree_map(lambda x: x[:N], tr)
 
 
 def test_crane_multipliers_vs_discretization(crane_pair):
