@@ -12,7 +12,7 @@ from . import _checks as checks
 from ._derivative_array import derivative_array_inverse_dynamics
 from ._inverse import InverseDynamicsMethod
 from ._simulate import Trajectory
-from ._taylor import MODES
+from ._taylor import MODES, _concrete
 
 __all__ = ["DerivativeArray"]
 
@@ -39,7 +39,7 @@ class DerivativeArray(InverseDynamicsMethod):
 
     The stats hold per step "iterations", "residual", "cond" (equilibrated condition number),
     "undetermined" (how much of u^(0) lies in the null space; SINGULAR when it does) and
-    "free_state", plus "order" and "internal_dimension".
+    "free_state", plus "order" (`task_structure` gives the internal dimension).
     """
 
     name: ClassVar[str] = "derivative_array"
@@ -58,6 +58,18 @@ class DerivativeArray(InverseDynamicsMethod):
         checks.positive_tol(self.tol, "tol", "DerivativeArray")
         if self.order is not None and int(self.order) < 2:
             raise ValueError(f"DerivativeArray: 'order' must be >= 2 (inputs act at acceleration level), got {self.order}")
+
+    def prepare(self, model, servo, ts, q0, qd0) -> "DerivativeArray":
+        """The method with `order` and `integrate` from `task_structure` at the (concrete)
+        start, found here once instead of inside the compiled solve; unchanged when both are
+        given or the arguments are traced (then `solve` asks for them)."""
+        if (self.order is not None and self.integrate is not None) or not _concrete(q0, qd0, ts, model, servo):
+            return self
+        from ._structure import task_structure
+
+        st = task_structure(model, servo, q0, qd0, ts[0], mode=self.mode)
+        return dataclasses.replace(self, order=st.order if self.order is None else self.order,
+                                   integrate=st.internal_dimension > 0 if self.integrate is None else self.integrate)
 
     def solve(self, model, servo, ts, q0, qd0):
         q, qd, u, lam, status, stats = derivative_array_inverse_dynamics(

@@ -180,6 +180,9 @@ class Discretization(InverseDynamicsMethod):
             grid (a lower bound of it: max |u| - estimated error) gets `Status.ACCURACY_LOST`; a
             step whose estimate is unavailable (within two samples of a failed solve) takes that
             failure's status; None: no monitor.
+        input_degrees: (l,) relative degree of each input (`input_relative_degree`), used by
+            `align` (BE) and by BDF2's start; None (default): found at the start of the grid,
+            eagerly by `inverse_dynamics` (`prepare`), or by the level-2 test under an outer jit.
 
     Needs a uniform grid.  The stats hold the Newton iterations, the scaled pivot ratio and the
     estimated input errors per step (`error_truncation`, `error_noise`, (N, l)).
@@ -194,6 +197,7 @@ class Discretization(InverseDynamicsMethod):
     max_iter: int = dataclasses.field(default=20, metadata=dict(static=True))
     align: bool = dataclasses.field(default=True, metadata=dict(static=True))
     rtol: Any = 0.01
+    input_degrees: Any = None
 
     def check(self, model, servo, ts, q0, qd0, dims) -> None:
         if self.scheme not in SCHEMES:
@@ -202,6 +206,16 @@ class Discretization(InverseDynamicsMethod):
         checks.positive_tol(self.tol, "tol", "Discretization")
         if self.rtol is not None:
             checks.positive_tol(self.rtol, "rtol", "Discretization")
+        if self.input_degrees is not None and np.shape(self.input_degrees) != (dims.l,):
+            raise ValueError(f"Discretization: 'input_degrees' must have shape ({dims.l},) (one per input), "
+                             f"got {np.shape(self.input_degrees)}")
+
+    def prepare(self, model, servo, ts, q0, qd0) -> "Discretization":
+        """The method with `input_degrees` found at the (concrete) start: the Taylor test of
+        `input_relative_degree` runs here, once, not inside the compiled march."""
+        if self.input_degrees is not None or not (self.align or self.scheme == "bdf2"):
+            return self
+        return dataclasses.replace(self, input_degrees=input_relative_degree(model, servo, q0, qd0, ts[0]))
 
     def solve(self, model, servo, ts, q0, qd0):
         q, qd, u, lam, status, iters, rcond = _march(self, self.scheme, model, servo, ts, q0, qd0)
@@ -267,15 +281,17 @@ def _march(opts: Discretization, scheme: str, model, servo, ts, q0, qd0):
     lam = jnp.concatenate([lam0[None], zs[:, n : n + m]])
     u = jnp.concatenate([u0[None], zs[:, n + m :]])
     status = jnp.concatenate([jnp.zeros((1,), jnp.int32), st])
+    if scheme == "bdf2" or (opts.align and scheme == "be"):
+        rdeg = (input_relative_degree(model, servo, q0, qd0, ts[0]) if opts.input_degrees is None
+                else jnp.asarray(opts.input_degrees))
     if scheme == "bdf2":
         # an input of relative degree r depends on r derivatives of the task, which the BDF2
         # recursion resolves only from its (r + 1)-th sample on: the inputs (and forces) at the
         # first r + 1 samples are quadratic extrapolations of the next three
-        r_max = jnp.max(input_relative_degree(model, servo, q0, qd0, ts[0]))
-        u, lam = (_extrapolate_start(x, r_max + 1) for x in (u, lam))
+        u, lam = (_extrapolate_start(x, jnp.max(rdeg) + 1) for x in (u, lam))
     if opts.align and scheme == "be":
         lam = _shift(lam, 1)
-        u = _shift(u, input_shifts(model, servo, q0, qd0, ts[0]))
+        u = _shift(u, _shifts(rdeg))
     iters = jnp.concatenate([jnp.zeros((1,), iters.dtype), iters])
     rcond = jnp.concatenate([jnp.ones((1,), rcond.dtype), rcond])
     return q, qd, u, lam, status, iters, rcond
@@ -323,7 +339,12 @@ def input_shifts(model: Model, servo: ServoConstraint, q0, qd0, t0) -> Array:
     """(l,) samples by which backward Euler lags each input: r_j / 2 for an input of relative
     degree r_j (`input_relative_degree`: the lowest derivative of sigma in which u_j appears),
     at least one.  Traceable (an int array)."""
-    return jnp.maximum(1, input_relative_degree(model, servo, q0, qd0, t0) // 2)
+    return _shifts(input_relative_degree(model, servo, q0, qd0, t0))
+
+
+def _shifts(rdeg) -> Array:
+    """r_j / 2, at least one: the lag of backward Euler for inputs of relative degrees rdeg."""
+    return jnp.maximum(1, jnp.asarray(rdeg) // 2)
 
 
 def _shift(x: Array, s) -> Array:

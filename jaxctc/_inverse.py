@@ -3,8 +3,9 @@
 A method is a small frozen pytree object that carries its options, as a solver in diffrax or
 optimistix does: `Multipliers` (4A), `Discretization` (4B), `FullyActuated` (4C),
 `DerivativeArray` (4D).  Each subclasses `InverseDynamicsMethod`; `inverse_dynamics` validates the
-arguments, asks the method for its own eager checks, runs `method.solve` and applies
-``throw``.  A new method plugs in by subclassing, without touching `inverse_dynamics`.  The names
+arguments, asks the method for its own eager checks and for the options it finds from concrete
+values (`InverseDynamicsMethod.prepare`), runs `method.solve` under one `jax.jit` per
+configuration and applies ``throw``.  A new method plugs in by subclassing, without touching `inverse_dynamics`.  The names
 "multipliers", "discretization", "newton" and "derivative_array" stay accepted as shorthands for
 the default objects (keyword options then go to the method's constructor).
 """
@@ -53,6 +54,13 @@ class InverseDynamicsMethod(abc.ABC):
     def check(self, model: Model, servo: ServoConstraint, ts: Array, q0: Array, qd0: Array, dims: Dims) -> None:
         """Eager, method-specific checks on concrete arguments (raise ValueError).  Default: none."""
 
+    def prepare(self, model: Model, servo: ServoConstraint, ts: Array, q0: Array, qd0: Array) -> "InverseDynamicsMethod":
+        """Eager, after `check`: the method with the options that are found from concrete values
+        filled in (a task structure, relative degrees), so that `solve` needs none and runs under
+        one `jax.jit` per configuration.  Called with traced arguments too (under an outer jit):
+        then it must leave those options to `solve`'s traced fallback.  Default: self."""
+        return self
+
     @abc.abstractmethod
     def solve(
         self, model: Model, servo: ServoConstraint, ts: Array, q0: Array, qd0: Array
@@ -83,6 +91,21 @@ def method_from(method: Union[str, InverseDynamicsMethod], options: dict[str, An
     if bad:
         raise TypeError(f"inverse_dynamics: method={method!r} takes no option(s) {bad}; its options: {sorted(fields)}")
     return cls(**options)
+
+
+def _solve(method: InverseDynamicsMethod, model: Model, servo: ServoConstraint, ts, q0, qd0):
+    """`method.solve` under one `jax.jit` per configuration (the method's, the model's and the
+    task's static fields and callables, the shapes): a second eager call with other values reuses
+    the compiled program; under an outer jit / vmap / grad it is inlined.  A method that is not a
+    registered pytree (a leaf of itself) runs eagerly."""
+    if jax.tree_util.tree_leaves(method) == [method]:
+        return method.solve(model, servo, ts, q0, qd0)
+    return _solve_jit(method, model, servo, ts, q0, qd0)
+
+
+@jax.jit
+def _solve_jit(method, model, servo, ts, q0, qd0):
+    return method.solve(model, servo, ts, q0, qd0)
 
 
 def inverse_dynamics(
@@ -126,7 +149,8 @@ def inverse_dynamics(
     warn_if_non_minimum_phase(model, servo, q0, qd0, ts[0], f"inverse_dynamics(method={type(method).__name__})")
     if method.needs_consistent_start:
         checks.consistent(model, q0, qd0, ts[0], "inverse_dynamics", servo=servo)
-    traj, stats = method.solve(model, servo, ts, q0, qd0)
+    method = method.prepare(model, servo, ts, q0, qd0)
+    traj, stats = _solve(method, model, servo, ts, q0, qd0)
     traj = dataclasses.replace(traj, stats=dict(stats))
     checks.cable_tensions(model, ts, traj.u, f"inverse_dynamics(method={type(method).__name__})")
     if throw:

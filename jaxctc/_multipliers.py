@@ -122,7 +122,13 @@ def coupling(model: Model, servo: ServoConstraint, q: Array, t=0.0) -> Coupling:
         `Coupling`.
     """
     q = jnp.asarray(q)
-    t = jnp.asarray(t, q.dtype)
+    return _coupling_at(model, servo, q, jnp.asarray(t, q.dtype))
+
+
+@jax.jit
+def _coupling_at(model: Model, servo: ServoConstraint, q: Array, t: Array) -> Coupling:
+    """`coupling` as one compiled program per model and task (eagerly it would run op by op:
+    about 75 small compilations per new model); inlined under an outer trace."""
     z = jnp.zeros_like(q)
     A = constraint_levels(model, q, z, t).jac
     S = servo_levels(servo, q, z, t).jac

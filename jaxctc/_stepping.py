@@ -49,20 +49,31 @@ class Sample(NamedTuple):
 def rk4(accel: Callable, q: Array, qd: Array, t, dt) -> tuple[Array, Array, Any]:
     """One classical RK4 step of q'' = a(q, q', t) over [t, t + dt].
 
+    The four stages are one `lax.scan` over the nodes c = (0, 1/2, 1/2, 1) with the weights
+    (1, 2, 2, 1), so `accel` is traced and compiled once instead of four times: a closed loop's
+    program is about a third smaller (trace and XLA compile -25 %) and a single trajectory runs
+    about twice as fast (bench/NOTES.md, round 7).  The arithmetic is that of the unrolled
+    formula, in the same order.
+
     Arguments:
         accel: ``accel(q, qd, t) -> (qdd, aux)``; aux of the first stage (at (q, qd, t)) is returned.
 
     Returns:
         (q_next, qd_next, aux_of_first_stage).
     """
-    k1v, aux = accel(q, qd, t)
-    k1q = qd
-    k2q, k2v = qd + 0.5 * dt * k1v, accel(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v, t + 0.5 * dt)[0]
-    k3q, k3v = qd + 0.5 * dt * k2v, accel(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v, t + 0.5 * dt)[0]
-    k4q, k4v = qd + dt * k3v, accel(q + dt * k3q, qd + dt * k3v, t + dt)[0]
-    qn = q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
-    qdn = qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-    return qn, qdn, aux
+    dtype = jnp.result_type(q, qd, dt)
+
+    def stage(acc, node):
+        sum_q, sum_v, kq, kv = acc  # the weighted sums so far and the previous stage's slopes
+        c, w = node
+        q_i, qd_i = q + c * dt * kq, qd + c * dt * kv
+        kv_i, aux = accel(q_i, qd_i, t + c * dt)
+        return (sum_q + w * qd_i, sum_v + w * kv_i, qd_i, kv_i), aux
+
+    nodes = (jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype), jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype))
+    zero = jnp.zeros(q.shape, dtype)
+    (sum_q, sum_v, _, _), aux = jax.lax.scan(stage, (zero, zero, zero, zero), nodes)
+    return q + dt / 6.0 * sum_q, qd + dt / 6.0 * sum_v, jax.tree_util.tree_map(lambda a: a[0], aux)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,13 +223,16 @@ def time_loop(
         def field(q_, qd_, t_):
             return accel(q_, qd_, t_, s.hold)
 
-        qn, qdn, aux = rk4(field, s.q, s.qd, t, h)
-        if substeps > 1:
+        if substeps == 1:
+            qn, qdn, aux = rk4(field, s.q, s.qd, t, h)
+        else:  # one traced RK4 step for all substeps; the aux of the first
 
             def sub(c, j):
-                return rk4(field, c[0], c[1], t + j * h, h)[:2], None
+                qn_, qdn_, aux_ = rk4(field, c[0], c[1], t + j * h, h)
+                return (qn_, qdn_), aux_
 
-            (qn, qdn), _ = jax.lax.scan(sub, (qn, qdn), jnp.arange(1, substeps, dtype=h.dtype))
+            (qn, qdn), auxs = jax.lax.scan(sub, (s.q, s.qd), jnp.arange(substeps, dtype=h.dtype))
+            aux = jax.tree_util.tree_map(lambda a: a[0], auxs)
         st = jnp.asarray(s.status, jnp.int32)
         if aux_status is not None:
             st = jnp.maximum(st, jnp.asarray(aux_status(aux), jnp.int32))
