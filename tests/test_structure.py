@@ -52,6 +52,54 @@ def test_toy_method_plugs_in(crane):
         jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method=HoldStill(), tol=1.0)
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CountedHoldStill(HoldStill):
+    """HoldStill that counts how often its `solve` runs in Python (once per trace when jitted)."""
+
+    calls: ClassVar[list] = []
+
+    def solve(self, model, servo, ts, q0, qd0):
+        CountedHoldStill.calls.append(1)
+        return super().solve(model, servo, ts, q0, qd0)
+
+
+def test_inverse_dynamics_compiles_once_per_configuration(crane):
+    """A second eager inverse_dynamics with another grid, start and scale (same shapes) reuses the
+    compiled solve: one jit per configuration (the method's static fields, the model, the task),
+    so `solve` is traced once; a method that is no registered pytree runs eagerly every time."""
+    runs = [jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.linspace(t0, t0 + 0.1, 5), crane.q0 + dq, crane.qd0,
+                                    method=CountedHoldStill(scale=scale))
+            for t0, dq, scale in ((0.0, 0.0, 1.0), (0.5, 1e-3, 2.0))]
+    assert len(CountedHoldStill.calls) == 1
+    assert not np.allclose(runs[0].u, runs[1].u)  # the second call used its own start and scale
+
+    class Plain(jaxctc.InverseDynamicsMethod):  # not a registered pytree: solved eagerly
+        needs_consistent_start: ClassVar[bool] = False
+
+        def solve(self, model, servo, ts, q0, qd0):
+            return CountedHoldStill(scale=2.0).solve(model, servo, ts, q0, qd0)
+
+    for _ in range(2):
+        tr = jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.linspace(0.5, 0.6, 5), crane.q0 + 1e-3, crane.qd0,
+                                     method=Plain())
+    np.testing.assert_allclose(np.asarray(tr.u), np.asarray(runs[1].u), rtol=1e-12)
+    assert len(CountedHoldStill.calls) == 3
+
+
+def test_discretization_prepare_finds_input_degrees(crane):
+    """`Discretization.prepare` fills `input_degrees` from the concrete start (acceleration level
+    for the crane's four inputs: its coupling matrix is regular); given ones are kept; a wrong
+    shape is an error naming the option."""
+    m = jaxctc.Discretization().prepare(crane.model, crane.servo, jnp.zeros(3), crane.q0, crane.qd0)
+    assert np.asarray(m.input_degrees).tolist() == [2, 2, 2, 2]
+    assert jaxctc.Discretization(input_degrees=(4, 2, 2, 2)).prepare(
+        crane.model, crane.servo, jnp.zeros(3), crane.q0, crane.qd0).input_degrees == (4, 2, 2, 2)
+    with pytest.raises(ValueError, match=r"'input_degrees' must have shape \(4,\).*got \(2,\)"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.linspace(0.0, 0.1, 5), crane.q0, crane.qd0,
+                                method=jaxctc.Discretization(input_degrees=(2, 2)))
+
+
 def test_method_strings_are_shorthands(crane):
     """'multipliers' with keyword options is the same as the Multipliers object."""
     ts = jnp.linspace(0.0, 0.05, 6)
