@@ -5,9 +5,10 @@ optimistix does: `Multipliers` (4A), `Discretization` (4B), `FullyActuated` (4C)
 `DerivativeArray` (4D).  Each subclasses `InverseDynamicsMethod`; `inverse_dynamics` validates the
 arguments, asks the method for its own eager checks and for the options it finds from concrete
 values (`InverseDynamicsMethod.prepare`), runs `method.solve` under one `jax.jit` per
-configuration and applies ``throw``.  A new method plugs in by subclassing, without touching `inverse_dynamics`.  The names
-"multipliers", "discretization", "newton" and "derivative_array" stay accepted as shorthands for
-the default objects (keyword options then go to the method's constructor).
+configuration and applies ``throw``.  A new method plugs in by subclassing, without touching
+`inverse_dynamics`.  The names "multipliers", "discretization", "newton" and "derivative_array"
+stay accepted as shorthands for the default objects (keyword options then go to the method's
+constructor).
 """
 
 from __future__ import annotations
