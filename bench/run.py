@@ -1,5 +1,5 @@
 """`python -m bench [--smoke] [--out DIR]`: W1 closed loop, W2 direct discretization, W3 gradient, W4 tangential inverse dynamics at equal accuracy,
-compile times, horizon scaling; jaxctc vs CasADi generated C vs batched NumPy, side by side."""
+W5 stability chart, W6 derivative-array controller and inverse dynamics (bench/w6.py), compile times, horizon scaling; jaxctc vs CasADi generated C vs batched NumPy, side by side."""
 
 from __future__ import annotations
 
@@ -126,6 +126,7 @@ def main(argv=None):
     # as C (step.fold(N)), thread map over the batch.  casadi: the step as generated C, the time
     # loop in CasADi's virtual machine (mapaccum), thread map.
     w1 = {"jaxctc": {}, "jaxctc_sharded": {}, "casadi_fold": {}, "casadi": {}, "numpy": {}}
+    w1_finals = {}  # LagrangeCTC's final states by B, for W6's cross-check
     fj = jax_w1(ex, N)
     fs = jax_w1_sharded(ex, N)
     if ca is not None:
@@ -141,6 +142,7 @@ def main(argv=None):
         t, tc, (qj, qdj, st), _ = run_jax(fj, q0, qd0, reps)
         w1["jaxctc"][B] = dict(s=t, steps_per_s=B * N / t, compile_s=tc, status_max=int(st.max()))
         finals = {"jaxctc": np.hstack([qj, qdj])}
+        w1_finals[B] = (qj, qdj)
         if fs is not None and B % len(jax.devices()) == 0:
             t, tc, (qs, qds, sts), _ = run_jax(fs, q0, qd0, reps)
             w1["jaxctc_sharded"][B] = dict(s=t, steps_per_s=B * N / t, compile_s=tc, status_max=int(sts.max()),
@@ -322,6 +324,9 @@ def main(argv=None):
     from . import stability as w5_mod  # W5: a 100 x 100 stability chart in one call
 
     res["W5"] = w5_mod.run(smoke, reps, failures)
+    from . import w6 as w6_mod  # W6: the derivative-array controller and inverse dynamics
+
+    res["W6"] = w6_mod.run(smoke, reps, failures, w1=dict(N=N, rows=w1["jaxctc"], finals=w1_finals))
 
     res["failures"] = failures
     _write(res, args.out, smoke)
@@ -459,6 +464,10 @@ def _write(res, out, smoke):
         from . import stability as w5_mod
 
         L += w5_mod.markdown(res["W5"])
+    if "W6" in res:
+        from . import w6 as w6_mod
+
+        L += w6_mod.markdown(res["W6"])
     L += ["", "Agreement of final states (max relative difference), W1: "
           + ", ".join(f"{k} {v:.1e}" for k, v in w1.get("agreement", {}).items()), "",
           f"JSON: `{os.path.relpath(path, out)}`.  Failures: {res['failures'] or 'none'}.", ""]
