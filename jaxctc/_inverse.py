@@ -99,7 +99,8 @@ def _solve(method: InverseDynamicsMethod, model: Model, servo: ServoConstraint, 
     task's static fields and callables, the shapes): a second eager call with other values reuses
     the compiled program; under an outer jit / vmap / grad it is inlined.  A method that is not a
     registered pytree (a leaf of itself) runs eagerly."""
-    if jax.tree_util.tree_leaves(method) == [method]:
+    leaves = jax.tree_util.tree_leaves(method)
+    if len(leaves) == 1 and leaves[0] is method:
         return method.solve(model, servo, ts, q0, qd0)
     return _solve_jit(method, model, servo, ts, q0, qd0)
 

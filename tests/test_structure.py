@@ -73,6 +73,11 @@ def test_inverse_dynamics_compiles_once_per_configuration(crane):
             for t0, dq, scale in ((0.0, 0.0, 1.0), (0.5, 1e-3, 2.0))]
     assert len(CountedHoldStill.calls) == 1
     assert not np.allclose(runs[0].u, runs[1].u)  # the second call used its own start and scale
+    # a method whose only leaf is an array (not mistaken for a non-pytree method)
+    per_input = jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.linspace(0.5, 0.6, 5), crane.q0 + 1e-3,
+                                        crane.qd0, method=CountedHoldStill(scale=np.full(4, 2.0)))
+    np.testing.assert_array_equal(np.asarray(per_input.u), np.asarray(runs[1].u))
+    assert len(CountedHoldStill.calls) == 2
 
     class Plain(jaxctc.InverseDynamicsMethod):  # not a registered pytree: solved eagerly
         needs_consistent_start: ClassVar[bool] = False
@@ -84,7 +89,7 @@ def test_inverse_dynamics_compiles_once_per_configuration(crane):
         tr = jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.linspace(0.5, 0.6, 5), crane.q0 + 1e-3, crane.qd0,
                                      method=Plain())
     np.testing.assert_allclose(np.asarray(tr.u), np.asarray(runs[1].u), rtol=1e-12)
-    assert len(CountedHoldStill.calls) == 3
+    assert len(CountedHoldStill.calls) == 4
 
 
 def test_discretization_prepare_finds_input_degrees(crane):
