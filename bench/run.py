@@ -61,7 +61,7 @@ def jax_w1(ex, N):
 
 
 def jax_w1_sharded(ex, N):
-    """`jax_w1` with the batch sharded over the host devices (one per core, see __main__), or
+    """`jax_w1` with the batch sharded over the host devices (one per core, bench/_flags.py), or
     None with a single device."""
     devs = jax.devices()
     if len(devs) < 2:

@@ -23,13 +23,10 @@ from __future__ import annotations
 import os
 import time
 
-if __name__ == "__main__":  # `python -m bench.w6`: the XLA CPU settings of `python -m bench` (bench/__main__.py)
-    _flags = os.environ.get("XLA_FLAGS", "")
-    for _name, _value in (("--xla_cpu_experimental_ynn_fusion_type", ""), ("--xla_cpu_use_fusion_emitters", "false"),
-                          ("--xla_force_host_platform_device_count", str(os.cpu_count() or 1))):
-        if _name not in _flags:
-            _flags += f" {_name}={_value}"
-    os.environ["XLA_FLAGS"] = _flags.strip()
+if __name__ == "__main__":  # `python -m bench.w6`: the XLA CPU settings of `python -m bench`
+    from ._flags import set_xla_flags
+
+    set_xla_flags()
 
 import jax
 import jax.numpy as jnp
