@@ -41,3 +41,43 @@ def smooth(x):
     s1 = 630.0 * x**4 * (1 - x) ** 4
     s2 = 2520.0 * x**3 * (1 - x) ** 3 * (1 - 2 * x)
     return s, s1, s2
+
+
+def standalone(key: str, run, markdown, argv=None, **extra) -> int:
+    """`python -m bench.<key lower> [--smoke]`: one workload alone (the full `python -m bench` runs
+    it too).  run(smoke, reps, failures) -> results; writes bench/results/<key lower>-<time>.json
+    (with `extra` entries) and prints markdown(results); exit status 1 on failures."""
+    import argparse
+    import json
+    import os
+    import time
+
+    import jax
+
+    ap = argparse.ArgumentParser(prog=f"python -m bench.{key.lower()}")
+    ap.add_argument("--smoke", action="store_true")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    failures: list = []
+    out = run(args.smoke, 1 if args.smoke else 3, failures)
+    folder = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, time.strftime(f"{key.lower()}-%Y%m%d-%H%M%S.json"))
+    with open(path, "w") as f:
+        json.dump({key: out, "failures": failures, **extra}, f, indent=1,
+                  default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    print("\n".join(markdown(out)))
+    print(f"\nwritten {path}; failures: {failures or 'none'}")
+    return 1 if failures else 0
+
+
+def best_of(fn, reps):
+    """(the shortest wall time of `reps` calls of fn, the last call's result)."""
+    import time
+
+    best, out = float("inf"), None
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out

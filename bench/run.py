@@ -19,20 +19,12 @@ import jax.numpy as jnp
 import jaxctc
 from jaxctc._discretization import static_inputs
 
-from .common import DT, batch_states, crane, crane_numbers
+from .common import DT, batch_states, best_of as _best, crane, crane_numbers
 from .numpy_impl import CraneNumpy
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def _best(fn, reps):
-    ts = []
-    out = None
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        out = fn()
-        ts.append(time.perf_counter() - t0)
-    return min(ts), out
 
 
 def peak_flops():

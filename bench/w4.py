@@ -20,16 +20,11 @@ import numpy as np
 import jaxctc
 from jaxctc.models.trolley_crane import exact_inputs
 
+from .common import best_of as _best
+
 TOLS = (1e-2, 1e-6)
 
 
-def _best(fn, reps):
-    best, out = np.inf, None
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def run(smoke: bool, ca, n_cores: int, reps: int, failures: list) -> dict:
@@ -104,28 +99,16 @@ def markdown(w4: dict) -> list[str]:
 def main(argv=None):
     """`python -m bench.w4 [--smoke]`: W4 alone (the full `python -m bench` runs it too); writes
     bench/results/w4-<time>.json and prints the markdown table."""
-    import argparse
-    import json
     import os
 
-    ap = argparse.ArgumentParser(prog="python -m bench.w4")
-    ap.add_argument("--smoke", action="store_true")
-    args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    from .common import standalone
+
     try:
         import casadi as ca
     except ImportError:
         ca = None
-    failures: list = []
-    out = run(args.smoke, ca, os.cpu_count() or 1, 1 if args.smoke else 3, failures)
-    folder = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
-    os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, time.strftime("w4-%Y%m%d-%H%M%S.json"))
-    with open(path, "w") as f:
-        json.dump(dict(W4=out, failures=failures), f, indent=1)
-    print("\n".join(markdown(out)))
-    print(f"\nwritten {path}; failures: {failures or 'none'}")
-    return 1 if failures else 0
+    return standalone("W4", lambda smoke, reps, failures: run(smoke, ca, os.cpu_count() or 1, reps, failures),
+                      markdown, argv)
 
 
 if __name__ == "__main__":

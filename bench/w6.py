@@ -34,20 +34,13 @@ import numpy as np
 
 import jaxctc
 
-from .common import DT, batch_states, crane
+from .common import DT, batch_states, best_of as _best, crane, standalone
 
 #: the crane's DerivativeArrayCTC bandwidth: (s + 10)^2 = s^2 + 20 s + 100, W1's LagrangeCTC gains
 BANDWIDTH_CRANE = 10.0
 BANDWIDTH_TROLLEY = 20.0  # as tests/test_derivative_array.py
 
 
-def _best(fn, reps):
-    best, out = np.inf, None
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def da_roll(model, servo, q0, qd0, N, bandwidth, dt=DT):
@@ -284,24 +277,7 @@ def markdown(w6: dict) -> list[str]:
 def main(argv=None):
     """`python -m bench.w6 [--smoke]`: W6 alone (the full `python -m bench` runs it too); writes
     bench/results/w6-<time>.json and prints the markdown table."""
-    import argparse
-    import json
-
-    ap = argparse.ArgumentParser(prog="python -m bench.w6")
-    ap.add_argument("--smoke", action="store_true")
-    args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
-    failures: list = []
-    out = run(args.smoke, 1 if args.smoke else 3, failures)
-    folder = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
-    os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, time.strftime("w6-%Y%m%d-%H%M%S.json"))
-    with open(path, "w") as f:
-        json.dump(dict(W6=out, failures=failures, xla_flags=os.environ.get("XLA_FLAGS", "")), f, indent=1,
-                  default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
-    print("\n".join(markdown(out)))
-    print(f"\nwritten {path}; failures: {failures or 'none'}")
-    return 1 if failures else 0
+    return standalone("W6", run, markdown, argv, xla_flags=os.environ.get("XLA_FLAGS", ""))
 
 
 if __name__ == "__main__":
