@@ -6,7 +6,7 @@ modules are private (``jaxctc._simulate`` ...); the public API is what this file
 the submodules `jaxctc.models`, `jaxctc.natural` and `jaxctc.plot`.
 """
 
-from ._config import enable_x64 as _enable_x64
+from ._config import COMPILER_OPTIONS as COMPILER_OPTIONS, enable_x64 as _enable_x64
 
 __version__ = "0.1.0"
 
@@ -95,6 +95,7 @@ from .natural import Mechanism as Mechanism  # noqa: E402
 
 __all__ = [
     "BatchResult",
+    "COMPILER_OPTIONS",
     "ClosedFormMultipliers",
     "ControlOutput",
     "Controller",

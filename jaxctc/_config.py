@@ -1,4 +1,4 @@
-"""float64 by default.
+"""float64 by default, and the XLA compile options of jaxctc's programs.
 
 The direct-discretization Newton matrix is badly conditioned (cond ~ h^-5 for a relative-degree-4
 output), and float32 gives wrong inputs, so jaxctc enables `jax_enable_x64` when imported.  Set
@@ -6,7 +6,9 @@ the environment variable ``JAXCTC_DISABLE_X64=1`` before importing jaxctc to kee
 default (at your own risk).
 """
 
+import functools
 import os
+from typing import Callable, Optional
 
 import jax
 
@@ -18,3 +20,91 @@ def enable_x64() -> bool:
     if os.environ.get(ENV_VAR, "").strip().lower() not in ("1", "true", "yes"):
         jax.config.update("jax_enable_x64", True)
     return bool(jax.config.jax_enable_x64)
+
+
+# ------------------------------------------------------------------------------------------------
+# XLA compile options of jaxctc's own programs
+
+#: XLA options jaxctc compiles its own programs with (`jaxctc.jit` and every jitted entry point:
+#: the eager `closed_loop`, `inverse_dynamics`, `evaluate`, `tune`, the command line).  On CPU,
+#: XLA's classic loop emitters instead of its newer MLIR fusion emitters: each of the ~100 fused
+#: kernels of a control step then costs less to generate, about 35 % less XLA compile time for a
+#: closed-loop configuration and 35 % less CPU time over the CTC and reliability tests (bench/NOTES.md,
+#: round 8), with the same run time (the benchmark has used them since round 4, -15 % W1 CPU time).
+#: The results agree to round-off (the emitters order a few operations differently: 1 ulp).
+#: Options of another backend's compiler are ignored there.  Set the environment variable
+#: ``JAXCTC_XLA_DEFAULTS=1`` to compile with XLA's defaults; an option the user sets in
+#: ``XLA_FLAGS`` wins; an option this XLA does not know is dropped (checked once per process).
+COMPILER_OPTIONS: dict = {"xla_cpu_use_fusion_emitters": False}
+
+XLA_DEFAULTS_ENV_VAR = "JAXCTC_XLA_DEFAULTS"
+
+_OPTIONS: list = []  # the options in force, found at the first compile of the process
+
+
+def compiler_options() -> dict:
+    """The `COMPILER_OPTIONS` in force in this process: without those the user set in XLA_FLAGS
+    and those this XLA does not know (one trivial compile, once, at the first call: the backend
+    is not initialised at import); {} with JAXCTC_XLA_DEFAULTS=1."""
+    if not _OPTIONS:
+        opts = {}
+        if os.environ.get(XLA_DEFAULTS_ENV_VAR, "").strip().lower() not in ("1", "true", "yes"):
+            user = os.environ.get("XLA_FLAGS", "")
+            for name, value in COMPILER_OPTIONS.items():
+                if f"--{name}" in user:
+                    continue
+                try:
+                    jax.jit(lambda: 0, compiler_options={name: value}).lower().compile()
+                except Exception:  # noqa: BLE001 - an XLA without this option: compile without it
+                    continue
+                opts[name] = value
+        _OPTIONS.append(opts)
+    return dict(_OPTIONS[0])
+
+
+def _top_level() -> bool:
+    """True outside every JAX transformation (JAX accepts compile options only on a top-level
+    jit); False where that cannot be told."""
+    try:
+        from jax._src import core
+
+        return bool(core.trace_state_clean())
+    except Exception:  # noqa: BLE001 - a JAX without this internal: the plain jit, always valid
+        return False
+
+
+class _Jit:
+    """`jax.jit(fun, **kwargs)` that compiles with `compiler_options()` when called at top level
+    (JAX refuses compile options on a jit nested in a trace: there the caller's compile decides);
+    both jitted functions are built at their first use (the options need the backend, which
+    must not start at import).  Other attributes (``lower``, ``trace``, ``_cache_size``, ...) are
+    those of the top-level one."""
+
+    def __init__(self, fun: Callable, kwargs: dict):
+        self._fun, self._kwargs, self._jitted = fun, kwargs, {}
+        functools.update_wrapper(self, fun)
+
+    def _get(self, top: bool = True):
+        if top not in self._jitted:
+            kwargs = dict(self._kwargs)
+            if top:
+                kwargs.setdefault("compiler_options", compiler_options() or None)
+            self._jitted[top] = jax.jit(self._fun, **kwargs)
+        return self._jitted[top]
+
+    def __call__(self, *args, **kwargs):
+        return self._get(_top_level())(*args, **kwargs)
+
+    def __getattr__(self, name):
+        if name.startswith("__") or name in ("_fun", "_kwargs", "_jitted"):
+            raise AttributeError(name)
+        return getattr(self._get(), name)
+
+
+def jit(fun: Optional[Callable] = None, **kwargs) -> Callable:
+    """`jax.jit` with jaxctc's `compiler_options` (private: jaxctc's own programs; the public
+    `jaxctc.jit` adds the `SolverError` re-raise).  ``@jit`` or ``@jit(static_argnames=...)``;
+    an explicit ``compiler_options`` is used as given."""
+    if fun is None:
+        return functools.partial(jit, **kwargs)
+    return _Jit(fun, kwargs)

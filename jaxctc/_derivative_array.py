@@ -27,7 +27,6 @@ solver live in `_taylor`.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import warnings
 from typing import Any, NamedTuple, Optional
@@ -36,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _config
 from ._controller import ControlOutput, Controller
 from ._model import Model, ServoConstraint
 from ._taylor import (
@@ -119,7 +119,7 @@ def _array_residual(lay: _Layout, mode: str):
     return F
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "mode"))
+@_config.jit(static_argnames=("lay", "mode"))
 def _cold_guess(model, q, qd, t, lay: _Layout, mode):
     """Guess for the array at (q, qd, t): the motion under the static inputs held constant."""
     lam0, u0 = _static_guess(model, q, qd, t)
@@ -133,7 +133,7 @@ def _cold_guess(model, q, qd, t, lay: _Layout, mode):
 # Inverse dynamics along a time grid
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "integrate", "tol", "max_iter", "mode"))
+@_config.jit(static_argnames=("lay", "integrate", "tol", "max_iter", "mode"))
 def _inverse_scan(model, servo, ts, q0, qd0, lay, integrate, tol, max_iter, mode):
     F = _array_residual(lay, mode)
     a, b = lay.u_cols

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks as checks
+from . import _config, _checks as checks
 from ._controller import Controller
 from ._dynamics import formulation
 from ._model import Model
@@ -207,7 +207,7 @@ def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, dis
     return out, kept
 
 
-_chunk_jit = jax.jit(
+_chunk_jit = _config.jit(
     _chunk,
     static_argnames=("substeps", "disturbance", "disturbance_std", "noise_std", "metrics", "settle_tol", "sharding",
                      "unroll", "divergence", "delay"),

@@ -19,7 +19,7 @@ from typing import Any, ClassVar, Union
 
 import jax
 
-from . import _checks as checks
+from . import _config, _checks as checks
 from ._model import Dims, Model, ServoConstraint, validate_servo
 from ._simulate import Trajectory
 from ._status import raise_on_failure
@@ -105,7 +105,7 @@ def _solve(method: InverseDynamicsMethod, model: Model, servo: ServoConstraint, 
     return _solve_jit(method, model, servo, ts, q0, qd0)
 
 
-@jax.jit
+@_config.jit
 def _solve_jit(method, model, servo, ts, q0, qd0):
     return method.solve(model, servo, ts, q0, qd0)
 

@@ -22,7 +22,7 @@ from typing import Any, ClassVar, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import _small, _checks as checks
+from . import _config, _small, _checks as checks
 from ._controller import ControlOutput, Controller
 from ._dynamics import dynamics_terms, mass_inverse
 from ._inverse import InverseDynamicsMethod
@@ -125,7 +125,7 @@ def coupling(model: Model, servo: ServoConstraint, q: Array, t=0.0) -> Coupling:
     return _coupling_at(model, servo, q, jnp.asarray(t, q.dtype))
 
 
-@jax.jit
+@_config.jit
 def _coupling_at(model: Model, servo: ServoConstraint, q: Array, t: Array) -> Coupling:
     """`coupling` as one compiled program per model and task (eagerly it would run op by op:
     about 75 small compilations per new model); inlined under an outer trace."""

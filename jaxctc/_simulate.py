@@ -8,13 +8,13 @@ of arrays: `simulate` jits, vmaps over initial states and `model.params`, and di
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, Callable, NamedTuple, Union
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _config
 from ._controller import Controller
 from ._dynamics import Formulation, dynamics_terms, forward_dynamics, formulation, mass_inverse
 from ._kinematics import constraint_levels
@@ -443,7 +443,7 @@ class _Same:
         return id(self.fn)
 
 
-@functools.partial(jax.jit, static_argnames=("substeps", "disturbance", "divergence", "checkpoint", "unroll", "delay",
+@_config.jit(static_argnames=("substeps", "disturbance", "divergence", "checkpoint", "unroll", "delay",
                                              "random"))
 def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, disturbance_std, noise_std, *, substeps,
                  disturbance, divergence, checkpoint, unroll, delay, random) -> Rollout:

@@ -19,14 +19,13 @@ one compiled program).
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, Callable, Union
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks as checks
+from . import _config, _checks as checks
 from ._controller import Controller
 from ._simulate import Plant, checks_delay, plant_field
 from ._stepping import rk4
@@ -123,7 +122,7 @@ def _reduced_map(plant: Plant, controller: Controller, q0, qd0, t0, dt, delay: i
     return W.T @ J @ W
 
 
-@functools.partial(jax.jit, static_argnames=("delay", "substeps"))
+@_config.jit(static_argnames=("delay", "substeps"))
 def _multipliers(plant, controller, q0, qd0, t0, dt, delay, substeps):
     return jnp.linalg.eigvals(_reduced_map(plant, controller, q0, qd0, t0, dt, delay, substeps))
 
@@ -214,7 +213,7 @@ class StabilityChart:
                  stable=self.stable, dt=np.nan if self.dt is None else self.dt, delay=self.delay)
 
 
-@functools.partial(jax.jit, static_argnames=("make_controller", "names", "delay", "substeps", "batch_size"))
+@_config.jit(static_argnames=("make_controller", "names", "delay", "substeps", "batch_size"))
 def _chart(plant, q0, qd0, t0, dt, a, b, make_controller, names, delay, substeps, batch_size):
     def radius(ab):
         params = dict(zip(names, ab))

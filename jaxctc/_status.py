@@ -17,6 +17,8 @@ from typing import Callable, Sequence
 import jax
 import numpy as np
 
+from . import _config
+
 __all__ = ["Status", "SolverError", "raise_on_failure", "jit"]
 
 
@@ -149,18 +151,20 @@ def jit(fun: Callable | None = None, **jit_kwargs) -> Callable:
     Under plain `jax.jit`, a ``throw=True`` failure detected at run time surfaces as
     `jax.errors.JaxRuntimeError` (XLA wraps exceptions raised in host callbacks); its message
     contains the `SolverError` message.  Calls through this wrapper raise the `SolverError`
-    itself (same message, `status` and `index`), as the eager call does.
+    itself (same message, `status` and `index`), as the eager call does.  It compiles with
+    jaxctc's XLA options (`jaxctc.COMPILER_OPTIONS`: on CPU about a third less compile time),
+    as jaxctc's own entry points do.
 
     Arguments:
         fun: the function to compile (or None, to use ``@jaxctc.jit(static_argnums=...)``).
-        **jit_kwargs: passed to `jax.jit`.
+        **jit_kwargs: passed to `jax.jit` (an explicit ``compiler_options`` replaces jaxctc's).
 
     Returns:
         The compiled function.
     """
     if fun is None:
         return functools.partial(jit, **jit_kwargs)
-    compiled = jax.jit(fun, **jit_kwargs)
+    compiled = _config.jit(fun, **jit_kwargs)
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
@@ -175,5 +179,6 @@ def jit(fun: Callable | None = None, **jit_kwargs) -> Callable:
         finally:
             _PENDING.error = None
 
-    wrapper.lower = compiled.lower
+    wrapper.lower = lambda *args, **kwargs: compiled.lower(*args, **kwargs)
+    wrapper.trace = lambda *args, **kwargs: compiled.trace(*args, **kwargs)
     return wrapper

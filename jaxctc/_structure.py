@@ -6,7 +6,6 @@ sampled stability))."""
 from __future__ import annotations
 
 import dataclasses
-import functools
 import warnings
 from typing import Optional
 
@@ -14,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _config
 from ._derivative_array import _Layout, _array_residual, _cold_guess
 from ._dynamics import forward_dynamics
 from ._model import Model, ServoConstraint
@@ -115,7 +115,7 @@ def _unstable(ev) -> np.ndarray:
     return ev[ev.real > tol]
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "mode"))
+@_config.jit(static_argnames=("lay", "mode"))
 def _array_diagnostics(model, servo, q, qd, t, lay, mode):
     z = _cold_guess(model, q, qd, t, lay, mode)
     F = _array_residual(lay, mode)
@@ -190,7 +190,7 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
 # Zero dynamics of the linearisation (docs/theory.md, section 8)
 
 
-@jax.jit
+@_config.jit
 def _linearisation(model, servo, q, qd, t):
     """Jacobians at (q, q', u0) of the exact (unstabilised) constrained vector field
     f(x, u) = (q', q''(q, q', t, u)) of (3.1)-(3.2), of the constraint levels g = (phi, phi') and

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _config
 from ._model import Model, ServoConstraint
 from ._simulate import consistent_initial_conditions
 
@@ -254,7 +255,7 @@ class TaskSet:
                 pp[name] = v[None] * fac
             return sp, pp
 
-        project = jax.jit(jax.vmap(lambda pp, sp, t: _on_reference(model, servo, example.q0, example.qd0, pp, sp, t, tol),
+        project = _config.jit(jax.vmap(lambda pp, sp, t: _on_reference(model, servo, example.q0, example.qd0, pp, sp, t, tol),
                                    in_axes=(0, 0, 0)))
         kept_sp, kept_pp, kept_q, kept_qd, total = [], [], [], [], 0
         for attempt in range(max_tries):

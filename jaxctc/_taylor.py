@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import jet as _jet
 
+from . import _config
 from ._model import Model, ServoConstraint
 from ._newton import equilibrate, _value_and_jacfwd
 from ._status import Status
@@ -166,7 +167,7 @@ def _dyn_series(model, Q, Lam, U, t, J, mode):
     return jnp.stack([y] + ys)
 
 
-@jax.jit
+@_config.jit
 def _static_guess(model, q, qd, t):
     """Least-squares (lam, u) of [phi_q^T, -H] [lam; u] = -C (q'' = 0): the first guess."""
     A = jax.jacfwd(model.phi)(q, t).reshape(-1, q.shape[0])
@@ -200,7 +201,7 @@ def _state_series(model, q, qd, t, U, K, mode):
 # Relative degree by autodiff
 
 
-@functools.partial(jax.jit, static_argnames=("K", "mode"))
+@_config.jit(static_argnames=("K", "mode"))
 def _input_sensitivity(model, servo, q, qd, t, u0, K, mode):
     """d sigma^(j) / du0 (K+1, l, l) along the constrained motion, and its path magnitudes."""
     l = u0.shape[0]
@@ -407,7 +408,9 @@ def _solve_impl(F, args, z0, opts: _Opts):
         bad = ~(jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz)))
         polished = (prev <= _XTOL * (1.0 + jnp.max(jnp.abs(z / c)))) | (prev > 0.5 * prev2)
         done = bad | ((res <= opts.tol) & polished) | (it >= opts.max_iter)
-        dy = _step(Js, -r * Fz, jnp.zeros_like(z), opts)
+        # the step of the final pass is not taken: a real branch skips its factorisations for an
+        # unbatched solve (under vmap both branches run, as a select)
+        dy = jax.lax.cond(done, lambda: jnp.zeros_like(z), lambda: _step(Js, -r * Fz, jnp.zeros_like(z), opts))
         step = jnp.max(jnp.abs(dy))
         return (jnp.where(done, z, z + c * dy), r, c, it + jnp.where(done, 0, 1), done, jnp.where(done, prev, step),
                 jnp.where(done, prev2, prev), Fz, Js)

@@ -56,6 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from . import _config
 from ._evaluate import configure
 from ._gains import GainMap
 from ._losses import tracking_loss
@@ -84,8 +85,8 @@ def evaluation_counts() -> dict:
 
 
 def _counted(kind: str, fn: Callable) -> Callable:
-    """jax.jit(fn), each call counted in `_EVALUATIONS[kind]`."""
-    compiled = jax.jit(fn)
+    """_config.jit(fn), each call counted in `_EVALUATIONS[kind]`."""
+    compiled = _config.jit(fn)
 
     def call(*args):
         _EVALUATIONS[kind] += 1

@@ -17,6 +17,13 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE
 os.environ.setdefault("JAXCTC_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE"])
 # every compile is cached, not only those above JAX's 1 s default (as the command line does)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# Every program of the session (the tests' own jax.jit, eager operations, the command-line
+# subprocesses and the notebook kernels) compiles with the XLA options of jaxctc's own entry
+# points (jaxctc.COMPILER_OPTIONS: XLA's classic CPU loop emitters), not only those jaxctc
+# compiles at top level: about a third less compile time; results agree to round-off.
+# tests/test_structure.py::test_compiler_options_top_level_only checks the library's own path.
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 
 import jax  # noqa: E402
 

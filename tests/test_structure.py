@@ -196,3 +196,32 @@ def test_public_modules_not_shadowed():
         if isinstance(obj, types.ModuleType):
             assert name in ("models", "natural", "plot")
     assert importlib.import_module("jaxctc._tune").tune is jaxctc.tune
+
+
+def test_compiler_options_top_level_only(monkeypatch):
+    """jaxctc's programs compile with `jaxctc.COMPILER_OPTIONS` at top level (checked on the traced
+    jit's parameters), not when nested in a caller's trace (JAX refuses options there: the call
+    under `jax.jit` below would raise); an option the user sets in XLA_FLAGS wins, an option XLA
+    does not know is dropped, and JAXCTC_XLA_DEFAULTS=1 turns them off."""
+    from jaxctc import _config
+
+    def options_of(f, *args):
+        return dict(f.trace(*args)._params["compiler_options_kvs"])
+
+    def fresh(env, flags, known=jaxctc.COMPILER_OPTIONS):
+        monkeypatch.setattr(_config, "_OPTIONS", [])
+        monkeypatch.setattr(_config, "COMPILER_OPTIONS", dict(known))
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        monkeypatch.setenv(_config.XLA_DEFAULTS_ENV_VAR, env)
+        return _config.compiler_options()
+
+    assert fresh("", "") == {"xla_cpu_use_fusion_emitters": False} == jaxctc.COMPILER_OPTIONS
+    f = _config.jit(lambda x: 2.0 * x)
+    assert options_of(f, 1.0) == jaxctc.COMPILER_OPTIONS
+    assert options_of(jaxctc.jit(lambda x: 2.0 * x), 1.0) == jaxctc.COMPILER_OPTIONS
+    assert float(jax.jit(lambda x: f(x) + 1.0)(1.0)) == 3.0  # nested: the caller's options
+    assert float(jax.grad(lambda x: f(x))(1.0)) == 2.0
+    assert fresh("", "--xla_cpu_use_fusion_emitters=true") == {}
+    assert fresh("1", "") == {}
+    assert fresh("", "", known={"xla_cpu_no_such_option": True, **jaxctc.COMPILER_OPTIONS}) == jaxctc.COMPILER_OPTIONS
+    assert options_of(_config.jit(lambda x: 3.0 * x), 1.0) == jaxctc.COMPILER_OPTIONS

@@ -7,6 +7,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .. import _config
 from .._model import ServoConstraint
 from ..natural import Mechanism
 from ._base import Example, rest_to_rest
@@ -139,7 +140,7 @@ def trolley_crane(
     f = jnp.result_type(float)
     ref = {"start": jnp.asarray(start, f), "target": jnp.asarray(target, f), "T": jnp.asarray(T, f)}
     tasks = {"load": ServoConstraint(sigma_load, ref)}
-    ex0 = jax.jit(exact_solution)(0.0, model.params, ref)
+    ex0 = _config.jit(exact_solution)(0.0, model.params, ref)
     return Example(
         name="trolley_crane",
         model=model,
