@@ -32,4 +32,4 @@ def test_every_cited_equation_is_in_the_theory():
     missing = sorted(cited - documented, key=int)
     assert not missing, f"cited in jaxctc but not in docs/theory.md: {['(3.%s)' % m for m in missing]}"
     for section in ("4A", "4B", "4C", "4D"):
-        assert f"## 4" in theory and section in theory
+        assert "## 4" in theory and section in theory

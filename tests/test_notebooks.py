@@ -1,6 +1,5 @@
 """The notebooks execute top to bottom with nbclient, small size (JAXCTC_SMALL=1), without error."""
 
-import os
 import pathlib
 import time
 

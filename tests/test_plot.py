@@ -1,7 +1,6 @@
 """jaxctc.plot: smoke tests on real (short) rollouts with the Agg backend; axes labelled with the
 model's coordinate, input and constraint names."""
 
-import os
 
 import matplotlib
 

@@ -1,7 +1,6 @@
 """Issue 8: bad input, ill-posed problems, long horizons, property-based tests, reproducibility."""
 
 import functools
-import warnings
 
 import jax
 import jax.numpy as jnp
