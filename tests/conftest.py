@@ -33,15 +33,38 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 import jaxctc  # noqa: E402,F401
 
 
+def pytest_configure(config):
+    """Keep the order of `pytest_collection_modifyitems` below for pytest-xdist's scheduler (its
+    default orders the groups by their number of tests, which sends the long single-test groups,
+    the notebooks and the benchmark smoke run, last: one worker then idles while the other
+    finishes them)."""
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist's ``--dist loadgroup`` (the README's test command), the tests of one
     module run in one worker, so a module-scoped fixture (a compiled function shared by the
     module's tests) is built once.  Independent heavy tests are their own groups, so they spread
-    over the workers: each notebook (its own kernel) and the slow command-line runs."""
+    over the workers: each notebook (its own kernel) and the slow command-line runs.  The groups
+    are handed out longest first (as far as that is known before running): the slow single-test
+    groups (notebooks, benchmark smoke run, the two-process run, slow command-line runs), then
+    the modules by their number of tests, so that the end of the run is made of short groups."""
+    import collections
+
     import pytest
 
+    group = {}
     for item in items:
         mod = getattr(item, "module", None)
         name = mod.__name__ if mod is not None else item.nodeid
         alone = name.endswith("test_notebooks") or (name.endswith("test_cli") and item.get_closest_marker("slow"))
-        item.add_marker(pytest.mark.xdist_group(item.nodeid if alone else name))
+        group[item.nodeid] = item.nodeid if alone else name
+        item.add_marker(pytest.mark.xdist_group(group[item.nodeid]))
+    size = collections.Counter(group.values())
+    first = {}
+    for i, item in enumerate(items):
+        g = group[item.nodeid]
+        heavy = size[g] == 1 and item.get_closest_marker("slow") is not None
+        first.setdefault(g, (0 if heavy else 1, 0 if heavy else -size[g], i))
+    items.sort(key=lambda item: first[group[item.nodeid]])
