@@ -39,27 +39,39 @@ COMPILER_OPTIONS: dict = {"xla_cpu_use_fusion_emitters": False}
 
 XLA_DEFAULTS_ENV_VAR = "JAXCTC_XLA_DEFAULTS"
 
-_OPTIONS: list = []  # the options in force, found at the first compile of the process
-
-
 def compiler_options() -> dict:
     """The `COMPILER_OPTIONS` in force in this process: without those the user set in XLA_FLAGS
     and those this XLA does not know (one trivial compile, once, at the first call: the backend
     is not initialised at import); {} with JAXCTC_XLA_DEFAULTS=1."""
-    if not _OPTIONS:
-        opts = {}
-        if os.environ.get(XLA_DEFAULTS_ENV_VAR, "").strip().lower() not in ("1", "true", "yes"):
-            user = os.environ.get("XLA_FLAGS", "")
-            for name, value in COMPILER_OPTIONS.items():
-                if f"--{name}" in user:
-                    continue
-                try:
-                    jax.jit(lambda: 0, compiler_options={name: value}).lower().compile()
-                except Exception:  # noqa: BLE001 - an XLA without this option: compile without it
-                    continue
-                opts[name] = value
-        _OPTIONS.append(opts)
-    return dict(_OPTIONS[0])
+    return dict(_options_in_force())
+
+
+@functools.cache
+def _options_in_force() -> tuple:
+    if os.environ.get(XLA_DEFAULTS_ENV_VAR, "").strip().lower() in ("1", "true", "yes"):
+        return ()
+    user = os.environ.get("XLA_FLAGS", "")
+    opts = []
+    for name, value in COMPILER_OPTIONS.items():
+        if f"--{name}" in user:
+            continue
+        try:
+            jax.jit(lambda: 0, compiler_options={name: value}).lower().compile()
+        except Exception:  # noqa: BLE001 - an XLA without this option: compile without it
+            continue
+        opts.append((name, value))
+    return tuple(opts)
+
+
+def add_xla_flags(options: dict) -> None:
+    """Append ``--name=value`` for each option to the environment's XLA_FLAGS (an option already
+    there wins): the options for every program of a process (the test session, the benchmark);
+    call it before JAX starts its backend."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    for name, value in options.items():
+        if f"--{name}" not in flags:
+            flags += f" --{name}={str(value).lower() if isinstance(value, bool) else value}"
+    os.environ["XLA_FLAGS"] = flags.strip()
 
 
 def _top_level() -> bool:

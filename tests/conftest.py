@@ -22,8 +22,9 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # points (jaxctc.COMPILER_OPTIONS: XLA's classic CPU loop emitters), not only those jaxctc
 # compiles at top level: about a third less compile time; results agree to round-off.
 # tests/test_structure.py::test_compiler_options_top_level_only checks the library's own path.
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+from jaxctc._config import COMPILER_OPTIONS, add_xla_flags  # noqa: E402 (after the cache settings)
+
+add_xla_flags(COMPILER_OPTIONS)
 
 import jax  # noqa: E402
 

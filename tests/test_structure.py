@@ -209,19 +209,22 @@ def test_compiler_options_top_level_only(monkeypatch):
         return dict(f.trace(*args)._params["compiler_options_kvs"])
 
     def fresh(env, flags, known=jaxctc.COMPILER_OPTIONS):
-        monkeypatch.setattr(_config, "_OPTIONS", [])
+        _config._options_in_force.cache_clear()
         monkeypatch.setattr(_config, "COMPILER_OPTIONS", dict(known))
         monkeypatch.setenv("XLA_FLAGS", flags)
         monkeypatch.setenv(_config.XLA_DEFAULTS_ENV_VAR, env)
         return _config.compiler_options()
 
-    assert fresh("", "") == {"xla_cpu_use_fusion_emitters": False} == jaxctc.COMPILER_OPTIONS
-    f = _config.jit(lambda x: 2.0 * x)
-    assert options_of(f, 1.0) == jaxctc.COMPILER_OPTIONS
-    assert options_of(jaxctc.jit(lambda x: 2.0 * x), 1.0) == jaxctc.COMPILER_OPTIONS
-    assert float(jax.jit(lambda x: f(x) + 1.0)(1.0)) == 3.0  # nested: the caller's options
-    assert float(jax.grad(lambda x: f(x))(1.0)) == 2.0
-    assert fresh("", "--xla_cpu_use_fusion_emitters=true") == {}
-    assert fresh("1", "") == {}
-    assert fresh("", "", known={"xla_cpu_no_such_option": True, **jaxctc.COMPILER_OPTIONS}) == jaxctc.COMPILER_OPTIONS
-    assert options_of(_config.jit(lambda x: 3.0 * x), 1.0) == jaxctc.COMPILER_OPTIONS
+    try:
+        assert fresh("", "") == {"xla_cpu_use_fusion_emitters": False} == jaxctc.COMPILER_OPTIONS
+        f = _config.jit(lambda x: 2.0 * x)
+        assert options_of(f, 1.0) == jaxctc.COMPILER_OPTIONS
+        assert options_of(jaxctc.jit(lambda x: 2.0 * x), 1.0) == jaxctc.COMPILER_OPTIONS
+        assert float(jax.jit(lambda x: f(x) + 1.0)(1.0)) == 3.0  # nested: the caller's options
+        assert float(jax.grad(lambda x: f(x))(1.0)) == 2.0
+        assert fresh("", "--xla_cpu_use_fusion_emitters=true") == {}
+        assert fresh("1", "") == {}
+        assert fresh("", "", known={"xla_cpu_no_such_option": True, **jaxctc.COMPILER_OPTIONS}) == jaxctc.COMPILER_OPTIONS
+        assert options_of(_config.jit(lambda x: 3.0 * x), 1.0) == jaxctc.COMPILER_OPTIONS
+    finally:
+        _config._options_in_force.cache_clear()  # found again at the next compile, outside this test
