@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _config
 from ._model import Model
 
 __all__ = ["state", "time_grid", "is_concrete", "consistent", "consistency_status", "warn_float32", "positive_int",
@@ -136,33 +137,44 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
     return tuple(out)
 
 
+def _start_residuals(model: Model, q0, qd0, t0, servo=None) -> dict:
+    """{"phi": phi, "phi'": phi', "sigma": sigma, "sigma'": sigma'} at the start (`value_and_velocity`,
+    (3.2), (3.25); (3.3), (3.29)); the sigma entries only when `servo` is given."""
+    from ._kinematics import value_and_velocity
+
+    out = {}
+    if model.constraints is not None:
+        out["phi"], out["phi'"] = value_and_velocity(model.phi, q0, qd0, t0)
+    if servo is not None:
+        out["sigma"], out["sigma'"] = value_and_velocity(servo, q0, qd0, t0)
+    return out
+
+
 def consistency_status(model: Model, q0, qd0, t0, *, tol: float = CONSISTENCY_TOL):
     """`Status.INCONSISTENT` (int32) when max |phi(q0, t0)| or max |phi'(q0, qd0, t0)| exceeds
     `tol` (or is not finite), else SUCCESS: the check of `consistent` as data, for traced starts
     (one bad task of a vmapped batch is flagged without stopping the others)."""
-    from ._kinematics import constraint_levels
     from ._status import Status
 
-    lv = constraint_levels(model, q0, qd0, t0)
-    res = jnp.concatenate([jnp.ravel(lv.value), jnp.ravel(lv.vel)])
-    bad = ~jnp.all(jnp.abs(res) <= tol) if res.size else jnp.asarray(False)
+    res = [jnp.ravel(r) for r in _start_residuals(model, q0, qd0, t0).values()]
+    if not res or not sum(r.size for r in res):
+        return jnp.asarray(Status.SUCCESS, jnp.int32)
+    bad = ~jnp.all(jnp.abs(jnp.concatenate(res)) <= tol)
     return jnp.where(bad, Status.INCONSISTENT, Status.SUCCESS).astype(jnp.int32)
 
 
 def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = CONSISTENCY_TOL, servo=None) -> None:
     """Raise ValueError when a concrete initial state violates phi = 0, phi' = 0 (and, if `servo`
-    is given, sigma = 0, sigma' = 0) by more than `tol` (max abs), naming the residual."""
-    from ._kinematics import constraint_levels, servo_levels
-
-    lv = constraint_levels(model, q0, qd0, t0)
-    if not (is_concrete(lv.value) and is_concrete(lv.vel)):  # traced (jit/vmap): skip
+    is given, sigma = 0, sigma' = 0) by more than `tol` (max abs), naming the residual.  One
+    compiled evaluation (op by op it would be about a hundred small compilations per process);
+    skipped under tracing (`consistency_status` is the traced check)."""
+    if not all(is_concrete(x) for x in jax.tree_util.tree_leaves((model, servo, q0, qd0, t0))):
         return
-    res = [("phi", lv.value), ("phi'", lv.vel)]
-    if servo is not None:
-        sl = servo_levels(servo, q0, qd0, t0)
-        if is_concrete(sl.value) and is_concrete(sl.vel):
-            res += [("sigma", sl.value), ("sigma'", sl.vel)]
-    for name, r in res:
+    t0 = jnp.asarray(t0, jnp.asarray(q0).dtype)
+    res = _start_residuals_jit(model, q0, qd0, t0, servo)
+    for name, r in res.items():
+        if not is_concrete(r):  # inside a caller's trace: skip
+            return
         r = np.asarray(r)
         if r.size and np.max(np.abs(r)) > tol:
             k = int(np.argmax(np.abs(r)))
@@ -172,6 +184,9 @@ def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = CONSISTENC
                 f"jaxctc.consistent_initial_conditions(model, q0, qd0)"
                 + ("" if name.startswith("phi") else " and start on the task's reference")
             )
+
+
+_start_residuals_jit = _config.jit(_start_residuals)
 
 
 def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = "ts"):

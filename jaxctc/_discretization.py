@@ -17,6 +17,7 @@ u, plus the round-off noise, from the high-frequency content of u) and reports
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, ClassVar, NamedTuple
 
 import jax
@@ -26,7 +27,7 @@ import numpy as np
 from . import _checks as checks
 from ._controller import ControlOutput, Controller
 from ._inverse import InverseDynamicsMethod
-from ._kinematics import constraint_levels, servo_levels
+from ._kinematics import constraint_jacobian, servo_levels
 from ._model import Model, ServoConstraint
 from ._newton import _newton
 from ._simulate import Trajectory
@@ -46,11 +47,26 @@ def static_inputs(model: Model, q: Array, qd: Array, t) -> tuple[Array, Array]:
     The first Newton solve of direct discretization needs consistent multipliers and inputs:
     with lam = 0, u = 0 the Jacobian can be exactly singular (docs/theory.md, section 4B).
     """
-    A = constraint_levels(model, q, qd, t).jac
+    A = constraint_jacobian(model, q, t)
     K = jnp.concatenate([A.T, -model.H(q)], axis=1)
     y = jnp.linalg.lstsq(K, -model.C(q, qd, t))[0]
     m = A.shape[0]
     return y[:m], y[m:]
+
+
+def _residual_parts(model: Model, servo_fn, qa, va, t_next, c, dims):
+    """z -> (F(z), A(q1), H(q1)): the residual of `_residual` with the constraint Jacobian and
+    the input matrix it used (each traced once)."""
+    n, m = dims.n, dims.m
+
+    def parts(z):
+        v1, lam, u = z[:n], z[n : n + m], z[n + m :]
+        q1 = qa + c * v1
+        A, H = constraint_jacobian(model, q1, t_next), model.H(q1)
+        dyn = model.M(q1) @ (v1 - va) + c * (model.C(q1, v1, t_next) + A.T @ lam - H @ u)
+        return jnp.concatenate([dyn, model.phi(q1, t_next), servo_fn(q1, t_next)]), A, H
+
+    return parts
 
 
 def _residual(model: Model, servo_fn, qa, va, t_next, c, dims):
@@ -58,16 +74,8 @@ def _residual(model: Model, servo_fn, qa, va, t_next, c, dims):
     z = (v_{k+1}, lam, u):  q_{k+1} = qa + c v_{k+1},  M (v_{k+1} - va) + c (C + A^T lam - H u) = 0,
     phi(q_{k+1}) = 0, servo_fn(q_{k+1}) = 0.  Backward Euler: qa = q_k, va = v_k, c = h; BDF2:
     qa = (4 q_k - q_{k-1}) / 3, va = (4 v_k - v_{k-1}) / 3, c = 2 h / 3 (docs/theory.md, 4B)."""
-    n, m = dims.n, dims.m
-
-    def F(z):
-        v1, lam, u = z[:n], z[n : n + m], z[n + m :]
-        q1 = qa + c * v1
-        A = constraint_levels(model, q1, v1, t_next).jac
-        dyn = model.M(q1) @ (v1 - va) + c * (model.C(q1, v1, t_next) + A.T @ lam - model.H(q1) @ u)
-        return jnp.concatenate([dyn, model.phi(q1, t_next), servo_fn(q1, t_next)])
-
-    return F
+    parts = _residual_parts(model, servo_fn, qa, va, t_next, c, dims)
+    return lambda z: parts(z)[0]
 
 
 def _value_and_jac(model: Model, servo_fn, qa, va, t_next, c, dims):
@@ -78,22 +86,21 @@ def _value_and_jac(model: Model, servo_fn, qa, va, t_next, c, dims):
     residual and Jacobian as ``jax.jacfwd(F)`` (to round-off), with n instead of n + m + l
     tangent directions."""
     n, m = dims.n, dims.m
-    F = _residual(model, servo_fn, qa, va, t_next, c, dims)
+    parts = _residual_parts(model, servo_fn, qa, va, t_next, c, dims)
 
     def fj(z):
         lam, u = z[n : n + m], z[n + m :]
 
         def of_v(v1):
-            q1 = qa + c * v1
-            y = F(jnp.concatenate([v1, lam, u]))
-            return y, (y, constraint_levels(model, q1, v1, t_next).jac, model.H(q1))
+            y, A, H = parts(jnp.concatenate([v1, lam, u]))
+            return y, (y, A, H)
 
         J_v, (y, A, H) = jax.jacfwd(of_v, has_aux=True)(z[:n])
         rest = jnp.zeros((y.shape[0] - n, m + H.shape[1]), y.dtype)
         J_lu = jnp.concatenate([jnp.concatenate([c * A.T, -c * H], axis=1), rest], axis=0)
         return y, jnp.concatenate([J_v, J_lu], axis=1)
 
-    return F, fj
+    return lambda z: parts(z)[0], fj
 
 
 def implicit_step(model, servo_fn, qa, va, z_guess, t_next, c, dims, tol, max_iter):
@@ -104,11 +111,9 @@ def implicit_step(model, servo_fn, qa, va, z_guess, t_next, c, dims, tol, max_it
     return qa + c * sol.z[: dims.n], sol
 
 
-def _history(scheme: str, k, q, v, qp, vp, h):
-    """(qa, va, c) of `_residual` for step k -> k+1: BDF2 from the second step on, else BE."""
-    if scheme == "be":
-        return q, v, h
-    bdf2 = k >= 1
+def _history(bdf2, q, v, qp, vp, h):
+    """(qa, va, c) of `_residual` for the step from (q, v) (previous: (qp, vp)) of size h: BDF2
+    where the bool `bdf2` is set (from the second step on), else backward Euler (exactly q, v, h)."""
     qa = jnp.where(bdf2, (4.0 * q - qp) / 3.0, q)
     va = jnp.where(bdf2, (4.0 * v - vp) / 3.0, v)
     return qa, va, jnp.where(bdf2, 2.0 * h / 3.0, h)
@@ -218,14 +223,16 @@ class Discretization(InverseDynamicsMethod):
         return dataclasses.replace(self, input_degrees=input_relative_degree(model, servo, q0, qd0, ts[0]))
 
     def solve(self, model, servo, ts, q0, qd0):
-        q, qd, u, lam, status, iters, rcond = _march(self, self.scheme, model, servo, ts, q0, qd0)
+        # backward Euler's error mixes lags of terms of different order, which the differences
+        # of u underestimate: with the monitor, take it from the BDF2 solution of the same
+        # equations (second order, so u_BE - u_BDF2 is BE's error to leading order; an embedded
+        # estimate), marched beside it
+        embedded = self.scheme == "be" and self.rtol is not None
+        marches = _march(self, ("be", "bdf2") if embedded else (self.scheme,), model, servo, ts, q0, qd0)
+        q, qd, u, lam, status, iters, rcond = marches[0]
         trunc, noise = input_error_estimate(u, self.scheme)
-        if self.scheme == "be" and self.rtol is not None:
-            # backward Euler's error mixes lags of terms of different order, which the differences
-            # of u underestimate: take it from the BDF2 solution of the same equations (second
-            # order, so u_BE - u_BDF2 is BE's error to leading order; an embedded estimate)
-            u2 = _march(self, "bdf2", model, servo, ts, q0, qd0)[2]
-            trunc = _window_max(jnp.maximum(trunc, jnp.abs(u - u2)), MONITOR_WINDOW)
+        if embedded:
+            trunc = _window_max(jnp.maximum(trunc, jnp.abs(u - marches[1][2])), MONITOR_WINDOW)
         stats = dict(iterations=iters, rcond=rcond, error_truncation=trunc, error_noise=noise)
         if self.rtol is not None:
             # the estimates are meaningful only where every solve in their stencil succeeded
@@ -243,10 +250,11 @@ class Discretization(InverseDynamicsMethod):
         return Trajectory(ts, q, qd, u, lam, status), stats
 
 
-def _march(opts: Discretization, scheme: str, model, servo, ts, q0, qd0):
-    """Run `scheme` over the grid: (q, qd, u, lam, status, iterations, rcond) on the grid, u and
-    lam reported at the time they act (BE aligned if opts.align; BDF2's first r + 1 inputs
-    extrapolated)."""
+def _march(opts: Discretization, schemes: tuple, model, servo, ts, q0, qd0) -> list:
+    """Run each scheme of `schemes` ("be", "bdf2" or both) over the grid: per scheme (q, qd, u,
+    lam, status, iterations, rcond) on the grid, u and lam reported at the time they act (BE
+    aligned if opts.align; BDF2's first r + 1 inputs extrapolated).  Two schemes share one
+    time loop (their steps vmapped): one Newton solve to compile for both."""
     dims = model.dims(q0)
     n, m = dims.n, dims.m
     h_all = jnp.diff(ts)
@@ -256,45 +264,66 @@ def _march(opts: Discretization, scheme: str, model, servo, ts, q0, qd0):
     def solve_step(qa, va, z, t_next, c):
         return implicit_step(model, servo, qa, va, z, t_next, c, dims, opts.tol, opts.max_iter)
 
-    def step(carry, k):
+    def step(bdf2, carry, k):  # bdf2: the scheme, as data (False: backward Euler)
         q, v, qp, vp, z = carry
-        qa, va, c = _history(scheme, k, q, v, qp, vp, h_all[k])
+        qa, va, c = _history(bdf2, q, v, qp, vp, h_all[k])
         q1, sol = solve_step(qa, va, z, ts[k + 1], c)
         return (q1, sol.z[:n], q, v, sol.z), (q1, sol.z, sol.status, sol.iterations, sol.rcond)
 
-    if scheme == "bdf2":
-        # second-order start: the first interval by backward Euler with steps h and h/2,
-        # Richardson-extrapolated (2 x fine - coarse), so BDF2's history is O(h^3) accurate
-        t1, h = ts[1], h_all[0]
-        qc, sc = solve_step(q0, qd0, z0, t1, h)
-        qm, sm = solve_step(q0, qd0, z0, ts[0] + 0.5 * h, 0.5 * h)
-        qf, sf = solve_step(qm, sm.z[:n], sm.z, t1, 0.5 * h)
-        q1, z1 = 2.0 * qf - qc, 2.0 * sf.z - sc.z
-        st1 = jnp.maximum(jnp.maximum(sc.status, sm.status), sf.status)
-        first = (q1, z1, st1, sc.iterations + sm.iterations + sf.iterations, jnp.minimum(sc.rcond, sf.rcond))
-        _, rest = jax.lax.scan(step, (q1, z1[:n], q0, qd0, z1), jnp.arange(1, ts.shape[0] - 1))
-        qs, zs, st, iters, rcond = (jnp.concatenate([a[None], b]) for a, b in zip(first, rest))
+    if "bdf2" not in schemes:
+        _, out = jax.lax.scan(functools.partial(step, False), (q0, qd0, q0, qd0, z0), jnp.arange(ts.shape[0] - 1))
+        runs = [out]
     else:
-        _, (qs, zs, st, iters, rcond) = jax.lax.scan(step, (q0, qd0, q0, qd0, z0), jnp.arange(ts.shape[0] - 1))
-    q = jnp.concatenate([q0[None], qs])
-    qd = jnp.concatenate([qd0[None], zs[:, :n]])
-    lam = jnp.concatenate([lam0[None], zs[:, n : n + m]])
-    u = jnp.concatenate([u0[None], zs[:, n + m :]])
-    status = jnp.concatenate([jnp.zeros((1,), jnp.int32), st])
-    if scheme == "bdf2" or (opts.align and scheme == "be"):
+        # BDF2's second-order start: the first interval by backward Euler with steps h and h/2,
+        # Richardson-extrapolated (2 x fine - coarse), so BDF2's history is O(h^3) accurate (one
+        # scan over the three solves: one Newton solve to compile, not three).  The one-step
+        # solve is also backward Euler's first step.
+        t1, h = ts[1], h_all[0]
+        t_s, c_s = jnp.stack([ts[0] + 0.5 * h, t1, t1]), jnp.stack([0.5 * h, 0.5 * h, h])
+
+        def start(carry, i):  # i = 0: to t0 + h/2 from the start; 1: on to t1; 2: to t1 in one step
+            qa, za = (jnp.where(i == 1, a, b) for a, b in zip(carry, (q0, z0)))
+            q1, sol = solve_step(qa, za[:n], za, t_s[i], c_s[i])
+            return (q1, sol.z), (q1, sol)
+
+        _, (qs3, s3) = jax.lax.scan(start, (q0, z0), jnp.arange(3))
+        q1, z1 = 2.0 * qs3[1] - qs3[2], 2.0 * s3.z[1] - s3.z[2]
+        first = {"bdf2": (q1, z1, jnp.max(s3.status), jnp.sum(s3.iterations), jnp.minimum(s3.rcond[2], s3.rcond[1])),
+                 "be": (qs3[2], s3.z[2], s3.status[2], s3.iterations[2], s3.rcond[2])}
+        firsts = [first[sc] for sc in schemes]
+        carry = [(f[0], f[1][:n], q0, qd0, f[1]) for f in firsts]
+        flags = jnp.asarray([sc == "bdf2" for sc in schemes])
+        ks = jnp.arange(1, ts.shape[0] - 1)
+        if len(schemes) == 1:
+            _, rest = jax.lax.scan(functools.partial(step, flags[0]), carry[0], ks)
+            rest = [rest]
+        else:
+            stack = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *carry)
+            _, rest = jax.lax.scan(lambda c, k: jax.vmap(step, (0, 0, None))(flags, c, k), stack, ks)
+            rest = [jax.tree_util.tree_map(lambda x, i=i: x[:, i], rest) for i in range(len(schemes))]
+        runs = [tuple(jnp.concatenate([a[None], b]) for a, b in zip(f, r)) for f, r in zip(firsts, rest)]
+    if "bdf2" in schemes or opts.align:
         rdeg = (input_relative_degree(model, servo, q0, qd0, ts[0]) if opts.input_degrees is None
                 else jnp.asarray(opts.input_degrees))
-    if scheme == "bdf2":
-        # an input of relative degree r depends on r derivatives of the task, which the BDF2
-        # recursion resolves only from its (r + 1)-th sample on: the inputs (and forces) at the
-        # first r + 1 samples are quadratic extrapolations of the next three
-        u, lam = (_extrapolate_start(x, jnp.max(rdeg) + 1) for x in (u, lam))
-    if opts.align and scheme == "be":
-        lam = _shift(lam, 1)
-        u = _shift(u, _shifts(rdeg))
-    iters = jnp.concatenate([jnp.zeros((1,), iters.dtype), iters])
-    rcond = jnp.concatenate([jnp.ones((1,), rcond.dtype), rcond])
-    return q, qd, u, lam, status, iters, rcond
+    results = []
+    for scheme, (qs, zs, st, iters, rcond) in zip(schemes, runs):
+        q = jnp.concatenate([q0[None], qs])
+        qd = jnp.concatenate([qd0[None], zs[:, :n]])
+        lam = jnp.concatenate([lam0[None], zs[:, n : n + m]])
+        u = jnp.concatenate([u0[None], zs[:, n + m :]])
+        status = jnp.concatenate([jnp.zeros((1,), jnp.int32), st])
+        if scheme == "bdf2":
+            # an input of relative degree r depends on r derivatives of the task, which the BDF2
+            # recursion resolves only from its (r + 1)-th sample on: the inputs (and forces) at
+            # the first r + 1 samples are quadratic extrapolations of the next three
+            u, lam = (_extrapolate_start(x, jnp.max(rdeg) + 1) for x in (u, lam))
+        if opts.align and scheme == "be":
+            lam = _shift(lam, 1)
+            u = _shift(u, _shifts(rdeg))
+        iters = jnp.concatenate([jnp.zeros((1,), iters.dtype), iters])
+        rcond = jnp.concatenate([jnp.ones((1,), rcond.dtype), rcond])
+        results.append((q, qd, u, lam, status, iters, rcond))
+    return results
 
 
 def _extrapolate_start(x: Array, s) -> Array:

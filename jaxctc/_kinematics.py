@@ -56,6 +56,13 @@ def time_derivative(g: Callable[[Array, Array], Array]) -> Callable[[Array, Arra
     return gdot
 
 
+def value_and_velocity(g: Callable[[Array, Array], Array], q: Array, qd: Array, t) -> tuple[Array, Array]:
+    """(g, g') of a constraint g(q, t) at one state, g' = g_q q' + g_t by one JVP (3.25): the
+    first two `Levels` fields of `levels`, alone."""
+    t = jnp.asarray(t, dtype=q.dtype)
+    return jax.jvp(g, (q, t), (qd, jnp.ones_like(t)))
+
+
 def levels(g: Callable[[Array, Array], Array], q: Array, qd: Array, t) -> Levels:
     """Evaluate g, g_q, g' and gamma of a constraint g(q, t) at one state (3.25)-(3.26).
 
@@ -64,13 +71,30 @@ def levels(g: Callable[[Array, Array], Array], q: Array, qd: Array, t) -> Levels
     """
     t = jnp.asarray(t, dtype=q.dtype)
     gdot = time_derivative(g)
-    value, vel = jax.jvp(g, (q, t), (qd, jnp.ones_like(t)))
+    value, vel = value_and_velocity(g, q, qd, t)
     # gamma: differentiate (q, t) -> g'(q, qd, t) along (qd, 1) with qd fixed
     gamma = jax.jvp(lambda q_, t_: gdot(q_, qd, t_), (q, t), (qd, jnp.ones_like(t)))[1]
+    return Levels(value, _jac(g, q, t, value.shape[0]), vel, gamma)
+
+
+def _jac(g, q, t, k: int) -> Array:
     # k x n Jacobian: reverse mode when it has fewer rows than columns (k cotangents instead of
     # n tangents; e.g. one bar constraint on six natural coordinates)
-    jac = (jax.jacrev if value.shape[0] < q.shape[0] else jax.jacfwd)(g)(q, t)
-    return Levels(value, jac.reshape(value.shape + q.shape), vel, gamma)
+    return (jax.jacrev if k < q.shape[0] else jax.jacfwd)(g)(q, t).reshape((k,) + q.shape)
+
+
+def jacobian(g: Callable[[Array, Array], Array], q: Array, t) -> Array:
+    """g_q (k, n) of a constraint g(q, t) at one configuration, the `Levels.jac` of `levels`
+    without its velocity-level terms (for code that needs the Jacobian only: less to trace)."""
+    t = jnp.asarray(t, dtype=q.dtype)
+    return _jac(g, q, t, jax.eval_shape(g, q, t).shape[0])
+
+
+def constraint_jacobian(model: Model, q: Array, t) -> Array:
+    """phi_q (m, n) (3.2), the `constraint_levels` Jacobian alone; (0, n) if no constraints."""
+    if model.constraints is None:
+        return jnp.zeros((0, q.shape[0]), q.dtype)
+    return jacobian(model.phi, q, t)
 
 
 def constraint_levels(model: Model, q: Array, qd: Array, t) -> Levels:

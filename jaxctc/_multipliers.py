@@ -26,7 +26,7 @@ from . import _config, _small, _checks as checks
 from ._controller import ControlOutput, Controller
 from ._dynamics import dynamics_terms, mass_inverse
 from ._inverse import InverseDynamicsMethod
-from ._kinematics import baumgarte_rhs, constraint_levels, servo_levels
+from ._kinematics import baumgarte_rhs, constraint_jacobian, jacobian, servo_levels
 from ._model import Model, ServoConstraint
 from ._simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory
 from ._status import Status
@@ -129,9 +129,8 @@ def coupling(model: Model, servo: ServoConstraint, q: Array, t=0.0) -> Coupling:
 def _coupling_at(model: Model, servo: ServoConstraint, q: Array, t: Array) -> Coupling:
     """`coupling` as one compiled program per model and task (eagerly it would run op by op:
     about 75 small compilations per new model); inlined under an outer trace."""
-    z = jnp.zeros_like(q)
-    A = constraint_levels(model, q, z, t).jac
-    S = servo_levels(servo, q, z, t).jac
+    A = constraint_jacobian(model, q, t)
+    S = jacobian(servo, q, t)
     return _coupling_from(_m_solver(model.M(q)), A, S, model.H(q))
 
 
