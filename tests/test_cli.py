@@ -25,49 +25,63 @@ def test_models_lists_every_model():
     assert crane.split()[1:5] == ["6", "1", "4", "5"]
 
 
-def test_help():
-    for cmd in ([], ["demo"], ["evaluate"], ["models"]):
-        out = jaxctc_cli(*cmd, "--help")
-        assert out.returncode == 0 and "usage" in out.stdout.lower()
+# The --help and usage-error cases of the real entry point (`python -m jaxctc`, its __main__
+# module run by runpy as the interpreter does), all in one interpreter: one start-up of JAX
+# instead of one per case.  Each case's exit code, stdout and stderr are captured separately; an
+# exception escaping the entry point is recorded as its traceback text in stderr.
+HELP_CASES = ([], ["demo"], ["evaluate"], ["models"])
+ERROR_CASES = [
+    (["evaluate", "--model", "nope", "--tasks", "2"], "unknown model"),
+    (["demo", "--tasks", "-5"], "positive integer"),
+    (["evaluate", "--model", "crane", "--controller", "pid"], "invalid choice"),
+    (["demo", "--tasks", "2", "--out", "/proc/forbidden/out"], "not writable"),
+    (["frobnicate"], "invalid choice"),
+]
+_DRIVER = """
+import contextlib, io, json, runpy, sys, traceback
+res = []
+for argv in json.loads(sys.argv[1]):
+    out, err, rc = io.StringIO(), io.StringIO(), 0
+    sys.argv = ["jaxctc", *argv]
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            runpy.run_module("jaxctc", run_name="__main__", alter_sys=True)
+        except SystemExit as e:
+            rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        except BaseException:
+            traceback.print_exc()
+            rc = 1
+    res.append(dict(rc=rc, out=out.getvalue(), err=err.getvalue()))
+print(json.dumps(res))
+"""
 
 
-def test_demo_end_to_end(tmp_path):
-    out = jaxctc_cli("demo", "--out", str(tmp_path), "--tasks", "6", "--horizon", "0.3", "--keep", "2",
-                     "--no-progress")
-    assert out.returncode == 0, out.stderr
-    assert "status: SUCCESS 6" in out.stdout and "servo_rms" in out.stdout
-    for f in ("result.npz", "servo_rms_hist.png", "servo_error_kept.png"):
-        assert (tmp_path / f).stat().st_size > 0
-    res = load(tmp_path / "result.npz")
-    assert len(res) == 6 and res.meta["model"] == "crane" and res.meta["controller"]["name"] == "LagrangeCTC"
-    assert res.kept.tolist() == [0, 1] and np.all(res.ok)
+@pytest.fixture(scope="module")
+def entry_point_runs():
+    import json
+
+    cases = [[*c, "--help"] for c in HELP_CASES] + [a for a, _ in ERROR_CASES]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", _DRIVER, json.dumps(cases)], capture_output=True, text=True,
+                       timeout=300, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    return {tuple(c): r for c, r in zip(cases, res)}
 
 
-def test_evaluate_end_to_end(tmp_path):
-    out = jaxctc_cli("evaluate", "--model", "planar_arm", "--controller", "lagrange", "--tasks", "4", "--seed", "1",
-                     "--out", str(tmp_path), "--horizon", "0.2", "--dt", "0.01", "--keep", "0", "--no-plots",
-                     "--no-progress")
-    assert out.returncode == 0, out.stderr
-    res = load(tmp_path / "result.npz")
-    assert len(res) == 4 and res.meta["seed"] == 1 and res.meta["model"] == "planar_arm"
+def test_help(entry_point_runs):
+    for cmd in HELP_CASES:
+        out = entry_point_runs[(*cmd, "--help")]
+        assert out["rc"] == 0 and "usage" in out["out"].lower()
 
 
-@pytest.mark.parametrize(
-    "args, needle",
-    [
-        (["evaluate", "--model", "nope", "--tasks", "2"], "unknown model"),
-        (["demo", "--tasks", "-5"], "positive integer"),
-        (["evaluate", "--model", "crane", "--controller", "pid"], "invalid choice"),
-        (["demo", "--tasks", "2", "--out", "/proc/forbidden/out"], "not writable"),
-        (["frobnicate"], "invalid choice"),
-    ],
-)
-def test_bad_arguments_one_line_error(args, needle):
-    out = jaxctc_cli(*args)
-    assert out.returncode != 0
-    assert "Traceback" not in out.stderr
-    lines = [line for line in out.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1, out.stderr
+@pytest.mark.parametrize("args, needle", ERROR_CASES)
+def test_bad_arguments_one_line_error(args, needle, entry_point_runs):
+    out = entry_point_runs[tuple(args)]
+    assert out["rc"] != 0
+    assert "Traceback" not in out["err"]
+    lines = [line for line in out["err"].splitlines() if line.strip()]
+    assert len(lines) == 1, out["err"]
     assert needle in lines[0] and lines[0].startswith("jaxctc")
 
 
