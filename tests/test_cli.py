@@ -25,6 +25,27 @@ def test_models_lists_every_model():
     assert crane.split()[1:5] == ["6", "1", "4", "5"]
 
 
+def test_demo_end_to_end(tmp_path):
+    out = jaxctc_cli("demo", "--out", str(tmp_path), "--tasks", "6", "--horizon", "0.3", "--keep", "2",
+                     "--no-progress")
+    assert out.returncode == 0, out.stderr
+    assert "status: SUCCESS 6" in out.stdout and "servo_rms" in out.stdout
+    for f in ("result.npz", "servo_rms_hist.png", "servo_error_kept.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    res = load(tmp_path / "result.npz")
+    assert len(res) == 6 and res.meta["model"] == "crane" and res.meta["controller"]["name"] == "LagrangeCTC"
+    assert res.kept.tolist() == [0, 1] and np.all(res.ok)
+
+
+def test_evaluate_end_to_end(tmp_path):
+    out = jaxctc_cli("evaluate", "--model", "planar_arm", "--controller", "lagrange", "--tasks", "4", "--seed", "1",
+                     "--out", str(tmp_path), "--horizon", "0.2", "--dt", "0.01", "--keep", "0", "--no-plots",
+                     "--no-progress")
+    assert out.returncode == 0, out.stderr
+    res = load(tmp_path / "result.npz")
+    assert len(res) == 4 and res.meta["seed"] == 1 and res.meta["model"] == "planar_arm"
+
+
 # The --help and usage-error cases of the real entry point (`python -m jaxctc`, its __main__
 # module run by runpy as the interpreter does), all in one interpreter: one start-up of JAX
 # instead of one per case.  Each case's exit code, stdout and stderr are captured separately; an
