@@ -172,3 +172,37 @@ def test_ctc_uses_the_sample_time(trolley):
     assert float(jnp.max(jnp.abs(r.servo_error))) < 0.05  # PD gains 100, 20 at 10 ms on a 1 s move
     with pytest.raises(ValueError, match="'dt' = 0.001 s differs from the sample time 0.01 s"):
         jaxctc.closed_loop(trolley.model, ctrl.__class__(trolley.model, trolley.servo, dt=1e-3), trolley.q0, trolley.qd0, ts)
+
+
+def _count_primitive(jaxpr, name: str) -> int:
+    """Occurrences of primitive `name` in a jaxpr and all its sub-jaxprs."""
+    import jax.extend
+
+    n = 0
+    for e in jaxpr.eqns:
+        n += e.primitive.name == name
+        for p in e.params.values():
+            for sub in p if isinstance(p, (tuple, list)) else (p,):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    n += _count_primitive(sub.jaxpr, name)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    n += _count_primitive(sub, name)
+    return n
+
+
+@pytest.mark.parametrize("method, solves", [
+    (jaxctc.Discretization(input_degrees=(2, 2)), 2),              # BE + embedded BDF2 monitor
+    (jaxctc.Discretization(scheme="bdf2", input_degrees=(2, 2)), 2),
+    (jaxctc.Discretization(rtol=None, input_degrees=(2, 2)), 1),   # BE alone
+])
+def test_newton_solves_in_the_program(trolley, method, solves):
+    """The size of the compiled program, which its compile time follows: each Newton solve is one
+    while loop (`_newton`).  BDF2's three starting solves are one scan, its one-step solve is also
+    BE's first step, and the BE and BDF2 time loops are one scan with the two schemes' steps
+    vmapped, so the default method holds 2 Newton solves (it held 5: bench/NOTES.md, round 9).
+    Traced only (input_degrees given, so nothing needs concrete values; they do not change the
+    loops)."""
+    ts = jnp.linspace(0.0, 0.05, 6)
+    jaxpr = jax.make_jaxpr(lambda q0: jaxctc.inverse_dynamics(
+        trolley.model, trolley.servo, ts, q0, trolley.qd0, method=method, throw=False).u)(trolley.q0)
+    assert _count_primitive(jaxpr.jaxpr, "while") == solves
