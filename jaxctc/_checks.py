@@ -150,6 +150,11 @@ def _start_residuals(model: Model, q0, qd0, t0, servo=None) -> dict:
     return out
 
 
+#: `_start_residuals` as one compiled program, for the eager check (op by op it would be about a
+#: hundred small compilations per process); the traced check inlines the plain function
+_start_residuals_jit = _config.jit(_start_residuals)
+
+
 def consistency_status(model: Model, q0, qd0, t0, *, tol: float = CONSISTENCY_TOL):
     """`Status.INCONSISTENT` (int32) when max |phi(q0, t0)| or max |phi'(q0, qd0, t0)| exceeds
     `tol` (or is not finite), else SUCCESS: the check of `consistent` as data, for traced starts
@@ -165,9 +170,8 @@ def consistency_status(model: Model, q0, qd0, t0, *, tol: float = CONSISTENCY_TO
 
 def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = CONSISTENCY_TOL, servo=None) -> None:
     """Raise ValueError when a concrete initial state violates phi = 0, phi' = 0 (and, if `servo`
-    is given, sigma = 0, sigma' = 0) by more than `tol` (max abs), naming the residual.  One
-    compiled evaluation (op by op it would be about a hundred small compilations per process);
-    skipped under tracing (`consistency_status` is the traced check)."""
+    is given, sigma = 0, sigma' = 0) by more than `tol` (max abs), naming the residual
+    (`_start_residuals`); skipped under tracing (`consistency_status` is the traced check)."""
     if not all(is_concrete(x) for x in jax.tree_util.tree_leaves((model, servo, q0, qd0, t0))):
         return
     t0 = jnp.asarray(t0, jnp.asarray(q0).dtype)
@@ -184,9 +188,6 @@ def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = CONSISTENC
                 f"jaxctc.consistent_initial_conditions(model, q0, qd0)"
                 + ("" if name.startswith("phi") else " and start on the task's reference")
             )
-
-
-_start_residuals_jit = _config.jit(_start_residuals)
 
 
 def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = "ts"):

@@ -26,6 +26,7 @@ solver live in `_taylor`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import warnings
@@ -373,11 +374,10 @@ class DerivativeArrayCTC(Controller):
         if not _concrete(q0, qd0, t0):
             raise ValueError("DerivativeArrayCTC: the relative degrees are found from a concrete first state; "
                              "pass relative_degree=(...) or use DerivativeArrayCTC.for_task(...) outside jit")
-        if _config._top_level():  # compiled programs (under ensure_compile_time_eval they run op by op: 2x slower)
+        # concrete values inside a caller's trace: evaluate now instead of staging; at top level
+        # the compiled programs (under ensure_compile_time_eval they run op by op: 2x slower)
+        with contextlib.nullcontext() if _config._top_level() else jax.ensure_compile_time_eval():
             rd = relative_degree(model, servo, q0, qd0, t0, mode=mode)
-        else:  # concrete values inside a caller's trace: evaluate now instead of staging
-            with jax.ensure_compile_time_eval():
-                rd = relative_degree(model, servo, q0, qd0, t0, mode=mode)
         if np.any(rd < 0):
             raise ValueError(f"DerivativeArrayCTC: servo-constraint(s) {np.flatnonzero(rd < 0).tolist()} see no input")
         return tuple(int(x) for x in rd)
