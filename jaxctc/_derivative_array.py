@@ -39,6 +39,7 @@ import numpy as np
 from . import _config
 from ._controller import ControlOutput, Controller
 from ._model import Model, ServoConstraint
+from ._loops import entangle
 from ._taylor import (
     DETERMINED_TOL,
     NULL_RCOND,
@@ -187,7 +188,7 @@ def _inverse_scan(model, servo, ts, q0, qd0, lay, integrate, tol, max_iter, mode
             worst = jnp.maximum(worst, sol.status)
             return (sol.z, Qs[1], Qs[2], sq + weight[i] * Qs[1], sv + weight[i] * Qs[2], worst), sol
 
-        init = (z, Q[1], Q[2], Q[1], Q[2], jnp.zeros((), jnp.int32))
+        init = entangle((z, Q[1], Q[2], Q[1], Q[2], jnp.zeros((), jnp.int32)), z)  # batched as the stages (`_loops`)
         (zn, _, _, _, _, worst), sols = jax.lax.scan(stage, init, jnp.arange(4))
         sol = jax.tree_util.tree_map(lambda x: x[-1], sols)
         return zn, out(sol._replace(status=worst))

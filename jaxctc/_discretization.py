@@ -28,6 +28,7 @@ from . import _checks as checks
 from ._controller import ControlOutput, Controller
 from ._inverse import InverseDynamicsMethod
 from ._kinematics import constraint_jacobian, servo_levels
+from ._loops import entangle
 from ._model import Model, ServoConstraint
 from ._newton import _newton
 from ._simulate import Trajectory
@@ -271,7 +272,8 @@ def _march(opts: Discretization, schemes: tuple, model, servo, ts, q0, qd0) -> l
         return (q1, sol.z[:n], q, v, sol.z), (q1, sol.z, sol.status, sol.iterations, sol.rcond)
 
     if "bdf2" not in schemes:
-        _, out = jax.lax.scan(functools.partial(step, False), (q0, qd0, q0, qd0, z0), jnp.arange(ts.shape[0] - 1))
+        init = entangle((q0, qd0, q0, qd0, z0), q0, qd0)  # batched as the steps will be (`_loops`)
+        _, out = jax.lax.scan(functools.partial(step, False), init, jnp.arange(ts.shape[0] - 1))
         runs = [out]
     else:
         # BDF2's second-order start: the first interval by backward Euler with steps h and h/2,
@@ -286,12 +288,12 @@ def _march(opts: Discretization, schemes: tuple, model, servo, ts, q0, qd0) -> l
             q1, sol = solve_step(qa, za[:n], za, t_s[i], c_s[i])
             return (q1, sol.z), (q1, sol)
 
-        _, (qs3, s3) = jax.lax.scan(start, (q0, z0), jnp.arange(3))
+        _, (qs3, s3) = jax.lax.scan(start, entangle((q0, z0), q0, qd0), jnp.arange(3))
         q1, z1 = 2.0 * qs3[1] - qs3[2], 2.0 * s3.z[1] - s3.z[2]
         first = {"bdf2": (q1, z1, jnp.max(s3.status), jnp.sum(s3.iterations), jnp.minimum(s3.rcond[2], s3.rcond[1])),
                  "be": (qs3[2], s3.z[2], s3.status[2], s3.iterations[2], s3.rcond[2])}
         firsts = [first[sc] for sc in schemes]
-        carry = [(f[0], f[1][:n], q0, qd0, f[1]) for f in firsts]
+        carry = [entangle((f[0], f[1][:n], q0, qd0, f[1]), q0, qd0) for f in firsts]
         flags = jnp.asarray([sc == "bdf2" for sc in schemes])
         ks = jnp.arange(1, ts.shape[0] - 1)
         if len(schemes) == 1:

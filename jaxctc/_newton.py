@@ -18,6 +18,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._loops import entangle
 from ._status import Status
 
 __all__ = ["NewtonSolution", "newton", "equilibrate", "PIVOT_TOL"]
@@ -159,6 +160,7 @@ def _newton(F, value_and_jac, z0, *, tol=1e-10, xtol=1e-13, max_iter=20, scale=T
 
         one = jnp.ones((), guess.dtype)
         init = (guess, Fz0, J0, jnp.asarray(0), one, jnp.asarray(False), jnp.asarray(jnp.inf, guess.dtype))
+        init = entangle(init, guess, Fz0, J0)  # batched as the iterations will be: vmap traces the body once
         z, Fz, _, k, rc, _, _ = jax.lax.while_loop(cond, body, init)
         resid = res_norm(Fz)
         # Fz is F(z) (the residual is carried with its iterate)

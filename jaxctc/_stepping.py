@@ -28,6 +28,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._loops import entangle
 from ._status import Status
 
 __all__ = ["Sample", "rk4", "time_loop", "Divergence", "divergence_test", "DEFAULT_DIVERGENCE"]
@@ -71,7 +72,9 @@ def rk4(accel: Callable, q: Array, qd: Array, t, dt) -> tuple[Array, Array, Any]
         return (sum_q + w * qd_i, sum_v + w * kv_i, qd_i, kv_i), aux
 
     nodes = (jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype), jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype))
-    zero = jnp.zeros(q.shape, dtype)
+    # zeros batched (vmap) and differentiated (jvp) like the state, as the stages' sums will be,
+    # so that the loop rules trace `accel` once (`_loops`): +0.0 for a finite state
+    zero = ((q - q) + (qd - qd)).astype(dtype)
     (sum_q, sum_v, _, _), aux = jax.lax.scan(stage, (zero, zero, zero, zero), nodes)
     return q + dt / 6.0 * sum_q, qd + dt / 6.0 * sum_v, jax.tree_util.tree_map(lambda a: a[0], aux)
 
@@ -245,5 +248,8 @@ def time_loop(
         return (qn, qdn, s.carry), (s.q, s.qd, s.record, aux, st)
 
     body = jax.checkpoint(step, prevent_cse=False) if checkpoint else step
-    _, (q, qd, record, aux, status) = jax.lax.scan(body, (q0, qd0, carry0), jnp.arange(N), unroll=unroll)
+    # the carry enters batched wherever the state is (a controller state that starts from zeros,
+    # a velocity not vmapped): vmap then batches the step once instead of twice (`_loops`)
+    init = entangle((q0, qd0, carry0), q0, qd0)
+    _, (q, qd, record, aux, status) = jax.lax.scan(body, init, jnp.arange(N), unroll=unroll)
     return q, qd, record, aux, status

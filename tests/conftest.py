@@ -25,6 +25,13 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 from jaxctc._config import COMPILER_OPTIONS, add_xla_flags  # noqa: E402 (after the cache settings)
 
 add_xla_flags(COMPILER_OPTIONS)
+# The test session's programs are built at LLVM's lowest optimisation level (XLA's
+# --xla_backend_optimization_level=0; users get XLA's default): XLA's semantics are the same (no
+# fast-math at any level), the build about half the XLA compile time, the run about 3x slower,
+# and the tests build far more programs than they run steps.  The suite's own check that this
+# changes no result: tests/test_structure.py::test_test_session_build_level_changes_no_result
+# (the same programs at the default level, in a subprocess, agree to 1e-12).
+add_xla_flags(TEST_SESSION_XLA_FLAGS := {"xla_backend_optimization_level": 0})
 
 import jax  # noqa: E402
 

@@ -206,3 +206,46 @@ def test_newton_solves_in_the_program(trolley, method, solves):
     jaxpr = jax.make_jaxpr(lambda q0: jaxctc.inverse_dynamics(
         trolley.model, trolley.servo, ts, q0, trolley.qd0, method=method, throw=False).u)(trolley.q0)
     assert _count_primitive(jaxpr.jaxpr, "while") == solves
+
+
+def test_entangle_keeps_values_and_takes_batching_and_tangents():
+    """`_loops.entangle`: the same bits (signed zeros, NaN, integers), batched under vmap and with
+    a tangent under jvp wherever a reference is (numerically zero: derivatives do not change)."""
+    from jaxctc._loops import entangle
+
+    init = (jnp.asarray([-0.0, 0.0, jnp.nan, 1.5]), jnp.asarray(3), jnp.asarray(True))
+    out = jax.jit(lambda r: entangle(init, r))(jnp.asarray([jnp.inf, 2.0]))  # a non-finite reference too
+    assert np.array_equal(np.signbit(out[0]), np.signbit(init[0]))
+    np.testing.assert_array_equal(out[0], init[0])
+    assert out[1].dtype == init[1].dtype and int(out[1]) == 3 and bool(out[2])
+    batched = jax.vmap(lambda r: entangle(init, r))(jnp.arange(3.0))
+    assert batched[0].shape == (3, 4) and batched[1].shape == (3,) and batched[2].shape == (3,)
+    _, tangent = jax.jvp(lambda r: entangle(init[0], r), (2.0,), (1.0,))
+    np.testing.assert_array_equal(tangent, np.zeros(4))
+    assert entangle(init, jnp.arange(3)) is init  # no floating reference: nothing to take
+
+
+def test_vmapped_loops_batch_each_body_once(trolley, monkeypatch):
+    """Under vmap JAX finds which loop carries are batched by a fixpoint: it batches a loop body
+    again while a carry that entered unbatched (zeros, a counter, a velocity not vmapped) comes out
+    batched.  The loops' carries enter batched as they end up (`_loops.entangle`; the RK4 stage
+    sums start from the state), so no body of a vmapped closed loop (the controller's Newton solve,
+    the plant's RK4 stages, the time loop) is batched twice.  Counted on JAX's batching of jaxprs
+    while tracing, vmapped over q0 alone; without entangle the time loop, the RK4 stages and the
+    Newton loop are each batched twice."""
+    from jax._src.interpreters import batching
+
+    seen = []
+    batch_jaxpr = batching.batch_jaxpr
+
+    def counting(closed_jaxpr, *args, **kwargs):
+        if len(closed_jaxpr.jaxpr.eqns) >= 20:  # loop bodies (small shared helpers may recur)
+            seen.append(id(closed_jaxpr))
+        return batch_jaxpr(closed_jaxpr, *args, **kwargs)
+
+    monkeypatch.setattr(batching, "batch_jaxpr", counting)
+    ts = jnp.linspace(0.0, 0.01, 6)
+    ctrl = jaxctc.DiscretizationCTC(trolley.model, trolley.servo)
+    jax.jit(jax.vmap(lambda q0: jaxctc.closed_loop(trolley.model, ctrl, q0, trolley.qd0, ts, substeps=2,
+                                                   throw=False).u)).trace(jnp.stack([trolley.q0] * 2))
+    assert seen and max(seen.count(i) for i in set(seen)) == 1

@@ -228,3 +228,59 @@ def test_compiler_options_top_level_only(monkeypatch):
         assert options_of(_config.jit(lambda x: 3.0 * x), 1.0) == jaxctc.COMPILER_OPTIONS
     finally:
         _config._options_in_force.cache_clear()  # found again at the next compile, outside this test
+
+
+_BUILD_LEVEL_PROGRAMS = '''
+import json
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+import jaxctc
+from jaxctc import models
+out = {}
+crane, tc, cp = models.get("crane"), models.get("trolley_crane"), models.get("cartpole")
+ts = jnp.linspace(0.0, 0.3, 31)
+ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo, k_alpha=10.0, k_beta=25.0)
+plant = crane.model.replace(params={**crane.model.params, "m_P2": 1.1})
+out["closed_loop_u"] = jaxctc.closed_loop(plant, ctrl, crane.q0, crane.qd0, ts, substeps=2).u
+def loss(kb):
+    c = jaxctc.LagrangeCTC(crane.model, crane.servo, k_alpha=10.0, k_beta=kb)
+    return jaxctc.tracking_loss(jaxctc.closed_loop(plant, c, crane.q0, crane.qd0, ts, throw=False))
+out["gradient"] = jax.grad(loss)(25.0)
+out["discretization_u"] = jaxctc.inverse_dynamics(tc.model, tc.servo, jnp.arange(21.0) * 0.004, tc.q0, tc.qd0,
+                                                  throw=False).u
+out["derivative_array_u"] = jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], jnp.arange(11.0) * 0.01,
+                                                    cp.q0, cp.qd0, method="derivative_array", throw=False).u
+result = {k: np.asarray(v).tolist() for k, v in out.items()}
+'''
+
+
+@pytest.mark.slow
+def test_test_session_build_level_changes_no_result():
+    """The test session builds its programs at XLA's lowest backend optimisation level
+    (tests/conftest.py, for build time); users get XLA's default.  The same programs (a closed
+    loop, its gradient in a gain, the default inverse dynamics, the derivative array) built at the
+    default level in a fresh process give the same numbers to 1e-12 relative (XLA applies no
+    fast-math at any level: only the order of a few floating-point operations may differ)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from conftest import TEST_SESSION_XLA_FLAGS
+
+    flags = os.environ["XLA_FLAGS"].split()
+    assert all(any(f.startswith(f"--{k}=") for f in flags) for k in TEST_SESSION_XLA_FLAGS)
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "JAXCTC_CACHE_DIR")}
+    env["XLA_FLAGS"] = " ".join(f for f in flags if not any(f.startswith(f"--{k}=") for k in TEST_SESSION_XLA_FLAGS))
+    code = _BUILD_LEVEL_PROGRAMS + "\nprint(json.dumps(result))\n"
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    default_level = json.loads(p.stdout.strip().splitlines()[-1])
+    scope = {}
+    exec(_BUILD_LEVEL_PROGRAMS, scope)  # here: the test session's level
+    session_level = scope["result"]
+    assert set(default_level) == set(session_level)
+    for name in session_level:
+        a, b = np.asarray(session_level[name]), np.asarray(default_level[name])
+        assert a.shape == b.shape and np.all(np.isfinite(a)), name
+        assert np.max(np.abs(a - b)) <= 1e-12 * max(np.max(np.abs(b)), 1e-300), (name, np.max(np.abs(a - b)))
