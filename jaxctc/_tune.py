@@ -58,6 +58,7 @@ import optax
 
 from . import _config
 from ._evaluate import configure
+from ._loops import entangle
 from ._gains import GainMap
 from ._losses import tracking_loss
 from ._simulate import Plant, Rollout, checks_delay, closed_loop
@@ -173,6 +174,9 @@ def tuning_objective(
 
     def task_loss(theta, q0_i, qd0_i, sp_i, pp_i, key_i):
         pl, ct = gmap.apply(theta, *configure(plant, controller, sp_i, pp_i))
+        # the start differentiated (a zero tangent) like the gains: the closed loop's state has a
+        # tangent from the first step, so jvp / linearize trace its step once (`_loops`)
+        q0_i, qd0_i = entangle((q0_i, qd0_i), theta)
         roll = closed_loop(pl, ct, q0_i, qd0_i, ts, substeps=substeps, disturbance=disturbance,
                            disturbance_std=disturbance_std, noise_std=noise_std, key=key_i, throw=False,
                            checkpoint=checkpoint, divergence=divergence, delay=delay)  # failed tasks are masked, not raised

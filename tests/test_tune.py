@@ -98,6 +98,32 @@ def test_forward_and_reverse_mode_agree(crane):
         T.gradient_mode("backward", theta0)
 
 
+def test_gradient_linearises_each_loop_body_once(crane, monkeypatch):
+    """Under jvp JAX finds which loop carries have a tangent by a fixpoint, differentiating the
+    body again while a carry that entered without one (the start state, which does not depend on
+    the gains) comes out with one.  The tuning objective gives the start a zero tangent in the
+    gains (`_loops.entangle`), so tracing the forward-mode gradient (LagrangeCTC, RK4 plant)
+    differentiates no loop body twice (it did the closed-loop step twice before).  Counted on
+    JAX's JVP of jaxprs while tracing; the FD test above checks the values."""
+    from jax._src.interpreters import ad
+
+    seen = []
+    jvp_jaxpr = ad.jvp_jaxpr
+
+    def counting(closed_jaxpr, *args, **kwargs):
+        if len(closed_jaxpr.jaxpr.eqns) >= 20:  # loop bodies (small shared helpers may recur)
+            seen.append(id(closed_jaxpr))
+        return jvp_jaxpr(closed_jaxpr, *args, **kwargs)
+
+    monkeypatch.setattr(ad, "jvp_jaxpr", counting)
+    _, theta0, vg, _, data = T.tuning_objective(
+        jaxctc.Plant(crane.model), jaxctc.LagrangeCTC(crane.model, crane.servo), _tasks(crane, 2),
+        jnp.arange(0.0, 0.06 + 1e-9, 0.02), params_to_tune=("controller.k_alpha", "controller.k_beta"),
+        gradient="forward")
+    jax.jit(vg).trace(theta0, data)
+    assert seen and max(seen.count(i) for i in set(seen)) == 1
+
+
 def test_positive_parametrisation():
     """log/softplus keep gains positive; matrix gains stay symmetric positive definite."""
     ex = models.get("crane")
