@@ -31,8 +31,8 @@ def free_port() -> int:
 
 
 def start(args, out, **env):
-    e = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # one CPU device per process unless asked
-    e.update(JAX_PLATFORMS="cpu", JAXCTC_NO_CACHE="1", **env)
+    e = dict(os.environ)  # the test session's XLA_FLAGS (build options, tests/conftest.py): the same in all three
+    e.update(JAX_PLATFORMS="cpu", JAXCTC_NO_CACHE="1", **env)  # one CPU device per process unless asked
     return subprocess.Popen([sys.executable, "-m", "jaxctc", *args, "--out", str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=e)
 
@@ -42,7 +42,8 @@ def test_two_processes_equal_one(tmp_path):
     port = free_port()
     dist = [start([*ARGS, "--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
                    "--process-id", str(i)], tmp_path / "dist") for i in (0, 1)]
-    single = start(ARGS, tmp_path / "single", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    single = start(ARGS, tmp_path / "single",
+                   XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip())
     outs = []
     try:
         for p in (*dist, single):

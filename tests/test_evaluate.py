@@ -225,7 +225,8 @@ SHARDED = textwrap.dedent(
 def test_sharded_over_4_simulated_devices(clean, tmp_path):
     res, _ = clean
     script = SHARDED.format(model=MODEL, dt=DT, sub=SUB, dist=DIST, chunk=CHUNK, keep=KEEP)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()  # + the session's
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "s.npz")], env=env, capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
