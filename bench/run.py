@@ -119,6 +119,7 @@ def main(argv=None):
     # loop in CasADi's virtual machine (mapaccum), thread map.
     w1 = {"jaxctc": {}, "jaxctc_sharded": {}, "casadi_fold": {}, "casadi": {}, "numpy": {}}
     w1_finals = {}  # LagrangeCTC's final states by B, for W6's cross-check
+    w1_compiled = {}  # W1's compiled rollouts by B: the horizon row with W1's N and B is the same program
     fj = jax_w1(ex, N)
     fs = jax_w1_sharded(ex, N)
     if ca is not None:
@@ -131,7 +132,7 @@ def main(argv=None):
         res["casadi_fold_build"] = {k: v for k, v in finfo.items() if k != "so"}
     for B in Bs:
         q0, qd0 = batch_states(ex, B)
-        t, tc, (qj, qdj, st), _ = run_jax(fj, q0, qd0, reps)
+        t, tc, (qj, qdj, st), w1_compiled[B] = run_jax(fj, q0, qd0, reps)
         w1["jaxctc"][B] = dict(s=t, steps_per_s=B * N / t, compile_s=tc, status_max=int(st.max()))
         finals = {"jaxctc": np.hstack([qj, qdj])}
         w1_finals[B] = (qj, qdj)
@@ -184,7 +185,12 @@ def main(argv=None):
     Bh = 4 if smoke else 1024
     for Nh in ([20] if smoke else [500, 1000, 2000, 4000]):
         q0, qd0 = batch_states(ex, Bh)
-        t, tc, _, _ = run_jax(jax_w1(ex, Nh), q0, qd0, reps)
+        if Nh == N and Bh in w1_compiled:  # W1's program (the same N and B): timed again, its compile time
+            comp = w1_compiled[Bh]
+            t, _ = _best(lambda: jax.block_until_ready(comp(jnp.asarray(q0), jnp.asarray(qd0))), reps)
+            tc = w1["jaxctc"][Bh]["compile_s"]
+        else:
+            t, tc, _, _ = run_jax(jax_w1(ex, Nh), q0, qd0, reps)
         hz["jaxctc"][Nh] = dict(steps_per_s=Bh * Nh / t, compile_s=tc)
         if ca is not None:
             roll = rollout_function(ext, Nh, Bh, n_cores)
