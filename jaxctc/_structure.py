@@ -191,10 +191,11 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
 
 
 @_config.jit
-def _linearisation(model, servo, q, qd, t):
+def _linearisation(model, q, qd, t):
     """Jacobians at (q, q', u0) of the exact (unstabilised) constrained vector field
-    f(x, u) = (q', q''(q, q', t, u)) of (3.1)-(3.2), of the constraint levels g = (phi, phi') and
-    of the output sigma, with u0 the least-squares static inputs; and f(x, u0)."""
+    f(x, u) = (q', q''(q, q', t, u)) of (3.1)-(3.2) and of the constraint levels g = (phi, phi'),
+    with u0 the least-squares static inputs; and f(x, u0).  A program per model, shared by its
+    tasks (the output's Jacobian is `_output_jacobian`)."""
     n = q.shape[0]
     u0 = _static_guess(model, q, qd, t)[1]
 
@@ -208,8 +209,14 @@ def _linearisation(model, servo, q, qd, t):
     x = jnp.concatenate([q, qd])
     Fx, Fu = jax.jacfwd(f, argnums=(0, 1))(x, u0)
     G = jax.jacfwd(g)(x).reshape(-1, 2 * n)
-    Cy = jax.jacfwd(lambda x: servo(x[:n], t))(x)
-    return Fx, Fu, G, Cy, f(x, u0)
+    return Fx, Fu, G, f(x, u0)
+
+
+@_config.jit
+def _output_jacobian(servo, q, t):
+    """d sigma / d(q, q') (l, 2 n) at q: the output matrix of the linearisation."""
+    return jnp.concatenate([jax.jacfwd(lambda q_: servo(q_, t))(q), jnp.zeros((servo(q, t).shape[0], q.shape[0]), q.dtype)],
+                           axis=1)
 
 
 def _orth_null(G, k):
@@ -271,7 +278,8 @@ def zero_dynamics(model: Model, servo: ServoConstraint, q, qd, t=0.0):
         (eigenvalues or None, equilibrium_residual), numpy.
     """
     q, qd, t = _prepare(q, qd, t)
-    Fx, Fu, G, Cy, f0 = (np.asarray(x) for x in _linearisation(model, servo, q, qd, t))
+    Fx, Fu, G, f0 = (np.asarray(x) for x in _linearisation(model, q, qd, t))
+    Cy = np.asarray(_output_jacobian(servo, q, t))
     n = q.shape[0]
     resid = float(np.max(np.abs(f0))) if f0.size else 0.0
     T = _orth_null(G, 2 * n - G.shape[0]) if G.shape[0] else np.eye(2 * n)

@@ -107,6 +107,27 @@ def test_chain_non_minimum_phase_output():
     assert "NON-MINIMUM PHASE" in str(ts)
 
 
+def test_zero_dynamics_linearise_the_model_once_for_its_tasks(monkeypatch):
+    """The plant's linearisation is a program per model, shared by its tasks: the zero dynamics of
+    two outputs of one (new) model trace the model's vector field once; the eigenvalues are the
+    closed forms of the two tests above."""
+    from jaxctc import _structure
+
+    traced = []
+    guess = _structure._static_guess  # called once per trace of the linearisation
+    monkeypatch.setattr(_structure, "_static_guess", lambda *a: traced.append(1) or guess(*a))
+
+    def forces(q, qd, t, p):  # a new function: a new model for the jit caches
+        return _K @ q
+
+    model = jaxctc.Model(mass=jnp.diag(jnp.array([M1, M2, M3])), forces=forces, inputs=jnp.array([[1.0], [0.0], [0.0]]))
+    ev1, _ = _structure.zero_dynamics(model, chain_with_output([1.0, 0.0, 0.0])[1], ZERO, ZERO)
+    ev2, _ = _structure.zero_dynamics(model, jaxctc.ServoConstraint(lambda q, t, p: q[1:2]), ZERO, ZERO)
+    assert len(traced) == 1
+    assert_same_set(ev1, zeros_from_quadratic_in_s2(M2 * M3, M2 * K2 + M3 * (K1 + K2), K1 * K2), 1e-9)
+    assert_same_set(ev2, [1j * np.sqrt(K2 / M3), -1j * np.sqrt(K2 / M3)], 1e-9)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Rest(jaxctc.InverseDynamicsMethod):
