@@ -215,8 +215,8 @@ def _linearisation(model, q, qd, t):
 @_config.jit
 def _output_jacobian(servo, q, t):
     """d sigma / d(q, q') (l, 2 n) at q: the output matrix of the linearisation."""
-    return jnp.concatenate([jax.jacfwd(lambda q_: servo(q_, t))(q), jnp.zeros((servo(q, t).shape[0], q.shape[0]), q.dtype)],
-                           axis=1)
+    Jq = jax.jacfwd(lambda q_: servo(q_, t))(q)
+    return jnp.concatenate([Jq, jnp.zeros_like(Jq)], axis=1)
 
 
 def _orth_null(G, k):

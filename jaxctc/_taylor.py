@@ -419,7 +419,7 @@ def _solve_impl(F, args, z0, opts: _Opts):
     inf = jnp.asarray(jnp.inf, dt)
     init = (z0, jnp.ones(p, dt), jnp.ones(k, dt), jnp.asarray(0), jnp.asarray(False), inf, inf, jnp.zeros(p, dt),
             jnp.zeros((p, k), dt))
-    init = entangle(init, z0, args)  # batched as the iterations will be: vmap traces the body once
+    init = entangle(init, z0)  # batched as the iterations will be (z0 is, in a batch): vmap traces the body once
     z, r, c, it, _, _, _, Fz, Js = jax.lax.while_loop(lambda st: ~st[4], body, init)
     resid = jnp.max(jnp.abs(r * Fz))
     # diagnostics on the Jacobian at the solution re-equilibrated there (the frozen scales come

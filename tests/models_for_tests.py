@@ -1,4 +1,5 @@
-"""Small hand-written models for the foundation tests (independent of jaxctc.natural)."""
+"""Small hand-written models for the foundation tests (independent of jaxctc.natural), and a
+probe of JAX's loop transformations."""
 
 import jax.numpy as jnp
 
@@ -118,3 +119,18 @@ def mass_chain(masses=(1.0, 2.0, 1.5), springs=(40.0, 60.0), amplitude=1.0, t0=1
         return dict(q=q, qd=qd, u=np.asarray(u(tau))[..., None])
 
     return model, servo, exact
+
+
+def record_transformed_bodies(monkeypatch, module, name: str, min_eqns: int = 20) -> list:
+    """Patch JAX's jaxpr transformation `module.name` (batching.batch_jaxpr, ad.jvp_jaxpr) to
+    record the id of every jaxpr of at least `min_eqns` equations it transforms (loop bodies;
+    small shared helpers may recur); returns the list it appends to."""
+    seen, transform = [], getattr(module, name)
+
+    def recording(closed_jaxpr, *args, **kwargs):
+        if len(closed_jaxpr.jaxpr.eqns) >= min_eqns:
+            seen.append(id(closed_jaxpr))
+        return transform(closed_jaxpr, *args, **kwargs)
+
+    monkeypatch.setattr(module, name, recording)
+    return seen

@@ -13,6 +13,8 @@ import pytest
 import jaxctc
 from jaxctc import models
 
+from models_for_tests import record_transformed_bodies
+
 HORIZON = 1.2  # the reference moves on [0, 1] s (T = 1) and rests after
 
 
@@ -235,15 +237,7 @@ def test_vmapped_loops_batch_each_body_once(trolley, monkeypatch):
     Newton loop are each batched twice."""
     from jax._src.interpreters import batching
 
-    seen = []
-    batch_jaxpr = batching.batch_jaxpr
-
-    def counting(closed_jaxpr, *args, **kwargs):
-        if len(closed_jaxpr.jaxpr.eqns) >= 20:  # loop bodies (small shared helpers may recur)
-            seen.append(id(closed_jaxpr))
-        return batch_jaxpr(closed_jaxpr, *args, **kwargs)
-
-    monkeypatch.setattr(batching, "batch_jaxpr", counting)
+    seen = record_transformed_bodies(monkeypatch, batching, "batch_jaxpr")
     ts = jnp.linspace(0.0, 0.01, 6)
     ctrl = jaxctc.DiscretizationCTC(trolley.model, trolley.servo)
     jax.jit(jax.vmap(lambda q0: jaxctc.closed_loop(trolley.model, ctrl, q0, trolley.qd0, ts, substeps=2,

@@ -19,6 +19,8 @@ import jaxctc
 from jaxctc import _tune as T  # the module (jaxctc.tune is the function)
 from jaxctc import constraint_drift_loss, input_rate_loss, models, tracking_loss, weighted
 
+from models_for_tests import record_transformed_bodies
+
 
 @pytest.fixture(scope="module")
 def crane():
@@ -107,15 +109,7 @@ def test_gradient_linearises_each_loop_body_once(crane, monkeypatch):
     JAX's JVP of jaxprs while tracing; the FD test above checks the values."""
     from jax._src.interpreters import ad
 
-    seen = []
-    jvp_jaxpr = ad.jvp_jaxpr
-
-    def counting(closed_jaxpr, *args, **kwargs):
-        if len(closed_jaxpr.jaxpr.eqns) >= 20:  # loop bodies (small shared helpers may recur)
-            seen.append(id(closed_jaxpr))
-        return jvp_jaxpr(closed_jaxpr, *args, **kwargs)
-
-    monkeypatch.setattr(ad, "jvp_jaxpr", counting)
+    seen = record_transformed_bodies(monkeypatch, ad, "jvp_jaxpr")
     _, theta0, vg, _, data = T.tuning_objective(
         jaxctc.Plant(crane.model), jaxctc.LagrangeCTC(crane.model, crane.servo), _tasks(crane, 2),
         jnp.arange(0.0, 0.06 + 1e-9, 0.02), params_to_tune=("controller.k_alpha", "controller.k_beta"),
