@@ -293,7 +293,7 @@ def _march(opts: Discretization, schemes: tuple, model, servo, ts, q0, qd0) -> l
         first = {"bdf2": (q1, z1, jnp.max(s3.status), jnp.sum(s3.iterations), jnp.minimum(s3.rcond[2], s3.rcond[1])),
                  "be": (qs3[2], s3.z[2], s3.status[2], s3.iterations[2], s3.rcond[2])}
         firsts = [first[sc] for sc in schemes]
-        carry = [entangle((f[0], f[1][:n], q0, qd0, f[1]), q0, qd0) for f in firsts]
+        carry = entangle([(f[0], f[1][:n], q0, qd0, f[1]) for f in firsts], q0, qd0)  # as the steps (`_loops`)
         flags = jnp.asarray([sc == "bdf2" for sc in schemes])
         ks = jnp.arange(1, ts.shape[0] - 1)
         if len(schemes) == 1:
