@@ -116,6 +116,22 @@ def consistent_initial_conditions(
     t0 = jnp.asarray(t0, q0.dtype)
     if model.constraints is None:
         return ProjectedState(q0, qd0, jnp.zeros(2, q0.dtype), jnp.asarray(0, jnp.int32))
+    q, qd, residual, status = _project(model, q0, qd0, t0, tol, max_iter)
+    if throw and not isinstance(status, jax.core.Tracer) and int(status) != 0:
+        raise ValueError(
+            f"consistent_initial_conditions: could not project q0 onto the constraints in "
+            f"{max_iter} Newton iterations: max |phi| = {float(residual[0]):.3e}, max |phi'| = "
+            f"{float(residual[1]):.3e} (tol {tol:.1e}). Is q0 near a configuration the "
+            f"constraints allow (lengths reachable, no singular Jacobian)?"
+        )
+    return ProjectedState(q, qd, residual, status)
+
+
+@_config.jit
+def _project(model: Model, q0, qd0, t0, tol, max_iter):
+    """The Gauss-Newton position projection and the velocity projection of
+    `consistent_initial_conditions`, as one program (not one small program per operation when
+    called eagerly)."""
 
     def body(carry):
         q, k, _ = carry
@@ -137,14 +153,7 @@ def consistent_initial_conditions(
     residual = jnp.stack([jnp.max(jnp.abs(lv.value)), jnp.max(jnp.abs(lv.vel))])
     ok = jnp.all(residual <= 10 * tol) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
     status = jnp.where(ok, Status.SUCCESS, Status.INCONSISTENT).astype(jnp.int32)
-    if throw and not isinstance(status, jax.core.Tracer) and int(status) != 0:
-        raise ValueError(
-            f"consistent_initial_conditions: could not project q0 onto the constraints in "
-            f"{max_iter} Newton iterations: max |phi| = {float(residual[0]):.3e}, max |phi'| = "
-            f"{float(residual[1]):.3e} (tol {tol:.1e}). Is q0 near a configuration the "
-            f"constraints allow (lengths reachable, no singular Jacobian)?"
-        )
-    return ProjectedState(q, qd, residual, status)
+    return q, qd, residual, status
 
 
 def rk4_step(

@@ -207,9 +207,9 @@ def _linearisation(model, q, qd, t):
         return jnp.concatenate([phi(x[:n]), jax.jvp(phi, (x[:n],), (x[n:],))[1]])
 
     x = jnp.concatenate([q, qd])
-    Fx, Fu = jax.jacfwd(f, argnums=(0, 1))(x, u0)
+    (Fx, Fu), f0 = jax.jacfwd(lambda x, u: (f(x, u),) * 2, argnums=(0, 1), has_aux=True)(x, u0)  # one trace of f
     G = jax.jacfwd(g)(x).reshape(-1, 2 * n)
-    return Fx, Fu, G, f(x, u0)
+    return Fx, Fu, G, f0
 
 
 @_config.jit

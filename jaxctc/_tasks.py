@@ -224,53 +224,17 @@ class TaskSet:
             missing = [k for k in param_keys if not isinstance(params, Mapping) or k not in params]
             if missing:
                 raise ValueError(f"TaskSet.sample: the model has no params {missing}; it has {sorted(params)}")
-        f = jnp.result_type(float)
-        key = jax.random.PRNGKey(int(seed))
-        k_draw, k_dist = jax.random.split(key)
-        start0 = jnp.asarray(ref["start"], f)
-        target0 = jnp.asarray(ref["target"], f)
-        T0 = jnp.asarray(ref["T"], f)
-
-        def ball(k, shape_n, radius, like):
-            d = int(np.prod(like.shape)) if like.ndim else 1
-            kd, kr = jax.random.split(k)
-            v = jax.random.normal(kd, (shape_n, d), f)
-            v = v / jnp.linalg.norm(v, axis=1, keepdims=True)
-            r = radius * jax.random.uniform(kr, (shape_n, 1), f) ** (1.0 / d)
-            return like[None] + (r * v).reshape((shape_n,) + like.shape)
-
-        def draw(k, count):
-            ks = jax.random.split(k, 4 + len(param_keys))
-            sp = dict(ref)
-            sp = {name: jnp.broadcast_to(jnp.asarray(v), (count,) + jnp.shape(v)) for name, v in sp.items()}
-            sp["start"] = ball(ks[0], count, start_radius, start0)
-            sp["target"] = ball(ks[1], count, target_radius, target0)
-            sp["T"] = T0 * jax.random.uniform(ks[2], (count,) + T0.shape, f, 1 - duration_spread, 1 + duration_spread)
-            pp = {name: jnp.broadcast_to(jnp.asarray(v), (count,) + jnp.shape(v)) for name, v in params.items()} \
-                if isinstance(params, Mapping) else jax.tree_util.tree_map(
-                    lambda v: jnp.broadcast_to(jnp.asarray(v), (count,) + jnp.shape(v)), params)
-            for j, name in enumerate(param_keys):
-                v = jnp.asarray(params[name])
-                fac = jax.random.uniform(ks[4 + j], (count,) + v.shape, v.dtype, 1 - param_spread, 1 + param_spread)
-                pp[name] = v[None] * fac
-            return sp, pp
-
-        project = _config.jit(jax.vmap(lambda pp, sp, t: _on_reference(model, servo, example.q0, example.qd0, pp, sp, t, tol),
-                                   in_axes=(0, 0, 0)))
-        kept_sp, kept_pp, kept_q, kept_qd, total = [], [], [], [], 0
+        spreads = np.asarray([target_radius, start_radius, duration_spread, param_spread], jnp.result_type(float))
+        kept, total, keys = [], 0, None
         for attempt in range(max_tries):
             count = max(n - total, 1) if attempt == 0 else 2 * max(n - total, 1)
-            sp, pp = draw(jax.random.fold_in(k_draw, attempt), count)
-            q, qd, ok0 = project(pp, sp, jnp.zeros((count,), f))
-            ok = np.asarray(ok0)
-            if np.any(ok):
-                _, _, okT = project(pp, sp, jnp.asarray(sp["T"], f).reshape(count, -1)[:, 0])
-                ok = ok & np.asarray(okT)
+            sp, pp, q, qd, ok, round_keys = jax.device_get(_sample_round(
+                model, servo, example.q0, example.qd0, int(seed), attempt, spreads, tol, count=count, n=n,
+                param_keys=tuple(param_keys), disturbance_keys=disturbance_keys))
+            keys = round_keys if attempt == 0 else keys
             idx = np.flatnonzero(ok)[: n - total]
             if idx.size:
-                take = lambda tree: jax.tree_util.tree_map(lambda x: x[idx], tree)  # noqa: E731
-                kept_sp.append(take(sp)), kept_pp.append(take(pp))
-                kept_q.append(q[idx]), kept_qd.append(qd[idx])
+                kept.append(jax.tree_util.tree_map(lambda x: x[idx], (q, qd, sp, pp)))
                 total += idx.size
             if total >= n:
                 break
@@ -279,15 +243,56 @@ class TaskSet:
                 f"TaskSet.sample: only {total} of {n} sampled tasks of {example.name!r} were reachable after "
                 f"{max_tries} rounds; reduce target_radius ({target_radius}) or start_radius ({start_radius})"
             )
-        cat = lambda parts: jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)  # noqa: E731
-        keys = jax.random.split(k_dist, n) if disturbance_keys else None
+        q, qd, sp, pp = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs, axis=0)), *kept)
+        keys = None if keys is None else jnp.asarray(keys)
         meta = (
             ("model", example.name), ("seed", int(seed)), ("sampler", "sample"),
             ("target_radius", float(target_radius)), ("start_radius", float(start_radius)),
             ("duration_spread", float(duration_spread)), ("param_spread", float(param_spread)),
             ("param_keys", tuple(param_keys)),
         )
-        return cls(cat(kept_q), cat(kept_qd), cat(kept_sp), cat(kept_pp), keys, meta=meta)
+        return cls(q, qd, sp, pp, keys, meta=meta)
+
+
+@_config.jit(static_argnames=("count", "n", "param_keys", "disturbance_keys"))
+def _sample_round(model: Model, servo: ServoConstraint, q0, qd0, seed, attempt, spreads, tol, *, count, n,
+                  param_keys, disturbance_keys):
+    """One round of `TaskSet.sample` as one program: `count` draws (references and plant params),
+    each projected onto the reference at t = 0 and t = T (`_on_reference`); and the n
+    disturbance keys.  Returns (servo params, plant params, q, qd, reachable, keys or None)."""
+    f = jnp.result_type(float)
+    target_radius, start_radius, duration_spread, param_spread = spreads
+    ref, params = servo.params, model.params
+    k_draw, k_dist = jax.random.split(jax.random.PRNGKey(seed))
+    start0, target0, T0 = (jnp.asarray(ref[name], f) for name in ("start", "target", "T"))
+
+    def ball(k, radius, like):
+        d = int(np.prod(like.shape)) if like.ndim else 1
+        kd, kr = jax.random.split(k)
+        v = jax.random.normal(kd, (count, d), f)
+        v = v / jnp.linalg.norm(v, axis=1, keepdims=True)
+        r = radius * jax.random.uniform(kr, (count, 1), f) ** (1.0 / d)
+        return like[None] + (r * v).reshape((count,) + like.shape)
+
+    tile = lambda v: jnp.broadcast_to(jnp.asarray(v), (count,) + jnp.shape(v))  # noqa: E731
+    ks = jax.random.split(jax.random.fold_in(k_draw, attempt), 4 + len(param_keys))
+    sp = {name: tile(v) for name, v in ref.items()}
+    sp["start"] = ball(ks[0], start_radius, start0)
+    sp["target"] = ball(ks[1], target_radius, target0)
+    sp["T"] = T0 * jax.random.uniform(ks[2], (count,) + T0.shape, f, 1 - duration_spread, 1 + duration_spread)
+    pp = {name: tile(v) for name, v in params.items()} if isinstance(params, Mapping) else \
+        jax.tree_util.tree_map(tile, params)
+    for j, name in enumerate(param_keys):
+        v = jnp.asarray(params[name])
+        fac = jax.random.uniform(ks[4 + j], (count,) + v.shape, v.dtype, 1 - param_spread, 1 + param_spread)
+        pp[name] = v[None] * fac
+    # the projections at t = 0 and at t = T as one batch of 2 count (one Newton loop in the program)
+    twice = lambda tree: jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x]), tree)  # noqa: E731
+    t = jnp.concatenate([jnp.zeros((count,), f), jnp.asarray(sp["T"], f).reshape(count, -1)[:, 0]])
+    q, qd, ok = jax.vmap(lambda pp, sp, t: _on_reference(model, servo, q0, qd0, pp, sp, t, tol))(twice(pp), twice(sp), t)
+    q, qd, ok0, okT = q[:count], qd[:count], ok[:count], ok[count:]
+    keys = jax.random.split(k_dist, n) if disturbance_keys else None
+    return sp, pp, q, qd, ok0 & okT, keys
 
 
 def _check_count(n, where) -> int:

@@ -175,14 +175,15 @@ def trolley_errors(trolley, invdyn):
     and 2000 steps over the 6 s manoeuvre (both on a 2001-sample grid, the first N samples kept:
     one compile; measured the same errors as on the short grid)."""
     T = float(trolley.servo.params["T"])
+    exact = jax.jit(jax.vmap(lambda t: exact_inputs(t, trolley.model.params, trolley.servo.params)))
     out = {}
     for N in (1001, 2001):
         ts = jnp.linspace(0.0, T, N)
         tr = _head(invdyn["discretization"](trolley.model, trolley.servo, jnp.arange(2001, dtype=float) * (T / (N - 1)),
                                             trolley.q0, trolley.qd0), N)
         assert int(jnp.max(tr.status)) == 0
-        ue = jax.vmap(lambda t: exact_inputs(t, trolley.model.params, trolley.servo.params))(ts)
-        out[N] = np.asarray(jnp.max(jnp.abs(tr.u - ue), axis=0) / jnp.max(jnp.abs(ue), axis=0))
+        ue = np.asarray(exact(ts))
+        out[N] = np.max(np.abs(np.asarray(tr.u) - ue), axis=0) / np.max(np.abs(ue), axis=0)
     return out
 
 
