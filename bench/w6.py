@@ -92,7 +92,7 @@ def closed_loop_rows(smoke, reps, failures, w1=None):
     tc = jaxctc.models.get("trolley_crane")
     # (B, steps): the derivative-array step costs ~1e-4 s per trajectory-step here, so the large
     # batch runs fewer steps (the rate is per trajectory-step; compile does not depend on N)
-    sizes = ((1, 20), (4, 20)) if smoke else ((1, 2000), (4096, 20))
+    sizes = ((4, 20),) if smoke else ((1, 2000), (4096, 20))  # smoke: one batch size, one compile
     cases = (("crane", ex.model, ex.servo, ex.q0, ex.qd0, BANDWIDTH_CRANE, lambda B: batch_states(ex, B)),)
     if not smoke:
         cases += (("trolley_crane", tc.model, tc.servo, tc.q0, tc.qd0, BANDWIDTH_TROLLEY,
@@ -228,7 +228,7 @@ def inverse_gradient(smoke, reps, failures):
 
 
 def run(smoke: bool, reps: int, failures: list, w1=None) -> dict:
-    """smoke: the crane's closed loop at B = 1 and 4, 20 steps, only (the two gradient parts
+    """smoke: the crane's closed loop at B = 4, 20 steps, only (the two gradient parts
     compile ~25 s more; they run in the full bench and in `python -m bench.w6 --smoke`)."""
     out = dict(closed_loop=closed_loop_rows(smoke, reps, failures, w1))
     if not smoke or w1 is None:

@@ -294,17 +294,21 @@ def test_schur_solve_and_its_derivatives_match_the_hypermatrix():
         x = jnp.linalg.solve(K, jnp.concatenate([f, b]))
         return x[:6], x[6:]
 
+    # each derivative as one compiled program (the same rules as eagerly, without one small
+    # program per operation)
+    jvp = jax.jit(jax.jvp, static_argnums=0)
+    vjp = jax.jit(lambda fun, args, ct: jax.vjp(fun, *args)[1](ct), static_argnums=0)
     args = (Minv, A, f, b)
     tans = tuple(jnp.asarray(rng.standard_normal(a.shape)) for a in args)
-    (o1, t1), (o2, t2) = jax.jvp(_small.schur_solve, args, tans), jax.jvp(dense, args, tans)
+    (o1, t1), (o2, t2) = jvp(_small.schur_solve, args, tans), jvp(dense, args, tans)
     for x, y in zip(o1 + t1, o2 + t2):
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13)
     ct = (jnp.asarray(rng.standard_normal(6)), jnp.asarray(rng.standard_normal(2)))
-    for x, y in zip(jax.vjp(_small.schur_solve, *args)[1](ct), jax.vjp(dense, *args)[1](ct)):
+    for x, y in zip(vjp(_small.schur_solve, args, ct), vjp(dense, args, ct)):
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13)
     As = jnp.stack([A, 1.5 * A]); dAs = jnp.stack([tans[1], -tans[1]])
     fs, dfs = jnp.stack([f, -f]), jnp.stack([tans[2], tans[2]])
-    t1 = jax.jvp(jax.vmap(lambda A_, f_: _small.schur_solve(Minv, A_, f_, b)), (As, fs), (dAs, dfs))[1]
-    t2 = jax.jvp(jax.vmap(lambda A_, f_: dense(Minv, A_, f_, b)), (As, fs), (dAs, dfs))[1]
+    t1 = jvp(jax.vmap(lambda A_, f_: _small.schur_solve(Minv, A_, f_, b)), (As, fs), (dAs, dfs))[1]
+    t2 = jvp(jax.vmap(lambda A_, f_: dense(Minv, A_, f_, b)), (As, fs), (dAs, dfs))[1]
     for x, y in zip(t1, t2):
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13)
