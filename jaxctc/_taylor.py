@@ -239,6 +239,8 @@ def _sensitivities(model, servo, q, qd, t, max_order, u, mode, *, per_input: boo
         D, scale = (np.asarray(x) for x in _input_sensitivity(model, servo, q, qd, t, u0, K=K, mode=mode))
         if np.all((_input_appearance if per_input else _first_appearance)(D, scale) >= 0):
             break
+        if not np.isfinite(D).any():  # the motion's series is not finite from its first solve (e.g. a
+            break  # singular hyper-matrix); every higher order depends on it: none appears
     return D, scale
 
 

@@ -104,8 +104,14 @@ def test_redundant_constraints_singular():
     servo = jaxctc.ServoConstraint(lambda q, t, p: q[:1] - 0.6)
     q0, qd0 = jnp.array([0.6, -0.8]), jnp.zeros(2)
     ts = jnp.linspace(0, 0.05, 6)
+    from jaxctc._taylor import _input_sensitivity
+
     for method in ("multipliers", "discretization"):
+        built = _input_sensitivity._cache_size()
         tr = jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method, throw=False)
+        # the input's relative degree (Discretization's lag): the Taylor series of the motion is
+        # NaN from its first solve, so the search stops at the first truncation (not 2, 4, 6, 8)
+        assert _input_sensitivity._cache_size() - built == (method == "discretization")
         # the first failing step says why (multipliers: at t0 already; discretization: at the
         # first Newton solve), later steps may be NONFINITE after a failed step
         first = int(np.flatnonzero(np.asarray(tr.status))[0])
