@@ -42,9 +42,12 @@ def runs(trolley):
             trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=m, throw=False))
         for h in (16e-3, 8e-3, 4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4):
             n = int(round(HORIZON / h)) + 1
-            tr = f(jnp.arange(n_grid, dtype=float) * h)
-            ts = jnp.arange(n, dtype=float) * h
-            out[scheme, h] = (np.asarray(ts), np.asarray(tr.u)[:n], np.asarray(exact(ts)), np.asarray(tr.status)[:n])
+            grid = jnp.arange(n_grid, dtype=float) * h
+            tr = f(grid)
+            # the exact inputs on the same long grid, cut likewise (pointwise in t: one compile; measured
+            # equal to those of the short grid to 1e-16 of the peak)
+            out[scheme, h] = (np.asarray(grid)[:n], np.asarray(tr.u)[:n], np.asarray(exact(grid))[:n],
+                              np.asarray(tr.status)[:n])
     return out
 
 
