@@ -225,11 +225,12 @@ class TaskSet:
             if missing:
                 raise ValueError(f"TaskSet.sample: the model has no params {missing}; it has {sorted(params)}")
         spreads = np.asarray([target_radius, start_radius, duration_spread, param_spread], jnp.result_type(float))
+        key = jax.random.PRNGKey(int(seed))  # here, not in the program: any Python int seed, as before
         kept, total, keys = [], 0, None
         for attempt in range(max_tries):
             count = max(n - total, 1) if attempt == 0 else 2 * max(n - total, 1)
             sp, pp, q, qd, ok, round_keys = jax.device_get(_sample_round(
-                model, servo, example.q0, example.qd0, int(seed), attempt, spreads, tol, count=count, n=n,
+                model, servo, example.q0, example.qd0, key, attempt, spreads, tol, count=count, n=n,
                 param_keys=tuple(param_keys), disturbance_keys=disturbance_keys))
             keys = round_keys if attempt == 0 else keys
             idx = np.flatnonzero(ok)[: n - total]
@@ -255,7 +256,7 @@ class TaskSet:
 
 
 @_config.jit(static_argnames=("count", "n", "param_keys", "disturbance_keys"))
-def _sample_round(model: Model, servo: ServoConstraint, q0, qd0, seed, attempt, spreads, tol, *, count, n,
+def _sample_round(model: Model, servo: ServoConstraint, q0, qd0, key, attempt, spreads, tol, *, count, n,
                   param_keys, disturbance_keys):
     """One round of `TaskSet.sample` as one program: `count` draws (references and plant params),
     each projected onto the reference at t = 0 and t = T (`_on_reference`); and the n
@@ -263,7 +264,7 @@ def _sample_round(model: Model, servo: ServoConstraint, q0, qd0, seed, attempt, 
     f = jnp.result_type(float)
     target_radius, start_radius, duration_spread, param_spread = spreads
     ref, params = servo.params, model.params
-    k_draw, k_dist = jax.random.split(jax.random.PRNGKey(seed))
+    k_draw, k_dist = jax.random.split(key)
     start0, target0, T0 = (jnp.asarray(ref[name], f) for name in ("start", "target", "T"))
 
     def ball(k, radius, like):
