@@ -13,7 +13,7 @@
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -101,15 +101,16 @@ def newton(
     return _newton(F, None, z0, tol=tol, xtol=xtol, max_iter=max_iter, scale=scale)
 
 
-def _value_and_jacfwd(F: Callable[[Array], Array]) -> Callable[[Array], tuple[Array, Array]]:
-    """z -> (F(z), dF/dz(z)) from one forward-mode pass (the primal of the JVPs is F(z))."""
+def _value_and_jacfwd(F: Callable[..., Array], argnums=0) -> Callable[..., tuple[Array, Any]]:
+    """(*args) -> (F(*args), its `jax.jacfwd` in `argnums`) from one forward-mode pass, one trace
+    of F (the primal of the JVPs is F(*args))."""
 
-    def both(z):
-        y = F(z)
+    def both(*args):
+        y = F(*args)
         return y, y
 
-    def fj(z):
-        J, y = jax.jacfwd(both, has_aux=True)(z)
+    def fj(*args):
+        J, y = jax.jacfwd(both, argnums=argnums, has_aux=True)(*args)
         return y, J
 
     return fj

@@ -19,6 +19,7 @@ from ._controller import Controller
 from ._dynamics import Formulation, dynamics_terms, forward_dynamics, formulation, mass_inverse
 from ._kinematics import constraint_levels
 from ._model import Model
+from ._newton import _value_and_jacfwd
 from ._status import Status, raise_on_failure
 from ._structure import warn_if_non_minimum_phase
 from ._stepping import DEFAULT_DIVERGENCE, Divergence, Sample, divergence_test, rk4, time_loop
@@ -135,8 +136,7 @@ def _project(model: Model, q0, qd0, t0, tol, max_iter):
 
     def body(carry):
         q, k, _ = carry
-        phi = model.phi(q, t0)
-        A = jax.jacfwd(model.phi)(q, t0)
+        phi, A = _value_and_jacfwd(model.phi)(q, t0)  # one trace of phi
         dq = A.T @ jnp.linalg.solve(A @ A.T, phi)
         return q - dq, k + 1, jnp.max(jnp.abs(phi))
 

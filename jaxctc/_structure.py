@@ -17,7 +17,7 @@ from . import _config
 from ._derivative_array import _Layout, _array_residual, _cold_guess
 from ._dynamics import forward_dynamics
 from ._model import Model, ServoConstraint
-from ._newton import equilibrate
+from ._newton import _value_and_jacfwd, equilibrate
 from ._taylor import (
     DETERMINED_TOL,
     RELATIVE_DEGREE_RTOL,
@@ -207,7 +207,7 @@ def _linearisation(model, q, qd, t):
         return jnp.concatenate([phi(x[:n]), jax.jvp(phi, (x[:n],), (x[n:],))[1]])
 
     x = jnp.concatenate([q, qd])
-    (Fx, Fu), f0 = jax.jacfwd(lambda x, u: (f(x, u),) * 2, argnums=(0, 1), has_aux=True)(x, u0)  # one trace of f
+    f0, (Fx, Fu) = _value_and_jacfwd(f, argnums=(0, 1))(x, u0)  # one trace of f
     G = jax.jacfwd(g)(x).reshape(-1, 2 * n)
     return Fx, Fu, G, f0
 

@@ -210,7 +210,7 @@ def _input_sensitivity(model, servo, q, qd, t, u0, K, mode):
     def states(u0):
         return jnp.stack(_state_series(model, q, qd, t, [u0] + [jnp.zeros_like(u0)] * (K - 2), K - 2, mode)[0])
 
-    dQ, Qs = jax.jacfwd(lambda u: (states(u),) * 2, has_aux=True)(u0)  # (K+1, n, l), (K+1, n): one trace
+    Qs, dQ = _value_and_jacfwd(states)(u0)  # (K+1, n), (K+1, n, l): one trace of the series
     dS = jax.jacfwd(lambda Qs: _sigma_series(servo, list(Qs), t, K, mode))(Qs)  # (K+1, l, K+1, n)
     D = jnp.einsum("jikn,knl->jil", dS, dQ)
     scale = jnp.einsum("jik,k->ji", jnp.linalg.norm(dS, axis=3), jnp.linalg.norm(dQ.reshape(K + 1, -1), axis=1))
