@@ -41,13 +41,15 @@ W1_UNROLL = 2
 
 
 def jax_w1(ex, N):
+    """The W1 rollout, jit(vmap) over the starts: the state after N steps and the run's worst
+    status, stored as the reference stores it (closed_loop(save="final"): nothing per step)."""
     ctl = jaxctc.LagrangeCTC(ex.model, ex.servo)
     plant = jaxctc.Plant(ex.model)
     ts = jnp.asarray(np.arange(N + 1) * DT)  # N steps: state after N steps is q[-1]
 
     def roll(q0, qd0):
-        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, unroll=W1_UNROLL, throw=False)
-        return r.q[-1], r.qd[-1], jnp.max(r.status)
+        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, unroll=W1_UNROLL, throw=False, save="final")
+        return r.q[-1], r.qd[-1], r.status[0]
 
     return jax.jit(jax.vmap(roll))
 

@@ -22,7 +22,7 @@ from ._model import Model
 from ._newton import _value_and_jacfwd
 from ._status import Status, raise_on_failure
 from ._structure import warn_if_non_minimum_phase
-from ._stepping import DEFAULT_DIVERGENCE, Divergence, Sample, divergence_test, rk4, time_loop
+from ._stepping import DEFAULT_DIVERGENCE, Divergence, Sample, amax_over, divergence_test, rk4, time_loop
 from . import _small, _checks as checks
 
 __all__ = [
@@ -360,6 +360,7 @@ def closed_loop(
     checkpoint: bool = False,
     unroll: int = 1,
     delay: int = 0,
+    save: str = "all",
 ) -> Rollout:
     """Run a controller against a plant as one `lax.scan` (jit-, vmap- and grad-able).
 
@@ -396,6 +397,12 @@ def closed_loop(
             controller that needs one sample to compute); on [t[0], t[1]) acts the controller's
             output at the initial state.  `Rollout.u` is always the input applied on
             [t[k], t[k+1]); status[k] is that of the controller's step at t[k].
+        save: "all" (default): the Rollout holds every sample.  "final": it holds only the
+            last sample t[N-1] (arrays with a leading axis of length 1), and its status is the
+            worst status of all steps (`Status`: larger is worse).  Nothing is stored per step,
+            so a batch of long runs needs no (B, N, ...) output memory (bench/NOTES.md,
+            round 12); the values are those of the last row of save="all" (to round-off:
+            the same arithmetic in another compiled program).
 
     A start that violates phi = 0, phi' = 0 by more than `jaxctc._checks.CONSISTENCY_TOL` raises
     ValueError when q0, qd0 are concrete; traced (under `evaluate` / `tune`'s vmap) it makes
@@ -418,6 +425,8 @@ def closed_loop(
     checks.controller_gains(plant, "closed_loop: plant")
     unroll = checks.positive_int(unroll, "unroll", "closed_loop")
     delay = checks_delay(delay, "closed_loop")
+    if save not in ("all", "final"):
+        raise ValueError(f"closed_loop: argument 'save' must be 'all' or 'final', got {save!r}")
     divergence = Divergence.of(divergence, "closed_loop")
     random = not (_is_zero(disturbance_std) and _is_zero(noise_std))
     if random and key is None:
@@ -430,9 +439,12 @@ def closed_loop(
     c0 = controller.init(q0, qd0, ts[0])  # outside the jit: an init may read the concrete start
     roll = _closed_loop(plant, controller, c0, q0, qd0, ts, keys, disturbance_std, noise_std, substeps=substeps,
                         disturbance=None if disturbance is None else _Same(disturbance), divergence=divergence, checkpoint=checkpoint, unroll=unroll,
-                        delay=delay, random=random)
+                        delay=delay, random=random, final_only=save == "final")
     if throw:
-        raise_on_failure(roll.status, "closed_loop")
+        if save == "final":
+            raise_on_failure(roll.status, "closed_loop (save='final': the worst status of the run)", ("row",))
+        else:
+            raise_on_failure(roll.status, "closed_loop")
     return roll
 
 
@@ -453,14 +465,14 @@ class _Same:
 
 
 @_config.jit(static_argnames=("substeps", "disturbance", "divergence", "checkpoint", "unroll", "delay",
-                                             "random"))
+                                             "random", "final_only"))
 def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, disturbance_std, noise_std, *, substeps,
-                 disturbance, divergence, checkpoint, unroll, delay, random) -> Rollout:
+                 disturbance, divergence, checkpoint, unroll, delay, random, final_only) -> Rollout:
     """The loop of `closed_loop` after its eager checks, one `jax.jit` per configuration (the
     static arguments, the model's and the controller's callables and static fields, the
     shapes, the controller state's structure): a second call with other gains, states, grid
     values or seeds reuses the compiled program, and under an outer jit / vmap / grad it is
-    inlined.  c0: the controller's `init` state."""
+    inlined.  c0: the controller's `init` state; final_only: `closed_loop`'s save="final"."""
     model = plant.model
     n = q0.shape[0]
     dt0 = ts[1] - ts[0]
@@ -496,16 +508,18 @@ def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, di
         return plant_accel(q, qd, t, u, force(t, f_rand) if use_force else None)
 
     test = divergence_test(divergence, q0, phi0=model.phi(q0, ts[0]),
-                           sigma_ref=jax.vmap(lambda t: servo(q0, t))(ts) if divergence is not None else None)
+                           sigma_ref=amax_over(lambda t: servo(q0, t), ts) if divergence is not None else None)
     diverged = None if test is None else (lambda t, dt, q, qd, rec: test(dt, q, qd, sigma=rec[1], phi=rec[2]))
     if delay:
         c0 = (c0, controller.step(c0, q0, qd0, ts[0], dt0).u)
     q, qd, (u, se, ce), lam, st = time_loop(
-        ts, q0, qd0, c0, sample, accel, substeps=substeps, diverged=diverged, checkpoint=checkpoint, unroll=unroll
+        ts, q0, qd0, c0, sample, accel, substeps=substeps, diverged=diverged, checkpoint=checkpoint, unroll=unroll,
+        final_only=final_only,
     )
-    # a traced start is not checked above (no Python branch on values): its step 0 says so
+    # a traced start is not checked above (no Python branch on values): its step 0 (with
+    # final_only, the run's worst status) says so
     st = st.at[0].max(checks.consistency_status(model, q0, qd0, ts[0]))
-    return Rollout(ts, q, qd, u, lam, se, ce, st)
+    return Rollout(ts[-1:] if final_only else ts, q, qd, u, lam, se, ce, st)
 
 
 def checks_delay(delay, where: str) -> int:

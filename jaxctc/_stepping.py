@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from ._loops import entangle
 from ._status import Status
 
-__all__ = ["Sample", "rk4", "time_loop", "Divergence", "divergence_test", "DEFAULT_DIVERGENCE"]
+__all__ = ["Sample", "rk4", "time_loop", "Divergence", "divergence_test", "amax_over", "DEFAULT_DIVERGENCE"]
 
 Array = jax.Array
 
@@ -141,6 +141,23 @@ def _amax(x: Array) -> Array:
     return jnp.max(jnp.abs(x)) if x.size else jnp.zeros((), x.dtype)
 
 
+def amax_over(f: Callable[[Array], Array], ts: Array, block: int = 32) -> Array:
+    """max_k |f(ts[k])| (a scalar), f evaluated vmapped over blocks of `block` grid times, the
+    blocks in a loop: the values of ``max(abs(vmap(f)(ts)))`` bit for bit, with (block, ...)
+    temporaries instead of (N, ...) ones (under a vmap over B runs, B x N of them: the
+    divergence test's reference range of a 4096-run batch over 2000 samples took 262 MB)."""
+    N = ts.shape[0]
+    nb = -(-N // block)
+    if nb == 1:
+        return _amax(jax.vmap(f)(ts))
+    tb = jnp.concatenate([ts, jnp.broadcast_to(ts[-1], (nb * block - N,))]).reshape(nb, block)  # pad: a repeat
+
+    def one(m, tk):
+        return jnp.maximum(m, _amax(jax.vmap(f)(tk))), None
+
+    return jax.lax.scan(one, _amax(jax.vmap(f)(tb[0])), tb[1:])[0]
+
+
 def divergence_test(div: "Divergence | None", q0: Array, *, phi0: Array | None = None,
                     sigma_ref: Array | None = None) -> Callable | None:
     """The per-step test of `Divergence` for one run (None when `div` is None).
@@ -148,7 +165,8 @@ def divergence_test(div: "Divergence | None", q0: Array, *, phi0: Array | None =
     Arguments:
         div: the bounds; q0: (n,) start configuration (traced values are fine: the bounds are data).
         phi0: phi(q0, t0) (its violation is allowed on top of the drift bound; None: zero).
-        sigma_ref: sigma(q0, t_k) over the grid (the reference's range; None: S = L).
+        sigma_ref: sigma(q0, t_k) over the grid, or its largest magnitude (`amax_over`): the
+            reference's range (None: S = L).
 
     Returns:
         ``test(dt, q, qd, sigma=None, phi=None) -> bool`` (True: the step diverged).
@@ -191,6 +209,7 @@ def time_loop(
     diverged: Callable[..., Array] | None = None,
     checkpoint: bool = False,
     unroll: int = 1,
+    final_only: bool = False,
 ) -> tuple[Array, Array, Any, Any, Array]:
     """Run the sample-hold-integrate loop over the grid `ts` (see the module docstring).
 
@@ -208,10 +227,16 @@ def time_loop(
         checkpoint: rematerialise each step in reverse mode (`jax.checkpoint`): gradient memory
             grows with the horizon by the carry only.
         unroll: steps per iteration of the scan's loop (same results).
+        final_only: keep only the last grid time's outputs (leading axis of length 1) and, as
+            its status, the worst status of all steps: the loop stores nothing per step (a
+            batch of long runs otherwise allocates and writes N rows of every output).  The
+            arithmetic is the same; the values equal the last rows of the full outputs to
+            round-off (XLA fuses the two programs differently).
 
     Returns:
         (q, qd, record, aux, status): q, qd (N, n) the sampled states at ts[k], the stacked records
-        and first-stage auxes, and (N,) int32 statuses.
+        and first-stage auxes, and (N,) int32 statuses (with ``final_only``: (1, ...) rows of
+        the last step, and (1,) the worst status of all steps).
     """
     N = ts.shape[0]
 
@@ -251,5 +276,18 @@ def time_loop(
     # the carry enters batched wherever the state is (a controller state that starts from zeros,
     # a velocity not vmapped): vmap then batches the step once instead of twice (`_loops`)
     init = entangle((q0, qd0, carry0), q0, qd0)
-    _, (q, qd, record, aux, status) = jax.lax.scan(body, init, jnp.arange(N), unroll=unroll)
-    return q, qd, record, aux, status
+    if not final_only:
+        _, (q, qd, record, aux, status) = jax.lax.scan(body, init, jnp.arange(N), unroll=unroll)
+        return q, qd, record, aux, status
+
+    # the step's outputs are carried (each step overwrites the last one's), the status as the
+    # running worst (`Status`: larger is worse)
+    out_shape = jax.eval_shape(body, init, jnp.asarray(0))[1]
+    out0 = entangle(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), out_shape), q0, qd0)
+
+    def body_final(c, k):
+        state, out = body(c[0], k)
+        return (state, out[:4] + (jnp.maximum(c[1][4], out[4]),)), None
+
+    (_, last), _ = jax.lax.scan(body_final, (init, out0), jnp.arange(N), unroll=unroll)
+    return jax.tree_util.tree_map(lambda a: a[None], last)

@@ -161,6 +161,25 @@ def test_closed_loop_unroll_same_results(crane, crane_loop):
         jaxctc.closed_loop(crane.model, ctrl, p.q, p.qd, ts, unroll=0)
 
 
+def test_closed_loop_save_final(crane, crane_loop):
+    """closed_loop(save="final") keeps one row: the last sample of save="all" (the `crane_loop`
+    fixture, same configuration) to round-off (the same arithmetic, fused into another
+    program: 1e-16 relative here), and t = ts[-1:]; its status is the worst of all
+    steps (here SUCCESS; the diverging run in test_faults.py checks a failing one).  A `save`
+    other than 'all' / 'final' is refused by name."""
+    ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo, k_alpha=K_ALPHA, k_beta=K_BETA)
+    ts = jnp.linspace(0.0, 2.0, 1001)
+    p = jaxctc.consistent_initial_conditions(crane.model, crane.q0 + jnp.array([0.02, 0, 0.01, 0.0, 0.01, 0.0]), crane.qd0)
+    ref = crane_loop(crane.model, p.q, p.qd)
+    r = jax.jit(lambda q0, qd0: jaxctc.closed_loop(crane.model, ctrl, q0, qd0, ts, substeps=2, save="final"))(p.q, p.qd)
+    np.testing.assert_array_equal(r.t, ts[-1:])
+    for f in ("q", "qd", "u", "lam", "servo_error", "constraint_error"):
+        np.testing.assert_allclose(getattr(r, f), getattr(ref, f)[-1:], rtol=1e-13, atol=1e-13, err_msg=f)
+    np.testing.assert_array_equal(r.status, jnp.max(ref.status, keepdims=True))
+    with pytest.raises(ValueError, match="argument 'save' must be 'all' or 'final', got 'last'"):
+        jaxctc.closed_loop(crane.model, ctrl, p.q, p.qd, ts, save="last")
+
+
 # --- tangential problem: the trolley crane (relative degree 4, exact inputs by flatness) --------
 
 

@@ -61,6 +61,22 @@ def test_crane_at_0_2_s_is_diverged(crane_divergent):
         jaxctc._status.raise_on_failure(r.status, "closed_loop")  # what throw=True calls
 
 
+def test_save_final_keeps_the_worst_status(crane_divergent):
+    """closed_loop(save="final") on the diverging run: one row, status the worst of all steps
+    (the maximum of the full run's statuses, `Status` being ordered by severity); throw=True
+    raises it, saying that the status is the run's worst.  (The values of this run are not
+    compared: it grows to 1e51, and the two programs' last-bit differences grow with it; the
+    successful run in test_ctc.py compares them bit for bit.)"""
+    crane, r = crane_divergent
+    ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo)
+    ts = jnp.arange(21.0) * 0.2
+    f = jaxctc.closed_loop(crane.model, ctrl, crane.q0, crane.qd0, ts, throw=False, save="final")
+    np.testing.assert_array_equal(f.status, [int(np.max(np.asarray(r.status)))])
+    assert f.q.shape == (1, 6) and f.u.shape == (1, 4) and float(f.t[0]) == 4.0
+    with pytest.raises(jaxctc.SolverError, match=r"worst status of the run\) failed at row 0: DIVERGED"):
+        jaxctc.closed_loop(crane.model, ctrl, crane.q0, crane.qd0, ts, save="final")
+
+
 @pytest.fixture(scope="module")
 def pushed_mass():
     """Two free point masses (no constraints) pushed by a constant 1e4 N: x1 = 0.5 * 1e4 t^2, beyond

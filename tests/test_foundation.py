@@ -312,3 +312,23 @@ def test_schur_solve_and_its_derivatives_match_the_hypermatrix():
     t2 = jvp(jax.vmap(lambda A_, f_: dense(Minv, A_, f_, b)), (As, fs), (dAs, dfs))[1]
     for x, y in zip(t1, t2):
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13)
+
+
+def test_amax_over_equals_the_direct_maximum():
+    """`amax_over` (blocks of 32 grid times in a loop, the last block padded with repeats of
+    the last time) returns max_k |f(t_k)| of the direct vmap, bit for bit: grids shorter than a
+    block, a multiple of it, and one past it; under a vmap over a parameter of f."""
+    from jaxctc._stepping import amax_over
+
+    def f(t, a):
+        return jnp.stack([a * jnp.sin(3.0 * t), jnp.cos(t) - a * t])
+
+    a = jnp.linspace(0.5, 2.0, 5)
+    for N in (7, 64, 97):
+        ts = jnp.linspace(0.0, 2.0, N)
+        got, direct = jax.jit(jax.vmap(lambda a_: (amax_over(lambda t: f(t, a_), ts),
+                                                   jnp.max(jnp.abs(jax.vmap(lambda t: f(t, a_))(ts))))))(a)
+        np.testing.assert_array_equal(got, direct)
+        expected = np.max(np.abs(np.stack([np.asarray(a)[:, None] * np.sin(3.0 * np.asarray(ts)),
+                                           np.cos(np.asarray(ts)) - np.asarray(a)[:, None] * np.asarray(ts)])), axis=(0, 2))
+        np.testing.assert_allclose(got, expected, rtol=1e-15)  # NumPy's own evaluation
