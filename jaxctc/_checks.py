@@ -128,12 +128,10 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
             raise ValueError(f"{where}: argument '{name}' has non-finite entries at indices {bad}")
         out.append(x)
     model.dims(out[0])  # validates every callable's output shape
-    if callable(model.mass):
-        M0 = model.M(out[0])
-        if is_concrete(M0):  # not under jit/vmap tracing
-            from ._model import _check_spd
+    if callable(model.mass) and is_concrete(out[0]) and all(is_concrete(p) for p in jax.tree_util.tree_leaves(model.params)):
+        from ._model import _check_spd, mass_matrix  # not under jit/vmap tracing
 
-            _check_spd(np.asarray(M0), f"{where}: the mass matrix mass(q0, params)")
+        _check_spd(np.asarray(mass_matrix(model, out[0])), f"{where}: the mass matrix mass(q0, params)")
     return tuple(out)
 
 

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _config
+
 __all__ = ["Model", "ServoConstraint", "Dims"]
 
 Array = jax.Array
@@ -231,6 +233,13 @@ def _check_spd(M: np.ndarray, what: str) -> None:
             f"{what} must be positive definite; its smallest eigenvalue is {w[0]:.3e} "
             f"(a free coordinate without mass?)"
         )
+
+
+@_config.jit
+def mass_matrix(model: "Model", q: Array) -> Array:
+    """model.M(q) as one compiled program, cached with the model's callables (a concrete check
+    of M at a start then costs one program, not one per operation of the mass function)."""
+    return model.M(q)
 
 
 def validate_model(model: Model, q: Array) -> Dims:

@@ -48,9 +48,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import Model
+from ._model import Model, mass_matrix
 from ._natural_functions import (BarSpec, CableSpec, DamperSpec, DistanceSpec, Drawing, ForceSpec, PointSpec,
-                                 SliderSpec, SpringSpec, TorqueSpec, bar_mass_block, find, functions, norm, point_position)
+                                 SliderSpec, SpringSpec, TorqueSpec, bar_mass_block, find, functions, point_position)
 
 __all__ = ["Mechanism", "Drawing", "bar_mass_block", "PointSpec", "BarSpec", "CableSpec", "ForceSpec",
            "TorqueSpec", "SliderSpec", "DistanceSpec", "SpringSpec", "DamperSpec"]
@@ -62,15 +62,18 @@ def _float():
     return jnp.result_type(float)
 
 
-def _floats(value, what: str, shape: tuple, noun: str) -> Array:
-    """`value` as a finite float array of `shape`; ValueError "<what> must be a [finite] <noun>"."""
+def _floats(value, what: str, shape: tuple, noun: str) -> np.ndarray:
+    """`value` as a finite float array of `shape` (NumPy, jax's float dtype: the builder checks
+    and combines parameters without running jax operations, each of which would compile a
+    program at first use; `build` hands them to the Model as jax arrays); ValueError "<what>
+    must be a [finite] <noun>"."""
     try:
         x = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{what} must be a {noun}, got {value!r}") from e
     if x.shape != shape or not np.all(np.isfinite(x)):
         raise ValueError(f"{what} must be a finite {noun}, got {value!r}")
-    return jnp.asarray(x, dtype=_float())
+    return np.asarray(x, dtype=_float())
 
 
 def _scalar(value, what: str) -> Array:
@@ -79,7 +82,7 @@ def _scalar(value, what: str) -> Array:
 
 def _vec2(value, what: str, nonzero: bool = False) -> Array:
     x = _floats(value, what, (2,), "2-vector (x, z)")
-    if nonzero and not float(norm(x)) > 0:
+    if nonzero and not np.sqrt(np.sum(x * x)) > 0:
         raise ValueError(f"{what} must be non-zero, got {value}")
     return x
 
@@ -157,8 +160,8 @@ class Mechanism:
 
     @property
     def params(self) -> dict[str, Array]:
-        """A copy of the parameter dict (the default `model.params`)."""
-        return dict(self._params)
+        """A copy of the parameter dict (the default `model.params`), as jax arrays."""
+        return {k: jax.device_put(v) for k, v in self._params.items()}
 
     @property
     def coordinate_names(self) -> tuple[str, ...]:
@@ -254,7 +257,7 @@ class Mechanism:
         if J < 0:
             raise ValueError(f"Mechanism.bar: inertia of bar {name!r} must be >= 0, got {inertia}")
         self._claim(name, "bar")
-        self._params.update({f"m_{name}": m, f"L_{name}": L, f"com_{name}": c, f"J_{name}": jnp.asarray(J, _float())})
+        self._params.update({f"m_{name}": m, f"L_{name}": L, f"com_{name}": c, f"J_{name}": np.asarray(J, _float())})
         self._bars.append(BarSpec(name, p1, p2))
         self._constraints.append(("bar", name))
         return name
@@ -426,7 +429,7 @@ class Mechanism:
         """
         if self._n == 0:
             raise ValueError("Mechanism.build: the mechanism has no free points (no coordinates)")
-        p = dict(self._params)
+        p = self.params
         for k, v in (params or {}).items():
             if k not in p:
                 raise ValueError(f"Mechanism.build: unknown parameter {k!r}; known: {sorted(p)}")
@@ -443,7 +446,7 @@ class Mechanism:
             names={"q": self.coordinate_names, "u": self.input_names, "phi": self.constraint_names,
                    "cables": tuple(c.name for c in self._cables)},  # unilateral inputs (tension >= 0)
         )
-        M = np.asarray(model.M(jnp.zeros(self._n, _float())))
+        M = np.asarray(mass_matrix(model, jnp.zeros(self._n, _float())))
         diag = np.diag(M)
         massless = [pt.name for pt in d.points if pt.index is not None and not diag[pt.index] > 0]
         if massless:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -160,7 +161,7 @@ def crane(
         "output": ServoConstraint.output(h, p, ref),
         "coordinates": ServoConstraint.coordinates(Sc, qc_ref, ref),
     }
-    q0 = configuration(ref["start"], ref["L34"])
+    q0 = jax.jit(configuration)(ref["start"], ref["L34"])  # one program, not one per operation
     return Example(
         name="crane",
         model=model,
