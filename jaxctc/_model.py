@@ -8,6 +8,7 @@ plain `jax.vmap` and gradients with respect to `params` flow through every solve
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from typing import Any, Callable, Optional
 
 import jax
@@ -186,8 +187,15 @@ class Model:
         """Sizes (n, m, l) found by shape evaluation at q, after validating every callable.
 
         Raises ValueError naming the callable and the shapes when an output is malformed.
+        The result is kept per model and shape of q (a Model is immutable): a run's eager
+        checks do not trace every callable again at each call.
         """
-        return validate_model(self, q)
+        q = jnp.asarray(q)
+        cache = _DIMS.setdefault(self, {})
+        key = (q.shape, str(q.dtype))
+        if key not in cache:
+            cache[key] = validate_model(self, q)
+        return cache[key]
 
     def name_of(self, kind: str, n: int) -> tuple[str, ...]:
         """Names for plotting: kind in {"q", "u", "phi"}; defaults q0, q1, ..."""
@@ -233,6 +241,10 @@ def _check_spd(M: np.ndarray, what: str) -> None:
             f"{what} must be positive definite; its smallest eigenvalue is {w[0]:.3e} "
             f"(a free coordinate without mass?)"
         )
+
+
+#: `Model.dims` results per model (weakly: a model's entry goes with it) and shape of q
+_DIMS: "weakref.WeakKeyDictionary[Model, dict]" = weakref.WeakKeyDictionary()
 
 
 @_config.jit

@@ -378,8 +378,10 @@ class LagrangeCTC(Controller):
         """Raise if a gain is not positive (definite), or if acceleration-level CTC is impossible
         at q0 (tangential realisation)."""
         checks.controller_gains(self, "LagrangeCTC")
+        if not all(checks.is_concrete(x) for x in jax.tree_util.tree_leaves((q0, t0, self.model, self.servo))):
+            return  # under a trace the analysis could not raise: not traced into the caller's program
         cp = coupling(self.model, self.servo, q0, t0)
-        if checks.is_concrete(cp.tangential) and bool(cp.tangential):
+        if checks.is_concrete(cp.tangential) and bool(cp.tangential):  # concrete: not inside a caller's jit
             raise ValueError(
                 "LagrangeCTC: the coupling matrix sigma_q N H is singular at q0 (rank "
                 f"{int(cp.rank)} of {cp.matrix.shape[0]}, scaled rcond {float(cp.rcond):.2e}): tangential "

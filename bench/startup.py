@@ -1,0 +1,108 @@
+"""W7: build time and start-up (issue 19, item 4), each measured in fresh Python processes.
+
+- **closed-loop configuration**: the `bench.host_speed` program (crane, `LagrangeCTC`, vmapped
+  over 64 starts, 100 samples) traced, lowered and compiled at XLA's default level in a new
+  process, under `jaxctc.jit` (jaxctc's XLA options, as its entry points compile; target <= 2 s)
+  and under a plain `jax.jit` (XLA's defaults);
+- **second process**: the first eager `closed_loop` of a script (crane, `LagrangeCTC`, 101
+  samples: the eager checks, the controller's `init`, the loop's program) in a process with an
+  empty persistent compilation cache, then in a second process that finds the first one's cache
+  (target: well under a second).  The import of jax and jaxctc is timed apart.
+
+The tuning gradient's build time (target <= 5 s) is W3's compile column in the same run.
+
+Standalone: ``python -m bench.startup [--smoke]``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+_FIRST_RUN = r"""
+import json, sys, time
+t0 = time.perf_counter()
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+import jax.numpy as jnp
+import jaxctc
+from jaxctc import models
+t1 = time.perf_counter()
+c = models.get("crane")
+ctrl = jaxctc.LagrangeCTC(c.model, c.servo)
+r = jaxctc.closed_loop(c.model, ctrl, c.q0, c.qd0, jnp.linspace(0.0, 1.0, 101))
+jax.block_until_ready(r)
+t2 = time.perf_counter()
+print(json.dumps(dict(import_s=t1 - t0, first_closed_loop_s=t2 - t1, status_max=int(jnp.max(r.status)))))
+"""
+
+
+def _python(args: list, env_extra: dict | None = None) -> str:
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)  # a user's process: XLA's defaults and jaxctc's own options
+    env.update(env_extra or {})
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable] + args, capture_output=True, text=True, env=env, timeout=600, cwd=root)
+    if out.returncode:
+        raise RuntimeError(f"{args[:2]} failed:\n{out.stderr[-2000:]}")
+    return out.stdout
+
+
+def run(smoke: bool, reps: int, failures: list) -> dict:
+    res: dict = {}
+    for key, extra in (("closed_loop_build_s", ["--jaxctc-jit"]), ("closed_loop_build_jax_jit_s", [])):
+        builds = []
+        for _ in range(1 if smoke else 2):
+            line = _python(["-m", "bench.host_speed"] + extra).strip().splitlines()[-1]
+            builds.append(float(line.split("host speed: ")[1].split(" s")[0]))
+        res[key] = dict(runs=builds, best=min(builds), target=2.0)
+    with tempfile.TemporaryDirectory(prefix="jaxctc-bench-cache-") as cache:
+        runs = [json.loads(_python(["-c", _FIRST_RUN, cache]).strip().splitlines()[-1]) for _ in range(2)]
+    res["second_process"] = dict(cold=runs[0], warm=runs[1], target_s=1.0)
+    for r in runs:
+        if r["status_max"] != 0:
+            failures.append(f"W7: the closed loop's status is {r['status_max']}")
+    print(f"W7: closed-loop configuration built in {res['closed_loop_build_s']['best']:.2f} s "
+          f"({res['closed_loop_build_jax_jit_s']['best']:.2f} s under a plain jax.jit); first closed_loop "
+          f"{runs[0]['first_closed_loop_s']:.2f} s cold, {runs[1]['first_closed_loop_s']:.2f} s in a second process",
+          flush=True)
+    return res
+
+
+def markdown(w7: dict, w3: dict | None = None) -> list:
+    b, sp = w7["closed_loop_build_s"], w7["second_process"]
+    L = ["", "## W7 build time and start-up (fresh processes, XLA's default level)", "",
+         "| what | s | target | met |", "|---|---|---|---|",
+         f"| one closed-loop configuration, `jaxctc.jit` (`python -m bench.host_speed --jaxctc-jit`: trace + "
+         f"lower + compile; best of {len(b['runs'])}) | {b['best']:.2f} | <= 2 | {'yes' if b['best'] <= 2.0 else 'no'} |"]
+    bj = w7.get("closed_loop_build_jax_jit_s")
+    if bj:
+        L.append(f"| the same under a plain `jax.jit` (XLA's default emitters; `python -m bench.host_speed`) | "
+                 f"{bj['best']:.2f} | - | - |")
+    if w3 is not None and "gradient" in w3:
+        g = w3["gradient"]["compile_s"]
+        L.append(f"| the tuning gradient (W3's `tune` default, compile column) | {g:.1f} | <= 5 | {'yes' if g <= 5 else 'no'} |")
+    for k, lab in (("cold", "first eager `closed_loop`, empty persistent cache"),
+                   ("warm", "the same in a second process (the first one's cache)")):
+        v = sp[k]["first_closed_loop_s"]
+        L.append(f"| {lab} | {v:.2f} | {'< 1' if k == 'warm' else '-'} | "
+                 f"{('yes' if v < 1.0 else 'no') if k == 'warm' else '-'} |")
+    L += ["", f"Import of jax and jaxctc in those processes: {sp['cold']['import_s']:.2f} s / {sp['warm']['import_s']:.2f} s "
+          "(not counted above).", ""]
+    return L
+
+
+def main(argv=None) -> int:
+    from .common import standalone
+
+    return standalone("W7", run, markdown, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
