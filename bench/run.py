@@ -327,6 +327,9 @@ def main(argv=None):
     from . import w6 as w6_mod  # W6: the derivative-array controller and inverse dynamics
 
     res["W6"] = w6_mod.run(smoke, reps, failures, w1=dict(N=N, rows=w1["jaxctc"], finals=w1_finals))
+    from . import startup as w7_mod  # W7: build time and start-up in fresh processes
+
+    res["W7"] = w7_mod.run(smoke, reps, failures)
 
     res["failures"] = failures
     _write(res, args.out, smoke)
@@ -391,6 +394,53 @@ def _fmt(x, d=3):
     return "-" if x is None else f"{x:.{d}g}"
 
 
+def _items(res) -> list:
+    """The speed targets (issue 19), each with its figure from this run."""
+    w1, Bs = res["W1"], res["settings"]["batches"]
+    Bmax = Bs[-1]
+
+    def ratio(k, B):
+        a, c = w1.get(k, {}).get(B, {}).get("steps_per_s"), w1.get("casadi_fold", {}).get(B, {}).get("steps_per_s")
+        return None if a is None or c is None else a / c
+
+    rows = [("1", "reference column: CasADi fold (the rollout as generated C, threads)",
+             "W1 table" if w1.get("casadi_fold") else "no CasADi in this run", "-", "-")]
+    r1, rs = ratio("jaxctc", Bmax), ratio("jaxctc_sharded", Bmax)
+    best = max((x for x in (r1, rs) if x is not None), default=None)
+    rows.append(("2", f"W1 at B = {Bmax}, jaxctc / CasADi fold (1 device; sharded over the cores)",
+                 f"{_fmt(r1)}; {_fmt(rs)}", "> 1 (aim 2)", "-" if best is None else ("yes" if best > 1 else "no")))
+    r = ratio("jaxctc", 1)
+    rows.append(("3", "W1 at B = 1, jaxctc / CasADi fold", _fmt(r), ">= 0.3", "-" if r is None else ("yes" if r >= 0.3 else "no")))
+    w7 = res.get("W7")
+    if w7:
+        b = w7["closed_loop_build_s"]["best"]
+        rows.append(("4", "one closed-loop configuration built (jaxctc.jit), s", f"{b:.2f}", "<= 2", "yes" if b <= 2 else "no"))
+        g = res.get("W3", {}).get("gradient", {}).get("compile_s")
+        if g is not None:
+            rows.append(("4", "the tuning gradient built (W3), s", f"{g:.1f}", "<= 5", "yes" if g <= 5 else "no"))
+        w = w7["second_process"]["warm"]["first_closed_loop_s"]
+        rows.append(("4", "first closed_loop in a second process (persistent cache), s", f"{w:.2f}", "well under 1",
+                     "yes" if w < 0.5 else "no"))
+    w6 = res.get("W6", {})
+    for name, rs6 in w6.get("closed_loop", {}).items():
+        for B, r6 in rs6.items():
+            rows.append(("5", f"DerivativeArrayCTC, {name}, B = {B}, trajectory-steps/s"
+                         + ("" if r6.get("lagrange") is None else " (/ LagrangeCTC)"),
+                         f"{r6['steps_per_s']:.3g}" + ("" if r6.get("lagrange") is None else f" ({r6['ratio_to_lagrange']:.3g})"),
+                         "-", "-"))
+    if "tuning" in w6:
+        g = w6["tuning"]["gradient"]["ratio"]
+        rows.append(("5", "DerivativeArrayCTC tuning gradient / forward", f"{g:.2f}", "<= 4", "yes" if g <= 4 else "no"))
+    if "inverse" in w6:
+        g = w6["inverse"]["gradient"]["ratio"]
+        if g is not None:
+            rows.append(("5", "DerivativeArray inverse dynamics gradient / forward", f"{g:.2f}", "<= 4", "yes" if g <= 4 else "no"))
+    rows.append(("6", "GPU (B up to 1e6)", "no GPU lent to this project's runs", ">= 1e8 steps/s", "-"))
+    L = ["", "## The speed targets (issue 19), figures of this run", "", "| item | what | measured | target | met |",
+         "|---|---|---|---|---|"]
+    return L + [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in rows] + [""]
+
+
 def _write(res, out, smoke):
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     os.makedirs(os.path.join(out, "results"), exist_ok=True)
@@ -402,7 +452,8 @@ def _write(res, out, smoke):
     L = [f"# Benchmark results ({'smoke' if smoke else 'full'} run, {stamp})", "",
          f"Machine: {res['machine']['processor'] or res['machine']['platform']}, {res['machine']['cpus']} CPUs; "
          f"jax {res['versions']['jax']}, numpy {res['versions']['numpy']}, casadi {res['versions']['casadi']}.  "
-         f"Peak (np.dot 2000^2, float64): {res['peak_flops_np_dot'] / 1e9:.1f} GFlop/s.", "",
+         f"Peak (np.dot 2000^2, float64): {res['peak_flops_np_dot'] / 1e9:.1f} GFlop/s."] + _items(res) + [
+         "",
          f"## W1 closed-loop crane, LagrangeCTC + RK4 plant, dt = 1 ms, {res['settings']['steps']} steps (trajectory-steps/s)", "",
          "Reference: **CasADi fold** = the whole rollout generated as C (`step.fold(N)`: the time loop inside the "
          "compiled C, only the final state returned, as jaxctc's W1 function returns), gcc -O3 -march=native, "
@@ -468,6 +519,10 @@ def _write(res, out, smoke):
         from . import w6 as w6_mod
 
         L += w6_mod.markdown(res["W6"])
+    if "W7" in res:
+        from . import startup as w7_mod
+
+        L += w7_mod.markdown(res["W7"], res.get("W3"))
     L += ["", "Agreement of final states (max relative difference), W1: "
           + ", ".join(f"{k} {v:.1e}" for k, v in w1.get("agreement", {}).items()), "",
           f"JSON: `{os.path.relpath(path, out)}`.  Failures: {res['failures'] or 'none'}.", ""]

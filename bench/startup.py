@@ -56,7 +56,8 @@ def _python(args: list, env_extra: dict | None = None) -> str:
 
 def run(smoke: bool, reps: int, failures: list) -> dict:
     res: dict = {}
-    for key, extra in (("closed_loop_build_s", ["--jaxctc-jit"]), ("closed_loop_build_jax_jit_s", [])):
+    # smoke: one build (the command-line path is checked; the plain-jit figure is the full run's)
+    for key, extra in (("closed_loop_build_s", ["--jaxctc-jit"]),) + ((("closed_loop_build_jax_jit_s", []),) if not smoke else ()):
         builds = []
         for _ in range(1 if smoke else 2):
             line = _python(["-m", "bench.host_speed"] + extra).strip().splitlines()[-1]
@@ -68,8 +69,9 @@ def run(smoke: bool, reps: int, failures: list) -> dict:
     for r in runs:
         if r["status_max"] != 0:
             failures.append(f"W7: the closed loop's status is {r['status_max']}")
+    plain = res.get("closed_loop_build_jax_jit_s", {}).get("best")
     print(f"W7: closed-loop configuration built in {res['closed_loop_build_s']['best']:.2f} s "
-          f"({res['closed_loop_build_jax_jit_s']['best']:.2f} s under a plain jax.jit); first closed_loop "
+          f"({'-' if plain is None else format(plain, '.2f')} s under a plain jax.jit); first closed_loop "
           f"{runs[0]['first_closed_loop_s']:.2f} s cold, {runs[1]['first_closed_loop_s']:.2f} s in a second process",
           flush=True)
     return res

@@ -44,15 +44,16 @@ BANDWIDTH_TROLLEY = 20.0  # as tests/test_derivative_array.py
 
 
 def da_roll(model, servo, q0, qd0, N, bandwidth, dt=DT):
-    """jit(vmap(closed loop of DerivativeArrayCTC)) -> (q[-1], qd[-1], max status) per start; the
-    relative degrees found once at the concrete (q0, qd0)."""
+    """jit(vmap(closed loop of DerivativeArrayCTC)) -> (q[-1], qd[-1], the run's worst status)
+    per start, storing only the final sample (closed_loop(save="final"), as W1); the relative
+    degrees found once at the concrete (q0, qd0)."""
     ctl = jaxctc.DerivativeArrayCTC.for_task(model, servo, q0, qd0, bandwidth=bandwidth)
     plant = jaxctc.Plant(model)
     ts = jnp.asarray(np.arange(N + 1) * dt)
 
     def roll(q0, qd0):
-        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, throw=False)
-        return r.q[-1], r.qd[-1], jnp.max(r.status)
+        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, throw=False, save="final")
+        return r.q[-1], r.qd[-1], r.status[0]
 
     return jax.jit(jax.vmap(roll)), ctl
 
