@@ -130,9 +130,31 @@ def raise_on_failure(status: jax.Array, what: str, axis_names: Sequence[str] = (
                 _PENDING.error = e  # picked up by `jit` once XLA has unwound
                 raise
 
-        jax.debug.callback(check_traced, status)
+        _batched_callback(check_traced)(status)
     else:
         check(status)
+
+
+def _batched_callback(fn: Callable) -> Callable:
+    """``s -> jax.debug.callback(fn, s)``, called once with the whole batch under `jax.vmap`
+    (the batch as extra leading axes of s).  A plain debug callback is unrolled by vmap into
+    one callback per batch member: B host calls per run, and B callback operations in the
+    compiled program (a vmapped closed loop over 4096 starts with throw=True ran at half
+    speed; bench/NOTES.md, round 12)."""
+
+    @jax.custom_batching.custom_vmap
+    def call(s):
+        jax.debug.callback(fn, s)
+        return s
+
+    @call.def_vmap
+    def _rule(axis_size, in_batched, s):
+        if not in_batched[0]:
+            s = jax.numpy.broadcast_to(s, (axis_size,) + s.shape)
+        call(s)  # batch axis first
+        return s, True
+
+    return call
 
 
 class _Pending:

@@ -2,6 +2,8 @@
 
 import functools
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -160,6 +162,29 @@ def test_batch_failure_names_task_index(arm):
     assert not np.any(np.asarray(status[0])) and not np.any(np.asarray(status[2])) and np.any(np.asarray(status[1]))
     with pytest.raises(jaxctc.SolverError, match=r"failed at task 1, step \d+: NOT_CONVERGED"):
         jaxctc._status.raise_on_failure(status, "batch", axis_names=("task", "step"))
+
+
+def test_traced_failure_check_is_one_callback_per_batch():
+    """throw=True under jit(vmap(...)): the status check is one host callback with the whole
+    batch, not one per batch member (JAX unrolls a debug callback under vmap: B callbacks in the
+    program; a 4096-start closed loop then took 71 s to compile), and the SolverError still names
+    the failing member and step.  Counted in the compiled program (the callback custom calls)."""
+
+    def one(code):  # a run whose status has `code` at step 2 (0: success)
+        st = jnp.zeros(5, jnp.int32).at[2].set(code)
+        jaxctc._status.raise_on_failure(st, "run")
+        return st
+
+    codes = jnp.zeros(16, jnp.int32).at[11].set(int(jaxctc.Status.SINGULAR))
+    f = jaxctc.jit(jax.vmap(one))
+    hlo = f.lower(codes).compile().as_text()
+    assert len(re.findall(r'custom_call_target="[a-z_]*python[a-z_]*callback"', hlo)) == 1
+    with pytest.raises(jaxctc.SolverError, match=r"run failed at batch0 11, step 2: SINGULAR"):
+        f(codes)
+    np.testing.assert_array_equal(f(jnp.zeros(16, jnp.int32)), np.zeros((16, 5)))  # no failure: no error
+    nested = jaxctc.jit(jax.vmap(jax.vmap(one)))
+    with pytest.raises(jaxctc.SolverError, match=r"failed at batch0 1, batch1 3, step 2: SINGULAR"):
+        nested(jnp.zeros((2, 4), jnp.int32).at[1, 3].set(int(jaxctc.Status.SINGULAR)))
 
 
 # --- long horizon ------------------------------------------------------------------------------
