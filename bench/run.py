@@ -413,8 +413,9 @@ def _items(res) -> list:
     rows.append(("3", "W1 at B = 1, jaxctc / CasADi fold", _fmt(r), ">= 0.3", "-" if r is None else ("yes" if r >= 0.3 else "no")))
     w7 = res.get("W7")
     if w7:
-        b = w7["closed_loop_build_s"]["best"]
-        rows.append(("4", "one closed-loop configuration built (jaxctc.jit), s", f"{b:.2f}", "<= 2", "yes" if b <= 2 else "no"))
+        if "closed_loop_build_s" in w7:
+            b = w7["closed_loop_build_s"]["best"]
+            rows.append(("4", "one closed-loop configuration built (jaxctc.jit), s", f"{b:.2f}", "<= 2", "yes" if b <= 2 else "no"))
         g = res.get("W3", {}).get("gradient", {}).get("compile_s")
         if g is not None:
             rows.append(("4", "the tuning gradient built (W3), s", f"{g:.1f}", "<= 5", "yes" if g <= 5 else "no"))

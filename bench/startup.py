@@ -56,10 +56,10 @@ def _python(args: list, env_extra: dict | None = None) -> str:
 
 def run(smoke: bool, reps: int, failures: list) -> dict:
     res: dict = {}
-    # smoke: one build (the command-line path is checked; the plain-jit figure is the full run's)
-    for key, extra in (("closed_loop_build_s", ["--jaxctc-jit"]),) + ((("closed_loop_build_jax_jit_s", []),) if not smoke else ()):
+    # smoke (a check that the code runs): the two processes only; the build figures are the full run's
+    for key, extra in () if smoke else (("closed_loop_build_s", ["--jaxctc-jit"]), ("closed_loop_build_jax_jit_s", [])):
         builds = []
-        for _ in range(1 if smoke else 2):
+        for _ in range(2):
             line = _python(["-m", "bench.host_speed"] + extra).strip().splitlines()[-1]
             builds.append(float(line.split("host speed: ")[1].split(" s")[0]))
         res[key] = dict(runs=builds, best=min(builds), target=2.0)
@@ -69,20 +69,22 @@ def run(smoke: bool, reps: int, failures: list) -> dict:
     for r in runs:
         if r["status_max"] != 0:
             failures.append(f"W7: the closed loop's status is {r['status_max']}")
-    plain = res.get("closed_loop_build_jax_jit_s", {}).get("best")
-    print(f"W7: closed-loop configuration built in {res['closed_loop_build_s']['best']:.2f} s "
-          f"({'-' if plain is None else format(plain, '.2f')} s under a plain jax.jit); first closed_loop "
+    built = {k: res.get(k, {}).get("best") for k in ("closed_loop_build_s", "closed_loop_build_jax_jit_s")}
+    built = {k: "-" if v is None else format(v, ".2f") for k, v in built.items()}
+    print(f"W7: closed-loop configuration built in {built['closed_loop_build_s']} s "
+          f"({built['closed_loop_build_jax_jit_s']} s under a plain jax.jit); first closed_loop "
           f"{runs[0]['first_closed_loop_s']:.2f} s cold, {runs[1]['first_closed_loop_s']:.2f} s in a second process",
           flush=True)
     return res
 
 
 def markdown(w7: dict, w3: dict | None = None) -> list:
-    b, sp = w7["closed_loop_build_s"], w7["second_process"]
+    b, sp = w7.get("closed_loop_build_s"), w7["second_process"]
     L = ["", "## W7 build time and start-up (fresh processes, XLA's default level)", "",
-         "| what | s | target | met |", "|---|---|---|---|",
-         f"| one closed-loop configuration, `jaxctc.jit` (`python -m bench.host_speed --jaxctc-jit`: trace + "
-         f"lower + compile; best of {len(b['runs'])}) | {b['best']:.2f} | <= 2 | {'yes' if b['best'] <= 2.0 else 'no'} |"]
+         "| what | s | target | met |", "|---|---|---|---|"]
+    if b:
+        L.append(f"| one closed-loop configuration, `jaxctc.jit` (`python -m bench.host_speed --jaxctc-jit`: trace + "
+                 f"lower + compile; best of {len(b['runs'])}) | {b['best']:.2f} | <= 2 | {'yes' if b['best'] <= 2.0 else 'no'} |")
     bj = w7.get("closed_loop_build_jax_jit_s")
     if bj:
         L.append(f"| the same under a plain `jax.jit` (XLA's default emitters; `python -m bench.host_speed`) | "

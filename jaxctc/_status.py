@@ -139,8 +139,8 @@ def _batched_callback(fn: Callable) -> Callable:
     """``s -> jax.debug.callback(fn, s)``, called once with the whole batch under `jax.vmap`
     (the batch as extra leading axes of s).  A plain debug callback is unrolled by vmap into
     one callback per batch member: B host calls per run, and B callback operations in the
-    compiled program (a vmapped closed loop over 4096 starts with throw=True ran at half
-    speed; bench/NOTES.md, round 12)."""
+    compiled program (a vmapped closed loop over 4096 starts with throw=True took 71 s to
+    compile and ran 30 % slower; bench/NOTES.md, round 12)."""
 
     @jax.custom_batching.custom_vmap
     def call(s):

@@ -76,11 +76,11 @@ def _floats(value, what: str, shape: tuple, noun: str) -> np.ndarray:
     return np.asarray(x, dtype=_float())
 
 
-def _scalar(value, what: str) -> Array:
+def _scalar(value, what: str) -> np.ndarray:
     return _floats(value, what, (), "real number")
 
 
-def _vec2(value, what: str, nonzero: bool = False) -> Array:
+def _vec2(value, what: str, nonzero: bool = False) -> np.ndarray:
     x = _floats(value, what, (2,), "2-vector (x, z)")
     if nonzero and not np.sqrt(np.sum(x * x)) > 0:
         raise ValueError(f"{what} must be non-zero, got {value}")
