@@ -420,7 +420,7 @@ def _items(res) -> list:
         if g is not None:
             rows.append(("4", "the tuning gradient built (W3), s", f"{g:.1f}", "<= 5", "yes" if g <= 5 else "no"))
         w = w7["second_process"]["warm"]["first_closed_loop_s"]
-        rows.append(("4", "first closed_loop in a second process (persistent cache), s", f"{w:.2f}", "well under 1",
+        rows.append(("4", "first closed_loop in a second process (persistent cache), s", f"{w:.2f}", "well under 1 (< 0.5)",
                      "yes" if w < 0.5 else "no"))
     w6 = res.get("W6", {})
     for name, rs6 in w6.get("closed_loop", {}).items():

@@ -7,7 +7,7 @@
 - **second process**: the first eager `closed_loop` of a script (crane, `LagrangeCTC`, 101
   samples: the eager checks, the controller's `init`, the loop's program) in a process with an
   empty persistent compilation cache, then in a second process that finds the first one's cache
-  (target: well under a second).  The import of jax and jaxctc is timed apart.
+  (target: well under a second, read as < 0.5 s).  The import of jax and jaxctc is timed apart.
 
 The tuning gradient's build time (target <= 5 s) is W3's compile column in the same run.
 
@@ -95,8 +95,8 @@ def markdown(w7: dict, w3: dict | None = None) -> list:
     for k, lab in (("cold", "first eager `closed_loop`, empty persistent cache"),
                    ("warm", "the same in a second process (the first one's cache)")):
         v = sp[k]["first_closed_loop_s"]
-        L.append(f"| {lab} | {v:.2f} | {'< 1' if k == 'warm' else '-'} | "
-                 f"{('yes' if v < 1.0 else 'no') if k == 'warm' else '-'} |")
+        L.append(f"| {lab} | {v:.2f} | {'well under 1 (< 0.5)' if k == 'warm' else '-'} | "
+                 f"{('yes' if v < 0.5 else 'no') if k == 'warm' else '-'} |")
     L += ["", f"Import of jax and jaxctc in those processes: {sp['cold']['import_s']:.2f} s / {sp['warm']['import_s']:.2f} s "
           "(not counted above).", ""]
     return L
