@@ -128,14 +128,12 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
             raise ValueError(f"{where}: argument '{name}' has non-finite entries at indices {bad}")
         out.append(x)
     model.dims(out[0])  # validates every callable's output shape
-    if callable(model.mass) and is_concrete(out[0]) and all(is_concrete(p) for p in jax.tree_util.tree_leaves(model.params)):
+    # at top level only: inside a caller's trace every operation is staged into the caller's
+    # program, so M could not be inspected there
+    if callable(model.mass) and _config._top_level() and all(is_concrete(x) for x in jax.tree_util.tree_leaves((out[0], model.params))):
         from ._model import _check_spd, mass_matrix
 
-        # one compiled program at top level; inside a caller's trace a jitted call would be staged
-        # into the caller's program, so the concrete operations run one by one there, as before
-        M0 = mass_matrix(model, out[0]) if _config._top_level() else model.M(out[0])
-        if is_concrete(M0):
-            _check_spd(np.asarray(M0), f"{where}: the mass matrix mass(q0, params)")
+        _check_spd(np.asarray(mass_matrix(model, out[0])), f"{where}: the mass matrix mass(q0, params)")  # one program
     return tuple(out)
 
 

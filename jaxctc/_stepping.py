@@ -281,7 +281,9 @@ def time_loop(
         return q, qd, record, aux, status
 
     # the step's outputs are carried (each step overwrites the last one's), the status as the
-    # running worst (`Status`: larger is worse)
+    # running worst (`Status`: larger is worse).  Their shapes cost one abstract trace of the
+    # step (about +15 % trace time); stacking them and keeping the last row instead is not
+    # removed by XLA (398 MB against 4.9 MB for a 4096 x 2000-step batch, bench/NOTES.md round 12)
     out_shape = jax.eval_shape(body, init, jnp.asarray(0))[1]
     out0 = entangle(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), out_shape), q0, qd0)
 
