@@ -92,8 +92,8 @@ class _Jit:
     must not start at import).  Other attributes (``lower``, ``trace``, ``_cache_size``, ...) are
     those of the top-level one."""
 
-    def __init__(self, fun: Callable, kwargs: dict):
-        self._fun, self._kwargs, self._jitted = fun, kwargs, {}
+    def __init__(self, fun: Callable, kwargs: dict, keep: bool = True):
+        self._fun, self._kwargs, self._jitted, self._keep = fun, kwargs, {}, keep
         functools.update_wrapper(self, fun)
 
     def _get(self, top: bool = True):
@@ -105,18 +105,29 @@ class _Jit:
         return self._jitted[top]
 
     def __call__(self, *args, **kwargs):
-        return self._get(_top_level())(*args, **kwargs)
+        top = _top_level()
+        if top and self._keep:  # a program stored by an earlier process (`_export_cache`)
+            from . import _export_cache
+
+            base = _export_cache.folder()
+            if base is not None:
+                options = self._kwargs.get("compiler_options", compiler_options() or None)
+                out = _export_cache.call(self._fun, self._kwargs, options, base, args, kwargs)
+                if out is not NotImplemented:
+                    return out
+        return self._get(top)(*args, **kwargs)
 
     def __getattr__(self, name):
-        if name.startswith("__") or name in ("_fun", "_kwargs", "_jitted"):
+        if name.startswith("__") or name in ("_fun", "_kwargs", "_jitted", "_keep"):
             raise AttributeError(name)
         return getattr(self._get(), name)
 
 
-def jit(fun: Optional[Callable] = None, **kwargs) -> Callable:
+def jit(fun: Optional[Callable] = None, *, keep: bool = True, **kwargs) -> Callable:
     """`jax.jit` with jaxctc's `compiler_options` (private: jaxctc's own programs; the public
     `jaxctc.jit` adds the `SolverError` re-raise).  ``@jit`` or ``@jit(static_argnames=...)``;
-    an explicit ``compiler_options`` is used as given."""
+    an explicit ``compiler_options`` is used as given.  keep: a top-level call goes through the
+    stored programs of `_export_cache` when JAX's persistent compilation cache is on."""
     if fun is None:
-        return functools.partial(jit, **kwargs)
-    return _Jit(fun, kwargs)
+        return functools.partial(jit, keep=keep, **kwargs)
+    return _Jit(fun, kwargs, keep)

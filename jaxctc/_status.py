@@ -186,7 +186,7 @@ def jit(fun: Callable | None = None, **jit_kwargs) -> Callable:
     """
     if fun is None:
         return functools.partial(jit, **jit_kwargs)
-    compiled = _config.jit(fun, **jit_kwargs)
+    compiled = _config.jit(fun, keep=False, **jit_kwargs)  # a user's program: traced in every process
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):

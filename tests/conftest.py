@@ -17,6 +17,9 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE
 os.environ.setdefault("JAXCTC_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE"])
 # every compile is cached, not only those above JAX's 1 s default (as the command line does)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# jaxctc's stored programs (`jaxctc._export_cache`, on wherever the cache above is) stay off: the
+# tests trace what they test (several count traces); tests/test_export_cache.py turns them on
+os.environ.setdefault("JAXCTC_PROGRAM_CACHE", "0")
 # Every program of the session (the tests' own jax.jit, eager operations, the command-line
 # subprocesses and the notebook kernels) compiles with the XLA options of jaxctc's own entry
 # points (jaxctc.COMPILER_OPTIONS: XLA's classic CPU loop emitters), not only those jaxctc
