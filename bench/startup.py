@@ -7,7 +7,9 @@
 - **second process**: the first eager `closed_loop` of a script (crane, `LagrangeCTC`, 101
   samples: the eager checks, the controller's `init`, the loop's program) in a process with an
   empty persistent compilation cache, then in a second process that finds the first one's cache
-  (target: well under a second, read as < 0.5 s).  The import of jax and jaxctc is timed apart.
+  (target: well under a second, read as < 0.5 s), where jaxctc's stored programs
+  (`jaxctc._export_cache`) spare it the trace and lowering; the full run repeats the pair with
+  them off (``JAXCTC_PROGRAM_CACHE=0``).  The import of jax and jaxctc is timed apart.
 
 The tuning gradient's build time (target <= 5 s) is W3's compile column in the same run.
 
@@ -66,6 +68,12 @@ def run(smoke: bool, reps: int, failures: list) -> dict:
     with tempfile.TemporaryDirectory(prefix="jaxctc-bench-cache-") as cache:
         runs = [json.loads(_python(["-c", _FIRST_RUN, cache]).strip().splitlines()[-1]) for _ in range(2)]
     res["second_process"] = dict(cold=runs[0], warm=runs[1], target_s=1.0)
+    if not smoke:  # the same pair without jaxctc's stored programs: XLA's executables only
+        with tempfile.TemporaryDirectory(prefix="jaxctc-bench-cache-") as cache:
+            plain = [json.loads(_python(["-c", _FIRST_RUN, cache], {"JAXCTC_PROGRAM_CACHE": "0"}).strip().splitlines()[-1])
+                     for _ in range(2)]
+        res["second_process_without_stored_programs"] = dict(cold=plain[0], warm=plain[1])
+        runs = runs + plain
     for r in runs:
         if r["status_max"] != 0:
             failures.append(f"W7: the closed loop's status is {r['status_max']}")
@@ -93,10 +101,14 @@ def markdown(w7: dict, w3: dict | None = None) -> list:
         g = w3["gradient"]["compile_s"]
         L.append(f"| the tuning gradient (W3's `tune` default, compile column) | {g:.1f} | <= 5 | {'yes' if g <= 5 else 'no'} |")
     for k, lab in (("cold", "first eager `closed_loop`, empty persistent cache"),
-                   ("warm", "the same in a second process (the first one's cache)")):
+                   ("warm", "the same in a second process (the first one's cache and stored programs)")):
         v = sp[k]["first_closed_loop_s"]
         L.append(f"| {lab} | {v:.2f} | {'well under 1 (< 0.5)' if k == 'warm' else '-'} | "
                  f"{('yes' if v < 0.5 else 'no') if k == 'warm' else '-'} |")
+    pl = w7.get("second_process_without_stored_programs")
+    if pl:
+        L.append(f"| the pair with `JAXCTC_PROGRAM_CACHE=0` (XLA's executables only): first / second process | "
+                 f"{pl['cold']['first_closed_loop_s']:.2f} / {pl['warm']['first_closed_loop_s']:.2f} | - | - |")
     L += ["", f"Import of jax and jaxctc in those processes: {sp['cold']['import_s']:.2f} s / {sp['warm']['import_s']:.2f} s "
           "(not counted above).", ""]
     return L

@@ -191,6 +191,8 @@ class _Fingerprint:
             self.add(x.__self__)
         elif isinstance(x, types.FunctionType):
             self._function(x)
+        elif isinstance(x, np.ufunc):
+            self._tag("ufunc", x.__name__)
         elif isinstance(x, types.BuiltinFunctionType):
             if not _known_module(getattr(x, "__module__", None) or "builtins"):
                 raise Uncacheable(f"builtin {x!r}")
@@ -218,7 +220,9 @@ class _Fingerprint:
             raise Uncacheable(f"a {type(x).__module__}.{type(x).__qualname__}")
 
     def _type(self, t: type) -> None:
-        """A class: by name where its module is known, else by its own functions as well."""
+        """A class: by name where its module is known, else with every attribute of its own
+        classes in the MRO: methods by code (dunder methods such as __call__ too), other
+        attributes by value (but the data dunders: __dict__, __doc__, dataclass fields, ...)."""
         self._tag("type", t.__module__, t.__qualname__)
         if _known_module(t.__module__):
             return
@@ -228,11 +232,10 @@ class _Fingerprint:
             for name in sorted(vars(klass)):
                 v = vars(klass)[name]
                 v = v.__func__ if isinstance(v, (staticmethod, classmethod)) else v
-                if isinstance(v, property):
-                    v = (v.fget, v.fset)
-                if isinstance(v, (types.FunctionType, tuple, int, float, str, bool)) or v is None:
-                    self._tag("attr", klass.__qualname__, name)
-                    self.add(v)
+                if name.startswith("__") and not isinstance(v, (types.FunctionType, property)) or name == "_abc_impl":
+                    continue
+                self._tag("attr", klass.__qualname__, name)
+                self.add((v.fget, v.fset, v.fdel) if isinstance(v, property) else v)
 
     def _function(self, fn: types.FunctionType) -> None:
         module = fn.__module__ or ""

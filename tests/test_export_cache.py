@@ -1,6 +1,7 @@
 """jaxctc's stored programs (`jaxctc._export_cache`): what the key follows, and a second process
 that calls the stored program instead of tracing it, with bitwise the same results."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -25,6 +26,20 @@ class _Opaque:
 
 
 _OPAQUE = _Opaque()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Gain:
+    k: float
+
+    def __call__(self, q):
+        return self.k * q
+
+
+def _gain_class(call):
+    """A class named like `_Gain` whose __call__ has other code."""
+    return dataclasses.make_dataclass("_Gain", [("k", float)], namespace={"__call__": call,
+                                      "__module__": __name__, "__qualname__": "_Gain"}, frozen=True)
 
 
 def _digest(x) -> str:
@@ -56,6 +71,9 @@ def test_fingerprint_follows_code_closures_and_globals(monkeypatch):
     assert _digest(h) != before
     with pytest.raises(ec.Uncacheable):
         _digest(lambda q: _OPAQUE)
+    # a callable dataclass: by its fields and by the code of its methods
+    assert _digest(_Gain(1.0)) == _digest(_Gain(1.0)) != _digest(_Gain(2.0))
+    assert _digest(_Gain(1.0)) != _digest(_gain_class(lambda self, q: self.k * q + 1.0)(1.0))
     # shipped models: two separate builds (new closures) give the same key; another model another
     build = models._REGISTRY["crane"]
     one, two = build(), build()
@@ -99,6 +117,7 @@ _SCRIPT = textwrap.dedent(r"""
     import jax.numpy as jnp
     import jaxctc
     from jaxctc import _export_cache as ec
+    ec.MIN_BUILD_S = 0.0  # store every program, however fast it traces (the default skips small ones)
     sys.path.insert(0, sys.argv[3])
     import models_for_tests as mt
 
@@ -134,16 +153,22 @@ _SCRIPT = textwrap.dedent(r"""
     else:
         ref = dict(np.load(os.path.join(sys.argv[1], "earth.npz")))
         out["same_as_first_process"] = same(earth, ref)
-    # a traced call (under jax.jit) is not looked up
-    jax.jit(lambda q: jaxctc.closed_loop(mt.pendulum(), jaxctc.LagrangeCTC(mt.pendulum(), servo), q,
-                                         jnp.zeros(2), ts, throw=False).u)(q0)
-    out["after_jit"] = stats()
+    # a traced call (under a transformation of the caller's) is not looked up
+    jax.make_jaxpr(lambda q: jaxctc.closed_loop(mt.pendulum(), jaxctc.LagrangeCTC(mt.pendulum(), servo), q,
+                                                jnp.zeros(2), ts, throw=False).u)(q0)
+    out["after_trace"] = stats()
     # the model's global G changed: another key, another program, the right answer
     mt.G = 1.62
     moon = run()
     out["moon"] = stats()
     out["moon_same_as_plain"] = same(moon, plain())
     out["u0"] = [float(earth["u"][0, 0]), float(moon["u"][0, 0])]
+    # a program that builds faster than MIN_BUILD_S is marked "plain": traced as usual, also later
+    ec.MIN_BUILD_S = 1e9
+    mt.G = 3.71
+    mars = run()
+    out["mars"] = stats()
+    out["mars_same_as_plain"] = same(mars, plain())
     print(json.dumps(out))
 """)
 
@@ -161,13 +186,15 @@ def test_second_process_calls_the_stored_program(tmp_path):
     """First process: the closed loop's program is stored (and its results are bitwise those of
     the plain call); a traced call is not looked up; a changed global of the model function gives
     another program.  Second process: both programs are loaded, none is stored or traced, and the
-    results are bitwise those of the first process and of the plain call."""
+    results are bitwise those of the first process and of the plain call.  A program marked as
+    too quick to store is traced in both processes (and not stored by the second)."""
     first = _process(tmp_path, "first")
     assert first["earth"] == {"loaded": 0, "stored": 1, "plain": 0}, first
     assert first["earth_same_as_plain"]
-    assert first["after_jit"] == first["earth"]
+    assert first["after_trace"] == first["earth"]
     assert first["moon"] == {"loaded": 0, "stored": 2, "plain": 0}, first
     assert first["moon_same_as_plain"]
+    assert first["mars"] == {"loaded": 0, "stored": 2, "plain": 1}, first
     # u0 = the input that holds the pendulum at rest, proportional to g: a different program ran
     assert first["u0"][1] == pytest.approx(first["u0"][0] * 1.62 / 9.81, rel=1e-9)
     second = _process(tmp_path, "second")
@@ -175,3 +202,5 @@ def test_second_process_calls_the_stored_program(tmp_path):
     assert second["same_as_first_process"] and second["earth_same_as_plain"]
     assert second["moon"] == {"loaded": 2, "stored": 0, "plain": 0}, second
     assert second["moon_same_as_plain"]
+    assert second["mars"] == {"loaded": 2, "stored": 0, "plain": 1}, second  # the mark, not stored anew
+    assert second["mars_same_as_plain"]
