@@ -12,7 +12,7 @@ and lowering it again; XLA's executable then comes from JAX's cache as before.
 A stored program is reused only under the same key, a SHA-256 of everything its trace can
 depend on that this module can see:
 
-- the versions of Python, jax, jaxlib and NumPy, the source files of jaxctc, the JAX settings
+- the versions of Python, jax, jaxlib, NumPy and optax, the source files of jaxctc, the JAX settings
   that change a trace (`_CONFIG`), the default backend;
 - the entry point, the static arguments, the shapes and dtypes of the array arguments, and the
   structure of the pytree arguments with their static data: a model's functions and a
@@ -56,6 +56,10 @@ import numpy as np
 ENV_VAR = "JAXCTC_PROGRAM_CACHE"
 SUBFOLDER = "jaxctc-programs"
 
+#: False: off in this process whatever the environment says (the test session's own processes,
+#: whose tests count traces; the processes they start keep the default)
+ENABLED = True
+
 #: JAX settings that change what a trace produces
 _CONFIG = ("jax_enable_x64", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion",
            "jax_default_matmul_precision", "jax_debug_nans", "jax_debug_infs", "jax_enable_checks",
@@ -86,7 +90,7 @@ def folder() -> str | None:
     """The folder of stored programs, or None when the cache is off (JAX's persistent
     compilation cache is not on, ``JAXCTC_PROGRAM_CACHE=0``, or jit is disabled)."""
     base = jax.config.jax_compilation_cache_dir
-    if not base or jax.config.jax_disable_jit:
+    if not ENABLED or not base or jax.config.jax_disable_jit:
         return None
     if os.environ.get(ENV_VAR, "").strip().lower() in ("0", "false", "no", "off"):
         return None
@@ -111,8 +115,9 @@ def _package_digest() -> str:
 
 def _environment() -> tuple:
     import jaxlib
+    import optax
 
-    return (sys.version, jax.__version__, jaxlib.__version__, np.__version__, _package_digest(),
+    return (sys.version, jax.__version__, jaxlib.__version__, np.__version__, optax.__version__, _package_digest(),
             jax.default_backend(), tuple((k, str(getattr(jax.config, k, None))) for k in _CONFIG))
 
 

@@ -17,9 +17,6 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE
 os.environ.setdefault("JAXCTC_CACHE_DIR", os.environ["JAXCTC_TEST_CACHE"])
 # every compile is cached, not only those above JAX's 1 s default (as the command line does)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-# jaxctc's stored programs (`jaxctc._export_cache`, on wherever the cache above is) stay off: the
-# tests trace what they test (several count traces); tests/test_export_cache.py turns them on
-os.environ.setdefault("JAXCTC_PROGRAM_CACHE", "0")
 # Every program of the session (the tests' own jax.jit, eager operations, the command-line
 # subprocesses and the notebook kernels) compiles with the XLA options of jaxctc's own entry
 # points (jaxctc.COMPILER_OPTIONS: XLA's classic CPU loop emitters), not only those jaxctc
@@ -40,6 +37,14 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+# jaxctc's stored programs (`jaxctc._export_cache`, on wherever the cache above is) are off in the
+# test processes themselves: their tests trace what they test (several probe or count traces).
+# The processes they start (command line, notebook kernels, benchmark) keep them on, and share
+# them through the session's cache; tests/test_export_cache.py tests them.
+from jaxctc import _export_cache  # noqa: E402
+
+_export_cache.ENABLED = False
 
 import jaxctc  # noqa: E402,F401
 

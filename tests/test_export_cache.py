@@ -90,8 +90,9 @@ def _tree_digest(tree) -> str:
 
 def test_program_cache_needs_the_persistent_cache(monkeypatch):
     """Off without JAX's persistent compilation cache, with JAXCTC_PROGRAM_CACHE=0, under
-    jax.disable_jit; on with a cache folder."""
+    jax.disable_jit, with ENABLED False (the test processes); on with a cache folder."""
     monkeypatch.setenv(ec.ENV_VAR, "1")
+    monkeypatch.setattr(ec, "ENABLED", True)
     prev = jax.config.jax_compilation_cache_dir
     try:
         jax.config.update("jax_compilation_cache_dir", None)
@@ -103,6 +104,8 @@ def test_program_cache_needs_the_persistent_cache(monkeypatch):
         monkeypatch.setenv(ec.ENV_VAR, "1")
         with jax.disable_jit():
             assert ec.folder() is None
+        monkeypatch.setattr(ec, "ENABLED", False)
+        assert ec.folder() is None
     finally:
         jax.config.update("jax_compilation_cache_dir", prev)
 
