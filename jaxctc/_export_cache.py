@@ -72,6 +72,9 @@ _KNOWN_MODULES = ("jax", "jaxlib", "numpy", "math", "functools", "operator", "it
 #: key -> (jitted call of the stored program, output tree), None (not cacheable) or _PLAIN
 _IN_PROCESS: dict = {}
 
+#: (function, tree structure, static arguments, avals, options) -> key (`_key`)
+_KEYS: dict = {}
+
 #: a program that traces and lowers in less than this (s) is not stored: calling a stored
 #: program costs a few tens of ms (and, once per process, JAX's LAPACK set-up, 0.16 s)
 MIN_BUILD_S = 0.2
@@ -335,13 +338,8 @@ def call(fun: Callable, jit_kwargs: dict, compiler_options: dict | None, base: s
     statics = {k: v for k, v in bound.arguments.items() if k in static}
     leaves, treedef = jax.tree_util.tree_flatten(dynamic)
     try:
-        specs = [_leaf_spec(x) for x in leaves]
-        fp = _Fingerprint()
-        fp._tag("jaxctc program v1", _environment(), specs, sorted((compiler_options or {}).items()))
-        fp.add(fun)
-        fp.add(statics)
-        _tree_static(fp, treedef)
-        key = fp.digest()
+        specs = tuple(_leaf_spec(x) for x in leaves)
+        key = _key(fun, treedef, statics, specs, compiler_options)
     except (Uncacheable, RecursionError):
         return NotImplemented
     entry = _IN_PROCESS.get(key, False)
@@ -356,6 +354,31 @@ def call(fun: Callable, jit_kwargs: dict, compiler_options: dict | None, base: s
         return NotImplemented
     run, out_tree = entry
     return jax.tree_util.tree_unflatten(out_tree, run(*leaves))
+
+
+def _key(fun, treedef, statics, specs, compiler_options) -> str:
+    """The key of a call (module docstring), kept per structure in this process (`_KEYS`): what
+    `jax.jit` itself caches on (the function, the tree structure with its static data, the
+    static arguments, the avals), so a repeated call costs a dictionary look-up; a global a
+    function reads and that changes later is seen by the next process, as jax.jit sees it."""
+    try:
+        memo = (fun, treedef, tuple(sorted(statics.items())), specs, tuple(sorted((compiler_options or {}).items())))
+        hash(memo)
+    except TypeError:
+        memo = None
+    if memo is not None and memo in _KEYS:
+        return _KEYS[memo]
+    fp = _Fingerprint()
+    fp._tag("jaxctc program v1", _environment(), specs, sorted((compiler_options or {}).items()))
+    fp.add(fun)
+    fp.add(statics)
+    _tree_static(fp, treedef)
+    key = fp.digest()
+    if memo is not None:
+        if len(_KEYS) >= 512:  # the oldest first: a sweep that builds a model per call stays bounded
+            del _KEYS[next(iter(_KEYS))]
+        _KEYS[memo] = key
+    return key
 
 
 def _path(base: str, key: str) -> str:
