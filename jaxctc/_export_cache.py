@@ -13,7 +13,7 @@ A stored program is reused only under the same key, a SHA-256 of everything its 
 depend on that this module can see:
 
 - the versions of Python, jax, jaxlib, NumPy and optax, the source files of jaxctc, the JAX settings
-  that change a trace (`_CONFIG`), the default backend;
+  (all but where caches and logs go, `_CONFIG_IGNORED`), the default backend;
 - the entry point, the static arguments, the shapes and dtypes of the array arguments, and the
   structure of the pytree arguments with their static data: a model's functions and a
   controller's options.
@@ -60,10 +60,8 @@ SUBFOLDER = "jaxctc-programs"
 #: whose tests count traces; the processes they start keep the default)
 ENABLED = True
 
-#: JAX settings that change what a trace produces
-_CONFIG = ("jax_enable_x64", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion",
-           "jax_default_matmul_precision", "jax_debug_nans", "jax_debug_infs", "jax_enable_checks",
-           "jax_default_prng_impl", "jax_threefry_partitionable")
+#: JAX settings left out of the key (where caches and logs go): every other one is in it
+_CONFIG_IGNORED = ("compilation_cache", "persistent_cache", "log", "dump", "traceback", "pprint", "explain")
 
 #: modules whose objects are keyed by their module name (their versions are in the key)
 _KNOWN_MODULES = ("jax", "jaxlib", "numpy", "math", "functools", "operator", "itertools", "builtins",
@@ -121,7 +119,8 @@ def _environment() -> tuple:
     import optax
 
     return (sys.version, jax.__version__, jaxlib.__version__, np.__version__, optax.__version__, _package_digest(),
-            jax.default_backend(), tuple((k, str(getattr(jax.config, k, None))) for k in _CONFIG))
+            jax.default_backend(), tuple(sorted((k, repr(v)) for k, v in jax.config.values.items()
+                                                if not any(part in k for part in _CONFIG_IGNORED))))
 
 
 def _known_module(name: str) -> bool:
@@ -418,12 +417,13 @@ def _store(base, key, fun, bound, treedef, statics, leaves, compiler_options):
     stored = dict(plain=True) if plain else dict(exported=dataclasses.replace(exported, _get_vjp=None),
                                                  out_tree=box["out_tree"])
     try:
+        data = pickle.dumps(stored, protocol=pickle.HIGHEST_PROTOCOL)  # before any file exists
         path = _path(base, key)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         tmp = f"{path}.{os.getpid()}.tmp"
         with open(tmp, "wb") as f:
-            pickle.dump(stored, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
-    except Exception:  # noqa: BLE001 - a read-only or full cache folder: this process only
+            f.write(data)
+        os.replace(tmp, path)  # whole or not at all, also with processes storing side by side
+    except Exception:  # noqa: BLE001 - not picklable, a read-only or full folder: this process only
         pass
     return _PLAIN if plain else (jax.jit(exported.call, compiler_options=compiler_options), box["out_tree"])
