@@ -339,10 +339,11 @@ def call(fun: Callable, jit_kwargs: dict, compiler_options: dict | None, base: s
     try:
         specs = tuple(_leaf_spec(x) for x in leaves)
         key = _key(fun, treedef, statics, specs, compiler_options)
-    except (Uncacheable, RecursionError):
+    except Exception:  # noqa: BLE001 - Uncacheable, or anything else: the cache never breaks a call
         return NotImplemented
     entry = _IN_PROCESS.get(key, False)
-    if entry is False:
+    first = entry is False
+    if first:
         entry = _load(base, key, compiler_options)
         what = "loaded"
         if entry is None:
@@ -352,7 +353,16 @@ def call(fun: Callable, jit_kwargs: dict, compiler_options: dict | None, base: s
     if not isinstance(entry, tuple):
         return NotImplemented
     run, out_tree = entry
-    return jax.tree_util.tree_unflatten(out_tree, run(*leaves))
+    try:
+        out = run(*leaves)
+    except Exception:  # noqa: BLE001
+        if not first:
+            raise
+        # the first call of a stored program failed: the plain call decides (it raises the same
+        # error if the error is the computation's own) and this process does not use it again
+        _IN_PROCESS[key] = None
+        return NotImplemented
+    return jax.tree_util.tree_unflatten(out_tree, out)
 
 
 def _key(fun, treedef, statics, specs, compiler_options) -> str:
