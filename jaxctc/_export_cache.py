@@ -247,10 +247,8 @@ class _Fingerprint:
     def _function(self, fn: types.FunctionType) -> None:
         module = fn.__module__ or ""
         self._tag("function", module, fn.__qualname__)
-        if module.split(".")[0] == "jaxctc":
-            pass  # the code and the module globals are in the package digest
-        elif _known_module(module):
-            return
+        if _known_module(module):
+            pass  # the code and the module globals: the package digest or the library's version
         else:
             self._code(fn.__code__)
             for name in sorted(_global_names(fn.__code__)):

@@ -10,6 +10,7 @@ import textwrap
 
 import jax
 import numpy as np
+import optax
 import pytest
 
 from jaxctc import _export_cache as ec
@@ -74,6 +75,8 @@ def test_fingerprint_follows_code_closures_and_globals(monkeypatch):
     # a callable dataclass: by its fields and by the code of its methods
     assert _digest(_Gain(1.0)) == _digest(_Gain(1.0)) != _digest(_Gain(2.0))
     assert _digest(_Gain(1.0)) != _digest(_gain_class(lambda self, q: self.k * q + 1.0)(1.0))
+    # a library's closures by their values too: optax's optimisers with other learning rates
+    assert _digest(optax.adam(1e-3)) == _digest(optax.adam(1e-3)) != _digest(optax.adam(1e-2))
     # shipped models: two separate builds (new closures) give the same key; another model another
     build = models._REGISTRY["crane"]
     one, two = build(), build()
