@@ -212,17 +212,16 @@ class _Fingerprint:
             self.add(x.fun)
             for name in ("jvp", "fwd", "bwd", "nondiff_argnums", "symbolic_zeros"):
                 self.add(getattr(x, name, None))
-        elif dataclasses.is_dataclass(x):
-            self._type(type(x))
-            for f in dataclasses.fields(x):
-                self._tag("field", f.name)
-                self.add(getattr(x, f.name))
-        elif type(x).__module__.split(".")[0] == "jaxctc":
+        elif dataclasses.is_dataclass(x) or type(x).__module__.split(".")[0] == "jaxctc":
+            # every attribute (a dataclass may set more than its fields), or the fields of a
+            # slotted one; not _config._Jit's compiled functions (its function and options are in)
             self._type(type(x))
             state = getattr(x, "__dict__", None)
-            if state is None:
+            if state is None and not dataclasses.is_dataclass(x):
                 raise Uncacheable(f"{type(x).__name__} without a __dict__")
-            self.add({k: v for k, v in state.items() if k != "_jitted"})  # _config._Jit's compiled cache
+            if state is None:
+                state = {f.name: getattr(x, f.name) for f in dataclasses.fields(x)}
+            self.add({k: v for k, v in state.items() if k != "_jitted"})
         else:
             raise Uncacheable(f"a {type(x).__module__}.{type(x).__qualname__}")
 
