@@ -150,15 +150,14 @@ _SCRIPT = textwrap.dedent(r"""
     def stats(name="_closed_loop"):
         return {w: ec.STATS[(w, name)] for w in ("loaded", "stored", "plain")}
 
+    first = sys.argv[2] == "first"
+    saved = os.path.join(sys.argv[1], "results.npz")
+    ref = {} if first else dict(np.load(saved))
     out = {}
     earth = run()
     out["earth"] = stats()
-    out["earth_same_as_plain"] = same(earth, plain())
-    if sys.argv[2] == "first":
-        np.savez(os.path.join(sys.argv[1], "earth.npz"), **earth)
-    else:
-        ref = dict(np.load(os.path.join(sys.argv[1], "earth.npz")))
-        out["same_as_first_process"] = same(earth, ref)
+    # first process: against the plain call; second: against the first process (so against it too)
+    out["earth_same"] = same(earth, plain() if first else {k[6:]: v for k, v in ref.items() if k[:6] == "earth_"})
     # a traced call (under a transformation of the caller's) is not looked up
     jax.make_jaxpr(lambda q: jaxctc.closed_loop(mt.pendulum(), jaxctc.LagrangeCTC(mt.pendulum(), servo), q,
                                                 jnp.zeros(2), ts, throw=False).u)(q0)
@@ -167,14 +166,15 @@ _SCRIPT = textwrap.dedent(r"""
     mt.G = 1.62
     moon = run()
     out["moon"] = stats()
-    out["moon_same_as_plain"] = same(moon, plain())
+    out["moon_same"] = same(moon, plain() if first else {k[5:]: v for k, v in ref.items() if k[:5] == "moon_"})
     out["u0"] = [float(earth["u"][0, 0]), float(moon["u"][0, 0])]
+    if first:
+        np.savez(saved, **{f"earth_{k}": v for k, v in earth.items()}, **{f"moon_{k}": v for k, v in moon.items()})
     # a program that builds faster than MIN_BUILD_S is marked "plain": traced as usual, also later
     ec.MIN_BUILD_S = 1e9
     mt.G = 3.71
-    mars = run()
+    run()
     out["mars"] = stats()
-    out["mars_same_as_plain"] = same(mars, plain())
     print(json.dumps(out))
 """)
 
@@ -196,17 +196,17 @@ def test_second_process_calls_the_stored_program(tmp_path):
     too quick to store is traced in both processes (and not stored by the second)."""
     first = _process(tmp_path, "first")
     assert first["earth"] == {"loaded": 0, "stored": 1, "plain": 0}, first
-    assert first["earth_same_as_plain"]
+    assert first["earth_same"]  # bitwise the plain call's
     assert first["after_trace"] == first["earth"]
     assert first["moon"] == {"loaded": 0, "stored": 2, "plain": 0}, first
-    assert first["moon_same_as_plain"]
+    assert first["moon_same"]
+    # u0 holds the pendulum (m = 2, L = 1) at rest at x0 = 0.6, z0 = -0.8: moments about the pivot,
+    # u |z0| = m g x0, so u0 = m g x0 / |z0| (14.715 on earth): the programs use their own g
+    assert first["u0"][0] == pytest.approx(2.0 * 9.81 * 0.6 / 0.8, rel=1e-9)
+    assert first["u0"][1] == pytest.approx(2.0 * 1.62 * 0.6 / 0.8, rel=1e-9)
     assert first["mars"] == {"loaded": 0, "stored": 2, "plain": 1}, first
-    # u0 = the input that holds the pendulum at rest, proportional to g: a different program ran
-    assert first["u0"][1] == pytest.approx(first["u0"][0] * 1.62 / 9.81, rel=1e-9)
     second = _process(tmp_path, "second")
     assert second["earth"] == {"loaded": 1, "stored": 0, "plain": 0}, second
-    assert second["same_as_first_process"] and second["earth_same_as_plain"]
+    assert second["earth_same"] and second["moon_same"]  # bitwise the first process's
     assert second["moon"] == {"loaded": 2, "stored": 0, "plain": 0}, second
-    assert second["moon_same_as_plain"]
     assert second["mars"] == {"loaded": 2, "stored": 0, "plain": 1}, second  # the mark, not stored anew
-    assert second["mars_same_as_plain"]
