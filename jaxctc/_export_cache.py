@@ -204,14 +204,14 @@ class _Fingerprint:
             if not _known_module(getattr(x, "__module__", None) or "builtins"):
                 raise Uncacheable(f"builtin {x!r}")
             self._tag("builtin", x.__module__, x.__qualname__)
-        elif hasattr(x, "__wrapped__") and type(x).__module__.split(".")[0] in ("jax", "jaxlib"):
-            self._tag("wrapped", type(x).__name__)  # a jax.jit-ed function
-            self.add(x.__wrapped__)
         elif isinstance(x, (jax.custom_jvp, jax.custom_vjp)):
             self._tag(type(x).__name__)
             self.add(x.fun)
             for name in ("jvp", "fwd", "bwd", "nondiff_argnums", "symbolic_zeros"):
                 self.add(getattr(x, name, None))
+        elif hasattr(x, "__wrapped__") and type(x).__module__.split(".")[0] in ("jax", "jaxlib"):
+            self._tag("wrapped", type(x).__name__)  # a jax.jit-ed function (custom_jvp/vjp: above)
+            self.add(x.__wrapped__)
         elif dataclasses.is_dataclass(x) or type(x).__module__.split(".")[0] == "jaxctc":
             # every attribute (a dataclass may set more than its fields), or the fields of a
             # slotted one; not _config._Jit's compiled functions (its function and options are in)

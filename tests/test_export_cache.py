@@ -9,6 +9,7 @@ import sys
 import textwrap
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
@@ -43,6 +44,13 @@ def _gain_class(call):
                                       "__module__": __name__, "__qualname__": "_Gain"}, frozen=True)
 
 
+def _with_rule(slope):
+    """sin with a custom JVP whose tangent is `slope` times the true one."""
+    f = jax.custom_jvp(jnp.sin)
+    f.defjvp(lambda primals, tangents: (jnp.sin(primals[0]), slope * jnp.cos(primals[0]) * tangents[0]))
+    return f
+
+
 def _digest(x) -> str:
     fp = ec._Fingerprint()
     fp.add(x)
@@ -75,6 +83,8 @@ def test_fingerprint_follows_code_closures_and_globals(monkeypatch):
     # a callable dataclass: by its fields and by the code of its methods
     assert _digest(_Gain(1.0)) == _digest(_Gain(1.0)) != _digest(_Gain(2.0))
     assert _digest(_Gain(1.0)) != _digest(_gain_class(lambda self, q: self.k * q + 1.0)(1.0))
+    # a custom derivative by its rule too, not only by its function
+    assert _digest(_with_rule(1.0)) == _digest(_with_rule(1.0)) != _digest(_with_rule(2.0))
     # a library's closures by their values too: optax's optimisers with other learning rates
     assert _digest(optax.adam(1e-3)) == _digest(optax.adam(1e-3)) != _digest(optax.adam(1e-2))
     # shipped models: two separate builds (new closures) give the same key; another model another
