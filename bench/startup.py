@@ -56,6 +56,12 @@ def _python(args: list, env_extra: dict | None = None) -> str:
     return out.stdout
 
 
+def _pair(env_extra: dict | None = None) -> list:
+    """The first `closed_loop` script run twice on one fresh persistent cache: [cold, warm]."""
+    with tempfile.TemporaryDirectory(prefix="jaxctc-bench-cache-") as cache:
+        return [json.loads(_python(["-c", _FIRST_RUN, cache], env_extra).strip().splitlines()[-1]) for _ in range(2)]
+
+
 def run(smoke: bool, reps: int, failures: list) -> dict:
     res: dict = {}
     # smoke (a check that the code runs): the two processes only; the build figures are the full run's
@@ -65,13 +71,10 @@ def run(smoke: bool, reps: int, failures: list) -> dict:
             line = _python(["-m", "bench.host_speed"] + extra).strip().splitlines()[-1]
             builds.append(float(line.split("host speed: ")[1].split(" s")[0]))
         res[key] = dict(runs=builds, best=min(builds), target=2.0)
-    with tempfile.TemporaryDirectory(prefix="jaxctc-bench-cache-") as cache:
-        runs = [json.loads(_python(["-c", _FIRST_RUN, cache]).strip().splitlines()[-1]) for _ in range(2)]
+    runs = _pair()
     res["second_process"] = dict(cold=runs[0], warm=runs[1], target_s=1.0)
     if not smoke:  # the same pair without jaxctc's stored programs: XLA's executables only
-        with tempfile.TemporaryDirectory(prefix="jaxctc-bench-cache-") as cache:
-            plain = [json.loads(_python(["-c", _FIRST_RUN, cache], {"JAXCTC_PROGRAM_CACHE": "0"}).strip().splitlines()[-1])
-                     for _ in range(2)]
+        plain = _pair({"JAXCTC_PROGRAM_CACHE": "0"})
         res["second_process_without_stored_programs"] = dict(cold=plain[0], warm=plain[1])
         runs = runs + plain
     for r in runs:

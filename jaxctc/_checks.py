@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _config
-from ._model import _DIMS, Model
+from ._model import Model, mass_shape
 
 __all__ = ["state", "time_grid", "is_concrete", "consistent", "consistency_status", "warn_float32", "positive_int",
            "positive_tol", "gain", "controller_gains", "cable_tensions", "CONSISTENCY_TOL"]
@@ -93,16 +93,7 @@ def _n_of(model: Model, q0) -> int:
     when it cannot be found."""
     if not callable(model.mass):
         return int(model.mass.shape[0])
-    # kept with the model's sizes (`Model.dims`' cache, per model and shape of q0): an eager
-    # call then does not trace the mass function again (20 ms of its 25 ms of checks)
-    cache = _DIMS.setdefault(model, {})
-    key = ("mass shape", jnp.shape(q0), str(jnp.result_type(q0)))
-    if key not in cache:
-        try:
-            cache[key] = tuple(jax.eval_shape(model.M, q0).shape)
-        except Exception:  # the callable does not accept this q0 at all
-            cache[key] = ()
-    shape = cache[key]
+    shape = mass_shape(model, q0)
     if len(shape) == 2 and shape[0] == shape[1]:
         return int(shape[0])
     return int(jnp.shape(q0)[0]) if jnp.ndim(q0) == 1 else -1

@@ -96,11 +96,15 @@ class _Jit:
         self._fun, self._kwargs, self._jitted, self._keep = fun, kwargs, {}, keep
         functools.update_wrapper(self, fun)
 
+    def _options(self):
+        """The compile options of a top-level call: the explicit ones, else `compiler_options()`."""
+        return self._kwargs.get("compiler_options", compiler_options() or None)
+
     def _get(self, top: bool = True):
         if top not in self._jitted:
             kwargs = dict(self._kwargs)
             if top:
-                kwargs.setdefault("compiler_options", compiler_options() or None)
+                kwargs["compiler_options"] = self._options()
             self._jitted[top] = jax.jit(self._fun, **kwargs)
         return self._jitted[top]
 
@@ -111,8 +115,7 @@ class _Jit:
 
             base = _export_cache.folder()
             if base is not None:
-                options = self._kwargs.get("compiler_options", compiler_options() or None)
-                out = _export_cache.call(self._fun, self._kwargs, options, base, args, kwargs)
+                out = _export_cache.call(self._fun, self._kwargs, self._options(), base, args, kwargs)
                 if out is not NotImplemented:
                     return out
         return self._get(top)(*args, **kwargs)

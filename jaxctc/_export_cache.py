@@ -312,13 +312,18 @@ def _leaf_spec(x) -> tuple:
     raise Uncacheable(f"an argument of type {type(x).__name__}")
 
 
+@functools.lru_cache(maxsize=256)
+def _signature(fun: Callable) -> inspect.Signature:
+    return inspect.signature(fun)
+
+
 def call(fun: Callable, jit_kwargs: dict, compiler_options: dict | None, base: str,
          args: tuple, kwargs: dict):
     """Call `fun` (a jaxctc entry point compiled as ``jax.jit(fun, **jit_kwargs)``) through the
     stored program, storing it first if there is none.  Returns `NotImplemented` when the call
     cannot use the cache (the caller then calls its plain jitted function)."""
     try:
-        sig = inspect.signature(fun)
+        sig = _signature(fun)
         bound = sig.bind(*args, **kwargs)
     except (TypeError, ValueError):
         return NotImplemented
@@ -344,7 +349,7 @@ def call(fun: Callable, jit_kwargs: dict, compiler_options: dict | None, base: s
         entry = _load(base, key, compiler_options)
         what = "loaded"
         if entry is None:
-            entry, what = _store(base, key, fun, bound, treedef, statics, leaves, compiler_options), "stored"
+            entry, what = _store(base, key, fun, bound, treedef, statics, leaves, specs, compiler_options), "stored"
         _IN_PROCESS[key] = entry
         STATS[(what if isinstance(entry, tuple) else "plain", fun.__qualname__)] += 1
     if not isinstance(entry, tuple):
@@ -367,15 +372,16 @@ def _key(fun, treedef, statics, specs, compiler_options) -> str:
     `jax.jit` itself caches on (the function, the tree structure with its static data, the
     static arguments, the avals), so a repeated call costs a dictionary look-up; a global a
     function reads and that changes later is seen by the next process, as jax.jit sees it."""
+    options = tuple(sorted((compiler_options or {}).items()))
     try:
-        memo = (fun, treedef, tuple(sorted(statics.items())), specs, tuple(sorted((compiler_options or {}).items())))
+        memo = (fun, treedef, tuple(sorted(statics.items())), specs, options)
         hash(memo)
     except TypeError:
         memo = None
     if memo is not None and memo in _KEYS:
         return _KEYS[memo]
     fp = _Fingerprint()
-    fp._tag("jaxctc program v1", _environment(), specs, sorted((compiler_options or {}).items()))
+    fp._tag("jaxctc program v1", _environment(), specs, options)
     fp.add(fun)
     fp.add(statics)
     _tree_static(fp, treedef)
@@ -403,7 +409,7 @@ def _load(base: str, key: str, compiler_options):
     return jax.jit(exported.call, compiler_options=compiler_options), out_tree
 
 
-def _store(base, key, fun, bound, treedef, statics, leaves, compiler_options):
+def _store(base, key, fun, bound, treedef, statics, leaves, specs, compiler_options):
     box = {}
 
     def flat(*xs):
@@ -414,10 +420,10 @@ def _store(base, key, fun, bound, treedef, statics, leaves, compiler_options):
         out_leaves, box["out_tree"] = jax.tree_util.tree_flatten(out)
         return out_leaves
 
-    specs = [jax.ShapeDtypeStruct(np.shape(x), jax.dtypes.result_type(x), weak_type=_leaf_spec(x)[2]) for x in leaves]
+    avals = [jax.ShapeDtypeStruct(np.shape(x), jax.dtypes.result_type(x), weak_type=spec[2]) for x, spec in zip(leaves, specs)]
     t0 = time.perf_counter()
     try:
-        exported = jax.export.export(jax.jit(flat))(*specs)
+        exported = jax.export.export(jax.jit(flat))(*avals)
     except Exception:  # noqa: BLE001 - not exportable (a host callback, ...): the plain jit decides
         return None
     plain = time.perf_counter() - t0 < MIN_BUILD_S

@@ -247,6 +247,20 @@ def _check_spd(M: np.ndarray, what: str) -> None:
 _DIMS: "weakref.WeakKeyDictionary[Model, dict]" = weakref.WeakKeyDictionary()
 
 
+def mass_shape(model: "Model", q) -> tuple:
+    """The shape of model.M(q) by shape evaluation, () where the mass function does not accept q;
+    kept with `Model.dims`' results (per model and shape of q), so an eager call's checks do not
+    trace the mass function again (20 of an eager closed_loop's 25 ms of checks)."""
+    cache = _DIMS.setdefault(model, {})
+    key = ("mass shape", jnp.shape(q), str(jnp.result_type(q)))
+    if key not in cache:
+        try:
+            cache[key] = tuple(jax.eval_shape(model.M, q).shape)
+        except Exception:  # the callable does not accept this q at all
+            cache[key] = ()
+    return cache[key]
+
+
 @_config.jit
 def mass_matrix(model: "Model", q: Array) -> Array:
     """model.M(q) as one compiled program, cached with the model's callables (a concrete check
