@@ -186,8 +186,8 @@ def _lu_factor(A):
         for i in range(j + 1, k):
             a = jnp.abs(rows[i][j])
             take = a > best
-            best = jnp.where(take, a, best)
-            p = jnp.where(take, i - j, p)
+            best = jax.lax.select(take, a, best)  # (scalars: lax.select, not jnp.where's jitted wrapper)
+            p = jax.lax.select(take, jnp.int32(i - j), p)
         if j + 1 < k:
             rows = _swap_rows(rows, j, p)
         inv = 1.0 / rows[j][j]
@@ -208,11 +208,11 @@ def _swap_rows(rows, j, p):
     piv = list(rows[j])
     for i in range(j + 1, k):
         sel = p == (i - j)
-        piv = [jnp.where(sel, rows[i][c], piv[c]) for c in range(w)]
+        piv = [jax.lax.select(sel, rows[i][c], piv[c]) for c in range(w)]
     out = list(rows)
     for i in range(j + 1, k):
         sel = p == (i - j)
-        out[i] = [jnp.where(sel, rows[j][c], rows[i][c]) for c in range(w)]
+        out[i] = [jax.lax.select(sel, rows[j][c], rows[i][c]) for c in range(w)]
     out[j] = piv
     return out
 

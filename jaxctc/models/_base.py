@@ -110,7 +110,7 @@ def smoothstep9(tau: Array) -> Array:
     C^4 (rest to rest, with zero jerk and snap at the ends): 4 derivatives, as needed by a
     relative-degree-4 (non-collocated crane) output.
     """
-    x = jnp.clip(tau, 0.0, 1.0)
+    x = jnp.minimum(1.0, jnp.maximum(0.0, tau))  # jnp.clip's arithmetic, without its jitted wrapper
     return x**5 * (126.0 + x * (-420.0 + x * (540.0 + x * (-315.0 + 70.0 * x))))
 
 
