@@ -68,31 +68,16 @@ def trolley_states(tc, B):
     return q0, np.zeros_like(q0)
 
 
-#: the largest batch one DerivativeArrayCTC program runs here: with the benchmark's XLA flags
-#: (``--xla_cpu_experimental_ynn_fusion_type=``, bench/_flags.py) jaxlib 0.10.2's CPU runtime
-#: hangs (no thread runs, the call never returns) on that program vmapped over 2048 or more
-#: starts; 1024 runs, and so does 4096 without the flag (bench/NOTES.md, round 13).  A larger
-#: B is timed as consecutive calls of this size (as `evaluate` runs a batch in chunks).
-DA_MAX_BATCH = 1024
-
-
-def _timed(f, q0, qd0, reps, warm=True, chunk=None):
-    """(best wall time, compile time, outputs) of f on the batch, as consecutive calls of `chunk`
-    starts each when given (one compiled program for all of them)."""
+def _timed(f, q0, qd0, reps, warm=True):
+    """(best wall time, compile time, outputs) of f on the batch (one call)."""
     q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
-    c = q0.shape[0] if chunk is None or chunk >= q0.shape[0] else chunk
-    parts = [(q0[i:i + c], qd0[i:i + c]) for i in range(0, q0.shape[0], c)]
     t0 = time.perf_counter()
-    comp = f.lower(*parts[0]).compile()
+    comp = f.lower(q0, qd0).compile()
     tc = time.perf_counter() - t0
     if warm:
-        jax.block_until_ready(comp(*parts[0]))
-
-    def run():
-        return [jax.block_until_ready(comp(*p)) for p in parts]
-
-    t, outs = _best(run, reps)
-    return t, tc, [np.concatenate([np.asarray(o[k]) for o in outs]) for k in range(len(outs[0]))]
+        jax.block_until_ready(comp(q0, qd0))
+    t, out = _best(lambda: jax.block_until_ready(comp(q0, qd0)), reps)
+    return t, tc, [np.asarray(o) for o in out]
 
 
 def _rel(a, b):
@@ -124,9 +109,8 @@ def closed_loop_rows(smoke, reps, failures, w1=None):
             f, ctl = fns[N]
             q0, qd0 = states(B)
             r = 1 if B >= 1024 else reps
-            t, tcomp, (qf, qdf, st) = _timed(f, q0, qd0, r, warm=B < 1024, chunk=DA_MAX_BATCH)
+            t, tcomp, (qf, qdf, st) = _timed(f, q0, qd0, r, warm=B < 1024)
             row = dict(B=B, N=N, s=t, steps_per_s=B * N / t, compile_s=tcomp, status_max=int(st.max()),
-                       calls=-(-B // DA_MAX_BATCH),
                        relative_degree=list(ctl.relative_degree), finite=bool(np.all(np.isfinite(qf)) and np.all(np.isfinite(qdf))))
             if name == "crane":
                 if not row["finite"]:
@@ -260,17 +244,13 @@ def markdown(w6: dict) -> list[str]:
          "DerivativeArrayCTC in closed loop (RK4 plant, dt = 1 ms, final state only, jit(vmap) over starts); on the "
          f"crane with bandwidth {BANDWIDTH_CRANE:g} (the gains of W1's LagrangeCTC, so both compute the same inputs) "
          "beside LagrangeCTC's W1 function at the same B and steps.  The trolley crane's load task has relative "
-         "degrees (4, 2): tangential, LagrangeCTC cannot run it.  A batch above "
-         f"{DA_MAX_BATCH} runs as consecutive calls of {DA_MAX_BATCH} starts (`DA_MAX_BATCH`: one program over 2048 "
-         "or more hangs in this jaxlib's CPU runtime with the benchmark's XLA flags).", "",
+         "degrees (4, 2): tangential, LagrangeCTC cannot run it.", "",
          "| model | B | steps | DerivativeArrayCTC steps/s | compile s | status max | LagrangeCTC steps/s | DA / Lagrange | "
          "agreement |", "|---|---|---|---|---|---|---|---|---|"]
     for name, rows in w6["closed_loop"].items():
         for B, r in rows.items():
             lg = r.get("lagrange")
-            calls = r.get("calls", 1)
-            Bs = f"{B}" if calls == 1 else f"{B} ({calls} calls of {B // calls})"
-            L.append(f"| {name} {tuple(r['relative_degree'])} | {Bs} | {r['N']} | {r['steps_per_s']:.3g} | {r['compile_s']:.1f} | "
+            L.append(f"| {name} {tuple(r['relative_degree'])} | {B} | {r['N']} | {r['steps_per_s']:.3g} | {r['compile_s']:.1f} | "
                      f"{r['status_max']} | {'-' if lg is None else format(lg['steps_per_s'], '.3g')} | "
                      f"{'-' if lg is None else '**' + format(r['ratio_to_lagrange'], '.3g') + '**'} | "
                      f"{'-' if lg is None else format(r['agreement_lagrange'], '.1e')} |")

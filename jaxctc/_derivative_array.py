@@ -44,6 +44,7 @@ from ._taylor import (
     DETERMINED_TOL,
     NULL_RCOND,
     RELATIVE_DEGREE_RTOL,
+    _after,
     _concrete,
     _dyn_series,
     _Opts,
@@ -126,7 +127,7 @@ def _cold_guess(model, q, qd, t, lay: _Layout, mode):
     """Guess for the array at (q, qd, t): the motion under the static inputs held constant."""
     lam0, u0 = _static_guess(model, q, qd, t)
     U = [u0] + [jnp.zeros_like(u0)] * (lay.r - 2)
-    Q, Lam = _state_series(model, q, qd, t, U, lay.r - 2, mode)
+    Q, Lam = _state_series(model, _after(q, u0), qd, t, U, lay.r - 2, mode)  # its LU after the guess's SVD
     Qs = jnp.stack(Q[2:] if lay.fixed else Q)
     return lay.join(Qs, jnp.stack(Lam).reshape(lay.r - 1, lay.m), jnp.stack(U))
 

@@ -323,6 +323,19 @@ class _Solution(NamedTuple):
     internal: Array
 
 
+def _after(x, *done):
+    """x, computed by nothing before `done` is: one batched LAPACK call ordered after another.
+
+    jaxlib 0.10's batched LAPACK kernels split a batch over XLA's CPU thread pool and wait for the
+    parts on a thread of that same pool: when as many of them run at once as the pool has
+    threads, none of the parts can start and the program never returns (seen as a hang of a
+    `DerivativeArrayCTC` closed loop vmapped over 1024-4096 starts on two cores, bench/NOTES.md
+    round 14).  Two factorisations that no data orders (two SVDs of one Jacobian, the first
+    guess's least squares and the state series' LU) are therefore ordered by this barrier;
+    values unchanged."""
+    return jax.lax.optimization_barrier((x, done))[0]
+
+
 def _svd(Js):
     """Full SVD (U, s, Vt) of a scaled Jacobian (non-finite entries zeroed), the singular values
     padded with zeros to one per column."""
@@ -339,10 +352,11 @@ def _cols(opts: _Opts, k: int):
     return np.arange(a, b), np.concatenate([np.arange(0, a), np.arange(b, k)])
 
 
-def _min_norm(Js, b, w):
+def _min_norm(Js, b, w, svd=None):
     """x = Js^+ b + (I - Js^+ Js) w (SVD, truncated at _STEP_RCOND): the min-norm least-squares
-    solution plus the part of w in the null space; and Q b -> the residual projector."""
-    U, s, Vt = _svd(Js)
+    solution plus the part of w in the null space; and Q b -> the residual projector.  `svd`:
+    `_svd(Js)` if already computed."""
+    U, s, Vt = _svd(Js) if svd is None else svd
     mn = min(Js.shape)
     keep = s > _STEP_RCOND * jnp.maximum(s[0], jnp.finfo(s.dtype).tiny)
     sinv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)[:mn]
@@ -361,9 +375,10 @@ def _step(Js, b, w, opts: _Opts):
         return _min_norm(Js, b, w)[0]
     si, ri = _cols(opts, Js.shape[1])
     Jr = Js[:, ri]
-    _, Q = _min_norm(Jr, b, jnp.zeros(ri.shape[0], b.dtype))
+    svd_r = _svd(Jr)  # once for both solves with Jr: the second SVD (of Q Js_s) follows it
+    _, Q = _min_norm(Jr, b, jnp.zeros(ri.shape[0], b.dtype), svd_r)
     xs = _min_norm(Q(Js[:, si]), Q(b), w[si])[0]
-    xr = _min_norm(Jr, b - Js[:, si] @ xs, w[ri])[0]
+    xr = _min_norm(Jr, b - Js[:, si] @ xs, w[ri], svd_r)[0]
     return jnp.concatenate([xs, xr])[np.argsort(np.concatenate([si, ri]))]  # a gather: transposable
 
 
@@ -382,7 +397,7 @@ def _diagnostics(Js, opts: _Opts):
     cond = s[0] / jnp.min(jnp.where(null, jnp.inf, s))
     si, ri = _cols(opts, Js.shape[1])
     if si.shape[0]:
-        _, sr, Vr = _svd(Js[:, ri])
+        _, sr, Vr = _svd(_after(Js[:, ri], s))
         null_r = _null_mask(sr)
     else:
         Vr, null_r = Vt, null

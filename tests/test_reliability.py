@@ -187,6 +187,94 @@ def test_traced_failure_check_is_one_callback_per_batch():
         nested(jnp.zeros((2, 4), jnp.int32).at[1, 3].set(int(jaxctc.Status.SINGULAR)))
 
 
+_LAPACK = frozenset("cholesky eig eigh lu qr svd triangular_solve tridiagonal tridiagonal_solve schur "
+                    "hessenberg geqrf geqp3 householder_product".split())
+
+
+def _subjaxprs(eqn):
+    for v in eqn.params.values():
+        for s in v if isinstance(v, (tuple, list)) else (v,):
+            if hasattr(s, "jaxpr") and hasattr(s, "consts"):
+                yield s.jaxpr
+            elif hasattr(s, "eqns"):
+                yield s
+
+
+def _unordered_batched_lapack(jaxpr) -> list:
+    """Pairs of equations of one (sub-)jaxpr, at any depth, that each hold a batched LAPACK call
+    (batch > 1) and that no data dependence orders: XLA may run them at the same time."""
+
+    def batched(e):
+        return e.primitive.name in _LAPACK and int(np.prod(e.invars[0].aval.shape[:-2])) > 1
+
+    @functools.lru_cache(None)
+    def holds(j):
+        return any(batched(e) or any(holds(s) for s in _subjaxprs(e)) for e in j.eqns)
+
+    pairs = []
+
+    def visit(j):
+        producer = {v: i for i, e in enumerate(j.eqns) for v in e.outvars}
+        before = []  # before[i]: the equations i depends on
+        for e in j.eqns:
+            dep = set()
+            for v in e.invars:
+                k = None if hasattr(v, "val") else producer.get(v)
+                if k is not None:
+                    dep |= {k} | before[k]
+            before.append(dep)
+        hold = [i for i, e in enumerate(j.eqns) if batched(e) or any(holds(s) for s in _subjaxprs(e))]
+        pairs.extend((j.eqns[a], j.eqns[b]) for n, a in enumerate(hold) for b in hold[n + 1:] if a not in before[b])
+        for e in j.eqns:
+            for s in _subjaxprs(e):
+                visit(s)
+
+    visit(jaxpr)
+    return pairs
+
+
+def test_batched_lapack_calls_are_ordered(crane):
+    """No two batched LAPACK calls of a vmapped derivative-array program can run at once.  jaxlib
+    0.10's batched LAPACK kernels split the batch over XLA's CPU thread pool and wait for the parts
+    on a thread of that pool; with as many such calls running at once as the pool has threads,
+    the program never returns (a DerivativeArrayCTC closed loop of the crane vmapped over 4096
+    starts hung on two cores; it runs since the first guess's SVD and the state series' LU are
+    ordered).  Checked on the jaxprs: the first guess (the crane's closed loop), the diagnostics'
+    two SVDs and the lexicographic step (the trolley crane's inverse dynamics with internal
+    dynamics; its closed loop has the same two).  The checker finds the three unordered pairs of
+    the code before the change."""
+    tc = models.get("trolley_crane")
+    ts = jnp.linspace(0.0, 0.1, 11)
+
+    def batch(x):
+        return jnp.tile(jnp.asarray(x), (4, 1))
+
+    # the relative degrees DerivativeArrayCTC.for_task finds at the start (fixed: its programs cost time)
+    ctrl = jaxctc.DerivativeArrayCTC(crane.model, crane.servo, relative_degree=(2, 2, 2, 2))
+    programs = {
+        "crane closed loop": jax.make_jaxpr(jax.vmap(lambda q, qd: jaxctc.closed_loop(
+            crane.model, ctrl, q, qd, ts, throw=False).u))(batch(crane.q0), batch(crane.qd0)),
+        "trolley inverse dynamics": jax.make_jaxpr(jax.vmap(lambda q, qd: jaxctc.inverse_dynamics(
+            tc.model, tc.servo, ts, q, qd, method=jaxctc.DerivativeArray(order=4, integrate=True), throw=False).u))(
+            batch(tc.q0), batch(tc.qd0)),
+    }
+    for name, cj in programs.items():
+        found = _unordered_batched_lapack(cj.jaxpr)
+        where = [[ln for ln in str(e.source_info.traceback).splitlines() if "jaxctc/" in ln][:2] for pair in found for e in pair]
+        assert not found, (name, where[:4])
+    # the checker itself: two SVDs of one batch, unordered, then ordered by a barrier
+    two = jax.make_jaxpr(jax.vmap(lambda a: (jnp.linalg.svd(a)[1], jnp.linalg.svd(a.T)[1])))(jnp.ones((4, 3, 3)))
+    assert len(_unordered_batched_lapack(two.jaxpr)) == 1
+
+    def chained(a):
+        s = jnp.linalg.svd(a)[1]
+        return s, jnp.linalg.svd(jax.lax.optimization_barrier((a.T, s))[0])[1]
+
+    assert _unordered_batched_lapack(jax.make_jaxpr(jax.vmap(chained))(jnp.ones((4, 3, 3))).jaxpr) == []
+    one = jax.make_jaxpr(lambda a: (jnp.linalg.svd(a)[1], jnp.linalg.svd(a.T)[1]))(jnp.ones((3, 3)))
+    assert _unordered_batched_lapack(one.jaxpr) == []  # unbatched calls run inline: no pair
+
+
 # --- long horizon ------------------------------------------------------------------------------
 
 
