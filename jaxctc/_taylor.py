@@ -324,7 +324,7 @@ class _Solution(NamedTuple):
 
 
 def _after(x, *done):
-    """x, computed by nothing before `done` is: one batched LAPACK call ordered after another.
+    """x, held back until `done` is computed: orders one batched LAPACK call after another.
 
     jaxlib 0.10's batched LAPACK kernels split a batch over XLA's CPU thread pool and wait for the
     parts on a thread of that same pool: when as many of them run at once as the pool has
