@@ -181,18 +181,10 @@ def test_ctc_uses_the_sample_time(trolley):
 
 def _count_primitive(jaxpr, name: str) -> int:
     """Occurrences of primitive `name` in a jaxpr and all its sub-jaxprs."""
-    import jax.extend
+    from jax.extend.core import jaxprs_in_params
 
-    n = 0
-    for e in jaxpr.eqns:
-        n += e.primitive.name == name
-        for p in e.params.values():
-            for sub in p if isinstance(p, (tuple, list)) else (p,):
-                if isinstance(sub, jax.extend.core.ClosedJaxpr):
-                    n += _count_primitive(sub.jaxpr, name)
-                elif isinstance(sub, jax.extend.core.Jaxpr):
-                    n += _count_primitive(sub, name)
-    return n
+    return sum((e.primitive.name == name) + sum(_count_primitive(sub, name) for sub in jaxprs_in_params(e.params))
+               for e in jaxpr.eqns)
 
 
 @pytest.mark.parametrize("method, solves", [

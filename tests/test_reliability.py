@@ -6,6 +6,7 @@ import re
 
 import jax
 import jax.numpy as jnp
+from jax.extend.core import jaxprs_in_params
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -191,15 +192,6 @@ _LAPACK = frozenset("cholesky eig eigh lu qr svd triangular_solve tridiagonal tr
                     "hessenberg geqrf geqp3 householder_product".split())
 
 
-def _subjaxprs(eqn):
-    for v in eqn.params.values():
-        for s in v if isinstance(v, (tuple, list)) else (v,):
-            if hasattr(s, "jaxpr") and hasattr(s, "consts"):
-                yield s.jaxpr
-            elif hasattr(s, "eqns"):
-                yield s
-
-
 def _unordered_batched_lapack(jaxpr) -> list:
     """Pairs of equations of one (sub-)jaxpr, at any depth, that each hold a batched LAPACK call
     (batch > 1) and that no data dependence orders: XLA may run them at the same time."""
@@ -209,7 +201,7 @@ def _unordered_batched_lapack(jaxpr) -> list:
 
     @functools.lru_cache(None)
     def holds(j):
-        return any(batched(e) or any(holds(s) for s in _subjaxprs(e)) for e in j.eqns)
+        return any(batched(e) or any(holds(s) for s in jaxprs_in_params(e.params)) for e in j.eqns)
 
     pairs = []
 
@@ -223,10 +215,10 @@ def _unordered_batched_lapack(jaxpr) -> list:
                 if k is not None:
                     dep |= {k} | before[k]
             before.append(dep)
-        hold = [i for i, e in enumerate(j.eqns) if batched(e) or any(holds(s) for s in _subjaxprs(e))]
+        hold = [i for i, e in enumerate(j.eqns) if batched(e) or any(holds(s) for s in jaxprs_in_params(e.params))]
         pairs.extend((j.eqns[a], j.eqns[b]) for n, a in enumerate(hold) for b in hold[n + 1:] if a not in before[b])
         for e in j.eqns:
-            for s in _subjaxprs(e):
+            for s in jaxprs_in_params(e.params):
                 visit(s)
 
     visit(jaxpr)
