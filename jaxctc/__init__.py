@@ -6,19 +6,16 @@ modules are private (``jaxctc._simulate`` ...); the public API is what this file
 the submodules `jaxctc.models`, `jaxctc.natural` and `jaxctc.plot`.
 """
 
-from ._config import COMPILER_OPTIONS as COMPILER_OPTIONS, enable_x64 as _enable_x64
-
-__version__ = "0.1.0"
-
-X64 = _enable_x64()
+from ._config import COMPILER_OPTIONS as COMPILER_OPTIONS, Float64Error as Float64Error
+from ._version import __version__ as __version__
 
 # status codes and errors
-from ._status import SolverError as SolverError, Status as Status, jit as jit  # noqa: E402
+from ._status import SolverError as SolverError, Status as Status  # noqa: E402
 from ._stepping import Divergence as Divergence  # noqa: E402
 
 # the model layer (3.1)-(3.3) and its kinematics (3.25)-(3.31)
 from ._model import Dims as Dims, Model as Model, ServoConstraint as ServoConstraint  # noqa: E402
-from ._kinematics import (  # noqa: E402
+from ._kinematics import (
     Levels as Levels,
     baumgarte_rhs as baumgarte_rhs,
     constraint_levels as constraint_levels,
@@ -27,7 +24,7 @@ from ._kinematics import (  # noqa: E402
 )
 
 # forward dynamics (3.28)-(3.41) and simulation
-from ._dynamics import (  # noqa: E402
+from ._dynamics import (
     ClosedFormMultipliers as ClosedFormMultipliers,
     Formulation as Formulation,
     HyperMatrix as HyperMatrix,
@@ -35,7 +32,7 @@ from ._dynamics import (  # noqa: E402
     WeightedProjection as WeightedProjection,
     forward_dynamics as forward_dynamics,
 )
-from ._simulate import (  # noqa: E402
+from ._simulate import (
     Plant as Plant,
     ProjectedState as ProjectedState,
     Rollout as Rollout,
@@ -44,27 +41,30 @@ from ._simulate import (  # noqa: E402
     consistent_initial_conditions as consistent_initial_conditions,
     simulate as simulate,
 )
-from ._newton import NewtonSolution as NewtonSolution, newton as newton  # noqa: E402
+from ._numerics.newton import NewtonSolution as NewtonSolution, newton as newton  # noqa: E402
 
 # inverse dynamics: one entry point, one method object per method (docs/theory.md, section 4)
-from ._inverse import InverseDynamicsMethod as InverseDynamicsMethod, inverse_dynamics as inverse_dynamics  # noqa: E402
-from ._multipliers import (  # noqa: E402
+from ._method.base import (
+    InverseDynamicsMethod as InverseDynamicsMethod,
+    inverse_dynamics as inverse_dynamics,
+)  # noqa: E402
+from ._method.multipliers import (
     Coupling as Coupling,
     LagrangeCTC as LagrangeCTC,
     Multipliers as Multipliers,
     coupling as coupling,
     ctc_accelerations as ctc_accelerations,
 )
-from ._discretization import Discretization as Discretization, DiscretizationCTC as DiscretizationCTC  # noqa: E402
-from ._fully_actuated import FullyActuated as FullyActuated  # noqa: E402
-from ._da_inverse import DerivativeArray as DerivativeArray  # noqa: E402
-from ._derivative_array import (  # noqa: E402
-    DerivativeArrayCTC as DerivativeArrayCTC,
-    relative_degree as relative_degree,
-)
+from ._method.discretization import (
+    Discretization as Discretization,
+    DiscretizationCTC as DiscretizationCTC,
+)  # noqa: E402
+from ._method.fully_actuated import FullyActuated as FullyActuated  # noqa: E402
+from ._method.derivative_array import DerivativeArray as DerivativeArray  # noqa: E402
+from ._method.derivative_array import DerivativeArrayCTC as DerivativeArrayCTC, relative_degree as relative_degree
 from ._structure import TaskStructure as TaskStructure, task_structure as task_structure  # noqa: E402
 from ._structure import NonMinimumPhaseWarning as NonMinimumPhaseWarning  # noqa: E402
-from ._stability import (  # noqa: E402
+from ._stability import (
     SampledStability as SampledStability,
     StabilityChart as StabilityChart,
     sampled_stability as sampled_stability,
@@ -75,21 +75,21 @@ from ._stability import (  # noqa: E402
 from ._controller import ControlOutput as ControlOutput, Controller as Controller  # noqa: E402
 
 # batches and tuning
-from ._tasks import TaskSet as TaskSet  # noqa: E402
-from ._evaluate import BatchResult as BatchResult, evaluate as evaluate, load as load  # noqa: E402
-from ._evaluate import DEFAULT_SETTLE_TOL as DEFAULT_SETTLE_TOL  # noqa: E402
-from ._results import ResultFileError as ResultFileError  # noqa: E402
-from ._losses import (  # noqa: E402
+from ._batch.tasks import TaskSet as TaskSet  # noqa: E402
+from ._batch.evaluate import BatchResult as BatchResult, evaluate as evaluate, load as load  # noqa: E402
+from ._batch.evaluate import DEFAULT_SETTLE_TOL as DEFAULT_SETTLE_TOL  # noqa: E402
+from ._batch.results import ResultFileError as ResultFileError  # noqa: E402
+from ._batch.losses import (
     constraint_drift_loss as constraint_drift_loss,
     effort_loss as effort_loss,
     input_rate_loss as input_rate_loss,
     tracking_loss as tracking_loss,
     weighted as weighted,
 )
-from ._tune import TuneResult as TuneResult, tune as tune  # noqa: E402
+from ._batch.tune import TuneResult as TuneResult, tune as tune, tuning_objective as tuning_objective  # noqa: E402
 
 # public submodules
-from . import models as models, natural as natural, plot as plot  # noqa: E402
+from . import models, natural, plot  # noqa: E402
 from .models import Example as Example  # noqa: E402
 from .natural import Mechanism as Mechanism  # noqa: E402
 
@@ -106,6 +106,7 @@ __all__ = [
     "Discretization",
     "DiscretizationCTC",
     "Example",
+    "Float64Error",
     "Formulation",
     "FullyActuated",
     "HyperMatrix",
@@ -146,7 +147,6 @@ __all__ = [
     "forward_dynamics",
     "input_rate_loss",
     "inverse_dynamics",
-    "jit",
     "levels",
     "load",
     "models",
@@ -161,5 +161,6 @@ __all__ = [
     "task_structure",
     "tracking_loss",
     "tune",
+    "tuning_objective",
     "weighted",
 ]

@@ -107,6 +107,7 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
     """
     if not isinstance(model, Model):
         raise TypeError(f"{where}: argument 'model' must be a jaxctc.Model, got {type(model).__name__}")
+    _config.require_x64(where)
     q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
     if bool(jax.config.jax_enable_x64) and jnp.float32 in (q0.dtype, qd0.dtype):
         q0, qd0 = warn_float32((q0, qd0), where, reason="jaxctc computes in float64 (the model's data are float64)")
@@ -127,7 +128,7 @@ def state(model: Model, q0, qd0, where: str, names=("q0", "qd0")):
     model.dims(out[0])  # validates every callable's output shape
     # at top level only: inside a caller's trace every operation is staged into the caller's
     # program, so M could not be inspected there
-    if callable(model.mass) and _config._top_level() and all(is_concrete(x) for x in jax.tree_util.tree_leaves((out[0], model.params))):
+    if callable(model.mass) and not _config.staging() and all(is_concrete(x) for x in jax.tree_util.tree_leaves((out[0], model.params))):
         from ._model import _check_spd, mass_matrix
 
         _check_spd(np.asarray(mass_matrix(model, out[0])), f"{where}: the mass matrix mass(q0, params)")  # one program

@@ -19,18 +19,18 @@ from ._controller import Controller
 from ._dynamics import Formulation, dynamics_terms, forward_dynamics, formulation, mass_inverse
 from ._kinematics import constraint_levels
 from ._model import Model
-from ._newton import _value_and_jacfwd
+from ._numerics.newton import _value_and_jacfwd
 from ._status import Status, raise_on_failure
 from ._structure import warn_if_non_minimum_phase
-from ._stepping import DEFAULT_DIVERGENCE, Divergence, Sample, amax_over, divergence_test, rk4, time_loop
-from . import _small, _checks as checks
+from ._stepping import DEFAULT_DIVERGENCE, Divergence, Sample, amax_over, divergence_test, time_loop
+from ._numerics import small as _small
+from . import _checks as checks
 
 __all__ = [
     "Trajectory",
     "ProjectedState",
     "consistent_initial_conditions",
     "simulate",
-    "rk4_step",
     "DEFAULT_ALPHA",
     "DEFAULT_BETA",
     "Plant",
@@ -154,36 +154,6 @@ def _project(model: Model, q0, qd0, t0, tol, max_iter):
     ok = jnp.all(residual <= 10 * tol) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
     status = jnp.where(ok, Status.SUCCESS, Status.INCONSISTENT).astype(jnp.int32)
     return q, qd, residual, status
-
-
-def rk4_step(
-    model: Model,
-    q: Array,
-    qd: Array,
-    t,
-    dt,
-    u: Union[Array, Callable],
-    *,
-    alpha=DEFAULT_ALPHA,
-    beta=DEFAULT_BETA,
-    method: Union[str, Formulation] = "hypermatrix",
-    force: Callable | None = None,
-) -> tuple[Array, Array]:
-    """One classical RK4 step of the stabilised plant (3.28) over [t, t + dt].
-
-    Arguments:
-        u: (l,) input held constant over the step, or a callable u(t) -> (l,).
-        force: optional extra generalised force f(t) -> (n,) added to the right-hand side
-            (a disturbance), i.e. M q'' + C + phi_q^T lam = H u + f.
-    """
-    accel = plant_field(model, q, alpha, beta, method)
-    u_of = u if callable(u) else (lambda _t: u)
-
-    def field(q_, qd_, t_):
-        return accel(q_, qd_, t_, u_of(t_), None if force is None else force(t_))
-
-    qn, qdn, _ = rk4(field, q, qd, t, dt)
-    return qn, qdn
 
 
 def plant_field(model: Model, q0: Array, alpha, beta, method) -> Callable:

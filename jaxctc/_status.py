@@ -2,24 +2,23 @@
 
 Inside `jax.jit` no Python `if` may look at a traced value, so every solver returns an integer
 status array alongside its result.  `raise_on_failure` turns a failed status into a Python
-exception: directly when the status is concrete, and through `jax.debug.callback` when it is
-traced.  XLA wraps an exception raised in a callback into `jax.errors.JaxRuntimeError`;
-`jaxctc.jit` (a drop-in for `jax.jit`) re-raises it as the original `SolverError`, so
-``throw=True`` gives the same exception, with the same step and cause, eagerly and under jit.
+exception: `SolverError` directly when the status is concrete (jaxctc's entry points called
+eagerly), and through `jax.debug.callback` when it is traced (inside a `jax.jit` or `jax.vmap` of
+the user's).  There the error is raised when the result is waited for (``block_until_ready``,
+reading a value): XLA wraps it into `jax.errors.JaxRuntimeError`, whose message is the
+`SolverError`'s (status, task, first failing step).  Dispatch stays asynchronous.
 """
 
 from __future__ import annotations
 
 import enum
-import functools
 from typing import Callable, Sequence
 
 import jax
 import numpy as np
 
-from . import _config
 
-__all__ = ["Status", "SolverError", "raise_on_failure", "jit"]
+__all__ = ["Status", "SolverError", "raise_on_failure"]
 
 
 class Status(enum.IntEnum):
@@ -116,21 +115,15 @@ def raise_on_failure(status: jax.Array, what: str, axis_names: Sequence[str] = (
         s = np.asarray(s)
         if np.any(s != 0):
             names = tuple(axis_names)
-            if s.ndim > len(names):  # extra leading batch axes from vmap
-                names = tuple(f"batch{i}" for i in range(s.ndim - len(names))) + names
+            extra = s.ndim - len(names)  # leading axes of the caller's vmap: the tasks
+            if extra > 0:
+                names = (("task",) if extra == 1 else tuple(f"task axis {i}" for i in range(extra))) + names
             msg, code, idx = _message(s, what, names)
             raise SolverError(msg, code, idx)
 
     if isinstance(status, jax.core.Tracer):
 
-        def check_traced(s):
-            try:
-                check(s)
-            except SolverError as e:
-                _PENDING.error = e  # picked up by `jit` once XLA has unwound
-                raise
-
-        _batched_callback(check_traced)(status)
+        _batched_callback(check)(status)
     else:
         check(status)
 
@@ -139,8 +132,7 @@ def _batched_callback(fn: Callable) -> Callable:
     """``s -> jax.debug.callback(fn, s)``, called once with the whole batch under `jax.vmap`
     (the batch as extra leading axes of s).  A plain debug callback is unrolled by vmap into
     one callback per batch member: B host calls per run, and B callback operations in the
-    compiled program (a vmapped closed loop over 4096 starts with throw=True took 71 s to
-    compile and ran 30 % slower; bench/NOTES.md, round 12)."""
+    compiled program (slow to compile and to run for large batches; bench/NOTES.md)."""
 
     @jax.custom_batching.custom_vmap
     def call(s):
@@ -155,52 +147,3 @@ def _batched_callback(fn: Callable) -> Callable:
         return s, True
 
     return call
-
-
-class _Pending:
-    """The last `SolverError` raised in a host callback (callbacks may run on an XLA thread, so
-    this is process-wide, not thread-local)."""
-
-    error: "SolverError | None" = None
-
-
-_PENDING = _Pending()
-
-
-def jit(fun: Callable | None = None, **jit_kwargs) -> Callable:
-    """`jax.jit` that re-raises a solver failure inside the compiled call as `SolverError`.
-
-    Under plain `jax.jit`, a ``throw=True`` failure detected at run time surfaces as
-    `jax.errors.JaxRuntimeError` (XLA wraps exceptions raised in host callbacks); its message
-    contains the `SolverError` message.  Calls through this wrapper raise the `SolverError`
-    itself (same message, `status` and `index`), as the eager call does.  It compiles with
-    jaxctc's XLA options (`jaxctc.COMPILER_OPTIONS`: on CPU about a third less compile time),
-    as jaxctc's own entry points do.
-
-    Arguments:
-        fun: the function to compile (or None, to use ``@jaxctc.jit(static_argnums=...)``).
-        **jit_kwargs: passed to `jax.jit` (an explicit ``compiler_options`` replaces jaxctc's).
-
-    Returns:
-        The compiled function.
-    """
-    if fun is None:
-        return functools.partial(jit, **jit_kwargs)
-    compiled = _config.jit(fun, keep=False, **jit_kwargs)  # a user's program: traced in every process
-
-    @functools.wraps(fun)
-    def wrapper(*args, **kwargs):
-        _PENDING.error = None
-        try:
-            return jax.block_until_ready(compiled(*args, **kwargs))
-        except jax.errors.JaxRuntimeError:
-            err = getattr(_PENDING, "error", None)
-            if err is None:
-                raise
-            raise err from None
-        finally:
-            _PENDING.error = None
-
-    wrapper.lower = lambda *args, **kwargs: compiled.lower(*args, **kwargs)
-    wrapper.trace = lambda *args, **kwargs: compiled.trace(*args, **kwargs)
-    return wrapper

@@ -28,7 +28,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._loops import entangle
+from ._numerics.loops import entangle
 from ._status import Status
 
 __all__ = ["Sample", "rk4", "time_loop", "Divergence", "divergence_test", "amax_over", "DEFAULT_DIVERGENCE"]

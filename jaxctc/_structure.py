@@ -14,11 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _config
-from ._derivative_array import _Layout, _array_residual, _cold_guess
+from ._numerics.arrays import _Layout, _array_residual, _cold_guess
 from ._dynamics import forward_dynamics
 from ._model import Model, ServoConstraint
-from ._newton import _value_and_jacfwd, equilibrate
-from ._taylor import (
+from ._numerics.newton import _value_and_jacfwd, equilibrate
+from ._numerics.taylor import (
     DETERMINED_TOL,
     RELATIVE_DEGREE_RTOL,
     _diagnostics,
@@ -157,6 +157,7 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
         ValueError naming the servo-constraint that no input reaches up to `max_order`, or when
         no array of order <= max_order determines u^(0).
     """
+    _config.require_x64("task_structure")
     q, qd, t = _prepare(q, qd, t)
     D, scale = _sensitivities(model, servo, q, qd, t, max_order, None, mode)
     rd = _first_appearance(D, scale)

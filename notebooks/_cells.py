@@ -8,10 +8,11 @@ SMALL = os.environ.get("JAXCTC_SMALL") == "1"      # CI sets JAXCTC_SMALL=1: sho
 OUT = os.environ.get("JAXCTC_NOTEBOOK_OUT") or tempfile.mkdtemp(prefix="jaxctc-nb-")   # files written here, not committed
 import numpy as np
 import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)   # jaxctc computes in float64 (docs/theory.md, section 4B)
 import jaxctc
 from jaxctc import models, plot
 np.set_printoptions(precision=4, suppress=False, linewidth=110)
-print("jaxctc", jaxctc.__version__, "| jax", jax.__version__, "| float64:", jaxctc.X64, "| SMALL:", SMALL, "| out:", OUT)
+print("jaxctc", jaxctc.__version__, "| jax", jax.__version__, "| float64:", jax.config.jax_enable_x64, "| SMALL:", SMALL, "| out:", OUT)
 '''
 
 # ------------------------------------------------------------------------------------------------
@@ -460,14 +461,14 @@ import subprocess, sys, json, textwrap
 h32 = 2.0 ** -7          # 7.8 ms, exact in float32
 t32 = 1.0 if SMALL else 4.0
 script = textwrap.dedent(f"""
-    import json, warnings, numpy as np, jax.numpy as jnp, jaxctc
+    import json, warnings, numpy as np, jax, jax.numpy as jnp, jaxctc
     from jaxctc import models
     tc = models.get("trolley_crane")
     ts = jnp.asarray(np.arange(0, {int(t32 / h32)} + 1) * {h32}, jnp.float32)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         tr = jaxctc.inverse_dynamics(tc.model, tc.servo, ts, tc.q0, tc.qd0, method="discretization", throw=False)
-    print(json.dumps(dict(x64=jaxctc.X64, dtype=str(tr.u.dtype), u=np.asarray(tr.u, np.float64).tolist(),
+    print(json.dumps(dict(x64=bool(jax.config.jax_enable_x64), dtype=str(tr.u.dtype), u=np.asarray(tr.u, np.float64).tolist(),
                           status=np.asarray(tr.status).tolist(), warnings=[str(x.message) for x in w])))
 """)
 res = subprocess.run([sys.executable, "-c", script], env={**os.environ, "JAXCTC_DISABLE_X64": "1"},

@@ -38,14 +38,6 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
-# jaxctc's stored programs (`jaxctc._export_cache`, on wherever the cache above is) are off in the
-# test processes themselves: their tests trace what they test (several probe or count traces).
-# The processes they start (command line, notebook kernels, benchmark) keep them on, and share
-# them through the session's cache; tests/test_export_cache.py tests them.
-from jaxctc import _export_cache  # noqa: E402
-
-_export_cache.ENABLED = False
-
 import jaxctc  # noqa: E402,F401
 
 

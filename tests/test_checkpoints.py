@@ -27,8 +27,8 @@ import jaxctc
 import jaxctc.models
 from jaxctc import ResultFileError
 from jaxctc._cli import main
-from jaxctc._evaluate import evaluate, load, trace_count
-from jaxctc._tasks import TaskSet
+from jaxctc._batch.evaluate import evaluate, load, trace_count
+from jaxctc._batch.tasks import TaskSet
 
 N_TASKS, CHUNK, DT, HORIZON, SEED = 10, 2, 0.01, 0.2, 0  # 5 chunks of 2 tasks, 21 samples
 CLI = ["evaluate", "--model", "planar_arm", "--controller", "lagrange", "--tasks", str(N_TASKS), "--seed", str(SEED),
@@ -104,13 +104,14 @@ KILLED = textwrap.dedent(
     import sys, tempfile, time, os
     import jax
     jax.config.update("jax_enable_x64", True)
-    import jaxctc._results as R
+    import jaxctc._batch.checkpoint as R
+    import jaxctc._batch.results as F
     from jaxctc._cli import main
     real = R.Checkpoint.save
     def save(self, i, arrays):
         if i < 2:
             return real(self, i, arrays)
-        data = R._npz_bytes(arrays)  # chunk 2: half written into its temporary file, then SIGKILL
+        data = F._npz_bytes(arrays)  # chunk 2: half written into its temporary file, then SIGKILL
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=self.folder)
         os.write(fd, data[: len(data) // 2])
         print("WRITING", flush=True)

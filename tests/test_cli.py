@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxctc._evaluate import load
+from jaxctc._batch.evaluate import load
 
 
 def jaxctc_cli(*args, timeout=300):
@@ -114,8 +114,9 @@ import time  # noqa: E402
 
 import jaxctc  # noqa: E402
 import jaxctc.models  # noqa: E402
-from jaxctc._cli import _make_controller, cache_dir, main  # noqa: E402
-from jaxctc._tasks import TaskSet  # noqa: E402
+from jaxctc._cli._batch import _make_controller  # noqa: E402
+from jaxctc._cli import cache_dir, main  # noqa: E402
+from jaxctc._batch.tasks import TaskSet  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

@@ -15,19 +15,17 @@ from jax.experimental import jet
 
 import jaxctc
 from jaxctc import models
-from jaxctc._derivative_array import (
+from jaxctc._method.derivative_array import (
     DerivativeArrayCTC,
-    _Layout,
     _Opts,
-    _array_residual,
-    _cold_guess,
     _solve,
     derivative_array_inverse_dynamics,
     relative_degree,
 )
+from jaxctc._numerics.arrays import _Layout, _array_residual, _cold_guess
 from jaxctc._structure import task_structure
 from jaxctc._status import Status
-from jaxctc._taylor import taylor_derivatives, taylor_shift, time_series
+from jaxctc._numerics.taylor import taylor_derivatives, taylor_shift, time_series
 
 from models_for_tests import mass_chain
 

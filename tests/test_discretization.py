@@ -120,7 +120,7 @@ def test_no_success_with_error_above_rtol_on_a_wild_task():
     sys.path.insert(0, os.path.dirname(__file__))
     from models_for_tests import mass_chain
 
-    from jaxctc._discretization import input_relative_degree, input_shifts
+    from jaxctc._method.discretization import input_relative_degree, input_shifts
 
     model, servo, exact = mass_chain()
     e0 = exact(0.0)
@@ -139,7 +139,7 @@ def test_no_success_with_error_above_rtol_on_a_wild_task():
 def test_trolley_input_relative_degrees(trolley):
     """Per input, by autodiff (hand derivation in test_derivative_array.test_relative_degree_trolley):
     the trolley force reaches the load at order 4, the winch (tension) at order 2."""
-    from jaxctc._discretization import input_relative_degree
+    from jaxctc._method.discretization import input_relative_degree
 
     assert input_relative_degree(trolley.model, trolley.servo, trolley.q0, trolley.qd0, 0.0).tolist() == [4, 2]
 
@@ -208,7 +208,7 @@ def test_newton_solves_in_the_program(trolley, method, solves):
 def test_entangle_keeps_values_and_takes_batching_and_tangents():
     """`_loops.entangle`: the same bits (signed zeros, NaN, integers), batched under vmap and with
     a tangent under jvp wherever a reference is (numerically zero: derivatives do not change)."""
-    from jaxctc._loops import entangle
+    from jaxctc._numerics.loops import entangle
 
     init = (jnp.asarray([-0.0, 0.0, jnp.nan, 1.5]), jnp.asarray(3), jnp.asarray(True))
     out = jax.jit(lambda r: entangle(init, r))(jnp.asarray([jnp.inf, 2.0]))  # a non-finite reference too

@@ -18,7 +18,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxctc._evaluate import load
+from jaxctc._batch.evaluate import load
 
 ARGS = ["evaluate", "--model", "planar_arm", "--tasks", "4", "--seed", "2", "--horizon", "0.1", "--dt", "0.01",
         "--keep", "1", "--no-plots", "--no-progress"]

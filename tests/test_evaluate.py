@@ -13,8 +13,8 @@ import pytest
 
 import jaxctc
 import jaxctc.models
-from jaxctc._evaluate import BatchResult, configure, evaluate, load, trace_count
-from jaxctc._tasks import TaskSet
+from jaxctc._batch.evaluate import BatchResult, configure, evaluate, load, trace_count
+from jaxctc._batch.tasks import TaskSet
 
 MODEL = "planar_arm"
 DT = 0.01
@@ -192,19 +192,19 @@ SHARDED = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, jaxctc, jaxctc.models
-    from jaxctc._evaluate import evaluate, load, _chunk_jit
-    from jaxctc._tasks import TaskSet
+    from jaxctc._batch.evaluate import evaluate, load, _chunk_jit
+    from jaxctc._batch.tasks import TaskSet
     assert jax.device_count() == 4, jax.devices()
     ex = jaxctc.models.get("{model}")
     tasks = TaskSet.sample(ex, 100, seed=3, target_radius=0.05, param_spread=0.1)[:20]
     res = evaluate(jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, ex.servo), tasks, np.arange(21) * {dt},
                    substeps={sub}, disturbance_std={dist}, chunk_size={chunk}, keep={keep}, progress=False)
     # inspect the sharding of one chunk's input and output
-    from jaxctc._evaluate import _put
+    from jaxctc._batch.evaluate import _put
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("tasks",))
     sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("tasks"))
     x = _put(np.asarray(tasks.q0[:8]), sh)
-    E = sys.modules["jaxctc._evaluate"]
+    E = sys.modules["jaxctc._batch.evaluate"]
     rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     t8 = tasks[:8].to_numpy()
     args = [jax.tree_util.tree_map(lambda a: _put(a, sh), l) for l in (t8.q0, t8.qd0, t8.servo_params, t8.plant_params, t8.keys)]

@@ -251,10 +251,10 @@ def test_levels_jacobian_either_mode():
 
 
 def test_small_matmul_derivatives_match_matmul():
-    """jaxctc._small.matmul (unrolled or XLA's dot, custom JVP that skips symbolic-zero tangents)
+    """jaxctc._numerics.small.matmul (unrolled or XLA's dot, custom JVP that skips symbolic-zero tangents)
     has the JVP and VJP of A @ B (jnp.matmul, another formulation): both operands differentiated, one held
     constant (an unbatched constant under vmap, as M^-1 in the plant), matrix and vector B."""
-    from jaxctc import _small
+    from jaxctc._numerics import small as _small
 
     rng = np.random.default_rng(3)
     A, B, b = (jnp.asarray(rng.standard_normal(s)) for s in ((3, 4), (4, 2), (4,)))
@@ -278,11 +278,11 @@ def test_small_matmul_derivatives_match_matmul():
 
 
 def test_schur_solve_and_its_derivatives_match_the_hypermatrix():
-    """jaxctc._small.schur_solve (Schur complement, implicit custom JVP) against a dense solve of
+    """jaxctc._numerics.small.schur_solve (Schur complement, implicit custom JVP) against a dense solve of
     the hyper-matrix [[M, A^T], [A, 0]] [q''; lam] = [f; b] (3.28) differentiated by JAX (another
     formulation): values, JVP and VJP with every argument varying, and the JVP with a constant
     M^-1 (symbolic-zero tangent, as in the plant) under vmap."""
-    from jaxctc import _small
+    from jaxctc._numerics import small as _small
 
     rng = np.random.default_rng(7)
     L = rng.standard_normal((6, 6))

@@ -13,7 +13,7 @@ import pytest
 
 import jaxctc
 import jaxctc.models
-from jaxctc._evaluate import DEFAULT_SETTLE_TOL, METRICS, motion_end
+from jaxctc._batch.evaluate import DEFAULT_SETTLE_TOL, METRICS, motion_end
 from jaxctc._simulate import Rollout
 
 DT = 0.1

@@ -107,7 +107,7 @@ def test_redundant_constraints_singular():
     servo = jaxctc.ServoConstraint(lambda q, t, p: q[:1] - 0.6)
     q0, qd0 = jnp.array([0.6, -0.8]), jnp.zeros(2)
     ts = jnp.linspace(0, 0.05, 6)
-    from jaxctc._taylor import _input_sensitivity
+    from jaxctc._numerics.taylor import _input_sensitivity
 
     for method in ("multipliers", "discretization"):
         built = _input_sensitivity._cache_size()
@@ -168,8 +168,8 @@ def test_batch_failure_names_task_index(arm):
 def test_traced_failure_check_is_one_callback_per_batch():
     """throw=True under jit(vmap(...)): the status check is one host callback with the whole
     batch, not one per batch member (JAX unrolls a debug callback under vmap: B callbacks in the
-    program; a 4096-start closed loop then took 71 s to compile), and the SolverError still names
-    the failing member and step.  Counted in the compiled program (the callback custom calls)."""
+    program, slow to compile for large batches), and the error still names the failing task and
+    step.  Counted in the compiled program (the callback custom calls)."""
 
     def one(code):  # a run whose status has `code` at step 2 (0: success)
         st = jnp.zeros(5, jnp.int32).at[2].set(code)
@@ -177,15 +177,15 @@ def test_traced_failure_check_is_one_callback_per_batch():
         return st
 
     codes = jnp.zeros(16, jnp.int32).at[11].set(int(jaxctc.Status.SINGULAR))
-    f = jaxctc.jit(jax.vmap(one))
+    f = jax.jit(jax.vmap(one))
     hlo = f.lower(codes).compile().as_text()
     assert len(re.findall(r'custom_call_target="[a-z_]*python[a-z_]*callback"', hlo)) == 1
-    with pytest.raises(jaxctc.SolverError, match=r"run failed at batch0 11, step 2: SINGULAR"):
-        f(codes)
+    with pytest.raises(jax.errors.JaxRuntimeError, match=r"run failed at task 11, step 2: SINGULAR"):
+        f(codes).block_until_ready()
     np.testing.assert_array_equal(f(jnp.zeros(16, jnp.int32)), np.zeros((16, 5)))  # no failure: no error
-    nested = jaxctc.jit(jax.vmap(jax.vmap(one)))
-    with pytest.raises(jaxctc.SolverError, match=r"failed at batch0 1, batch1 3, step 2: SINGULAR"):
-        nested(jnp.zeros((2, 4), jnp.int32).at[1, 3].set(int(jaxctc.Status.SINGULAR)))
+    nested = jax.jit(jax.vmap(jax.vmap(one)))
+    with pytest.raises(jax.errors.JaxRuntimeError, match=r"failed at task axis 0 1, task axis 1 3, step 2: SINGULAR"):
+        nested(jnp.zeros((2, 4), jnp.int32).at[1, 3].set(int(jaxctc.Status.SINGULAR))).block_until_ready()
 
 
 _LAPACK = frozenset("cholesky eig eigh lu qr svd triangular_solve tridiagonal tridiagonal_solve schur "
@@ -393,8 +393,8 @@ def test_property_energy_balance(arm, arm_fns, m1, m2, mt, L1, L2, j1, j2, radiu
 def test_same_seed_bitwise_identical(arm, tmp_path):
     """The same seed gives bitwise the same BatchResult (sampling, noise and metrics), and the
     result carries the version and configuration."""
-    from jaxctc._evaluate import evaluate, load
-    from jaxctc._tasks import TaskSet
+    from jaxctc._batch.evaluate import evaluate, load
+    from jaxctc._batch.tasks import TaskSet
 
     ctrl = jaxctc.LagrangeCTC(arm.model, arm.servo)
     ts = np.arange(11) * 0.01

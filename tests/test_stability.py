@@ -317,7 +317,7 @@ def test_tune_passes_delay_through(pendulum_loop, pendulum_rollouts):
     """tune's objective (`tuning_objective`, the loss `tune` descends) with delay=1 is the tracking
     loss of closed_loop(delay=1) (the undelayed loop's differs: its trajectory is another one, see
     the shift test)."""
-    from jaxctc._tune import tuning_objective
+    from jaxctc._batch.tune import tuning_objective
 
     model, ctrl, ts, q0, qd0 = pendulum_loop
     tasks = jaxctc.TaskSet(q0=q0[None], qd0=qd0[None])

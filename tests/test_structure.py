@@ -152,7 +152,8 @@ def test_toy_controller_plugs_in():
 
 
 def test_solver_error_from_jit(crane):
-    """throw=True under jaxctc.jit raises SolverError (same step and cause as the eager call)."""
+    """throw=True: the eager call raises SolverError; under a plain `jax.jit` of the caller's the
+    same message (status, first failing step) arrives inside JAX's runtime error."""
     trolley = models.get("trolley_crane")
     ts = jnp.linspace(0.0, 0.05, 6)
 
@@ -161,12 +162,8 @@ def test_solver_error_from_jit(crane):
 
     with pytest.raises(jaxctc.SolverError) as eager:
         run(trolley.q0)
-    with pytest.raises(jaxctc.SolverError) as jitted:
-        jaxctc.jit(run)(trolley.q0)
-    assert jitted.value.status == eager.value.status == jaxctc.Status.TANGENTIAL
-    assert jitted.value.index == eager.value.index == (0,)
-    # plain jax.jit: the same message inside JAX's runtime error
-    with pytest.raises(jax.errors.JaxRuntimeError, match="TANGENTIAL"):
+    assert eager.value.status == jaxctc.Status.TANGENTIAL and eager.value.index == (0,)
+    with pytest.raises(jax.errors.JaxRuntimeError, match=r"failed at step 0: TANGENTIAL"):
         jax.jit(run)(trolley.q0).block_until_ready()
 
 
@@ -195,7 +192,7 @@ def test_public_modules_not_shadowed():
         obj = getattr(jaxctc, name)
         if isinstance(obj, types.ModuleType):
             assert name in ("models", "natural", "plot")
-    assert importlib.import_module("jaxctc._tune").tune is jaxctc.tune
+    assert importlib.import_module("jaxctc._batch.tune").tune is jaxctc.tune
 
 
 def test_compiler_options_top_level_only(monkeypatch):
@@ -219,8 +216,8 @@ def test_compiler_options_top_level_only(monkeypatch):
         assert fresh("", "") == {"xla_cpu_use_fusion_emitters": False} == jaxctc.COMPILER_OPTIONS
         f = _config.jit(lambda x: 2.0 * x)
         assert options_of(f, 1.0) == jaxctc.COMPILER_OPTIONS
-        assert options_of(jaxctc.jit(lambda x: 2.0 * x), 1.0) == jaxctc.COMPILER_OPTIONS
         assert float(jax.jit(lambda x: f(x) + 1.0)(1.0)) == 3.0  # nested: the caller's options
+        assert float(jax.jit(lambda: f(1.0))()) == 2.0  # nested with concrete arguments
         assert float(jax.grad(lambda x: f(x))(1.0)) == 2.0
         assert fresh("", "--xla_cpu_use_fusion_emitters=true") == {}
         assert fresh("1", "") == {}

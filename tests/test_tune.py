@@ -16,7 +16,7 @@ import optax
 import pytest
 
 import jaxctc
-from jaxctc import _tune as T  # the module (jaxctc.tune is the function)
+from jaxctc._batch import tune as T  # the module (jaxctc.tune is the function)
 from jaxctc import constraint_drift_loss, input_rate_loss, models, tracking_loss, weighted
 
 from models_for_tests import record_transformed_bodies
@@ -188,7 +188,7 @@ def test_tasks_must_be_a_taskset(crane):
 
 _FLOAT32_SCRIPT = """
 import json, warnings
-import jax.numpy as jnp, optax, jaxctc
+import jax, jax.numpy as jnp, optax, jaxctc
 from jaxctc import models
 with warnings.catch_warnings(record=True) as caught:  # jax warns on every float64 request under float32
     warnings.simplefilter("always")
@@ -196,7 +196,7 @@ with warnings.catch_warnings(record=True) as caught:  # jax warns on every float
     tasks = jaxctc.TaskSet.from_example(ex, 1)
     res = jaxctc.tune(jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, ex.servo), tasks, jnp.arange(3) * 0.01,
                       params_to_tune=("controller.k_beta",), steps=1, val_tasks=tasks, optimizer=optax.adam(0.1))
-print(json.dumps(dict(x64=jaxctc.X64, theta=str(res.theta["controller.k_beta"].dtype),
+print(json.dumps(dict(x64=bool(jax.config.jax_enable_x64), theta=str(res.theta["controller.k_beta"].dtype),
                       gain=str(res.gains["controller.k_beta"].dtype), final=res.final_loss,
                       float64=[f"{w.filename}:{w.lineno}" for w in caught if "float64" in str(w.message)])))
 """

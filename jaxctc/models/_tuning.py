@@ -24,12 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._discretization import DiscretizationCTC
-from .._multipliers import LagrangeCTC
-from .._losses import constraint_drift_loss, input_rate_loss, tracking_loss, weighted
+from .._method.discretization import DiscretizationCTC
+from .._method.multipliers import LagrangeCTC
+from .._batch.losses import constraint_drift_loss, input_rate_loss, tracking_loss, weighted
 from .._simulate import Plant, consistent_initial_conditions
-from .._tasks import TaskSet
-from .._tune import TuneResult, tune
+from .._batch.tasks import TaskSet
+from .._batch.tune import TuneResult, tune
+from ._registry import get
 
 __all__ = ["TuningProblem", "baumgarte_problem", "servo_problem", "crane_servo_problem"]
 
@@ -70,12 +71,6 @@ class TuningProblem:
         return tune(self.plant, self.controller, self.train_tasks, self.ts, **kw)
 
 
-def _example(name: str):
-    from . import get  # the registry of this package (imported lazily: it imports this module)
-
-    return get(name)
-
-
 def _crane_tasks_with_velocity(example, n: int, seed: int, speed: float) -> TaskSet:
     """n copies of the crane's default task whose payload starts with a random rigid velocity
     (translation + rotation of the bar, projected onto phi' = 0 and sigma' consistent)."""
@@ -105,7 +100,7 @@ def baumgarte_problem(*, n_train: int = 4, n_val: int = 4, dt: float = 0.02, t_f
     Returns:
         `TuningProblem` (train and validation tasks: `jaxctc.TaskSet`s of initial states).
     """
-    ex = _example("crane")
+    ex = get("crane")
     plant = Plant(ex.model)
     ctrl = LagrangeCTC(ex.model, ex.servo)
     ts = jnp.arange(0.0, t_final + 0.5 * dt, dt)
@@ -161,7 +156,7 @@ def servo_problem(
     Returns:
         `TuningProblem`.
     """
-    ex = _example(model)
+    ex = get(model)
     plant = Plant(ex.model)
     if controller == "lagrange":
         ctrl = LagrangeCTC(ex.model, ex.servo)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, rest_to_rest
+from ._base import Example, _rest_to_rest_params, example, rest_to_rest
 
 __all__ = ["cartpole", "sigma_cart", "sigma_tip"]
 
@@ -84,25 +84,9 @@ def cartpole(
     mech.slider("cart", axis=(1.0, 0.0), origin=(0.0, 0.0), name="rail")
     mech.bar("cart", "tip", mass=m_bar, length=L, name="pendulum")
     mech.force("cart", (1.0, 0.0), name="F")
-    model = mech.build()
-    f = jnp.result_type(float)
-    ref = {"start": jnp.asarray([start], f), "target": jnp.asarray([target], f), "T": jnp.asarray(T, f)}
+    ref = _rest_to_rest_params([start], [target], T)
     tasks = {"collocated": ServoConstraint(sigma_cart, ref), "noncollocated": ServoConstraint(sigma_tip, ref)}
-    zt = L if upright else -L
-    q0 = jnp.asarray([start, 0.0, start, zt], f)
-    return Example(
-        name="cartpole",
-        model=model,
-        servo=tasks["collocated"],
-        q0=q0,
-        qd0=jnp.zeros_like(q0),
-        t_final=float(t_final),
-        tasks=tasks,
-        mechanism=mech,
-        description=(
-            "Cart on a rail (slider z = 0) with a pendulum bar to a tip point mass; one horizontal "
-            "force on the cart; n = 4, m = 2, l = 1.  Default task: cart position (collocated)."
-        ),
-        structure=STRUCTURE,
-        cli_defaults=CLI_DEFAULTS,
-    )
+    q0 = jnp.asarray([start, 0.0, start, L if upright else -L], jnp.result_type(float))
+    return example(mech, DEFAULT_TASK, q0, None, t_final, tasks=tasks, structure=STRUCTURE, cli_defaults=CLI_DEFAULTS,
+                   description="Cart on a rail (slider z = 0) with a pendulum bar to a tip point mass; one horizontal "
+                   "force on the cart; n = 4, m = 2, l = 1.  Default task: cart position (collocated).")

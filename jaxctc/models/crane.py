@@ -8,7 +8,7 @@ import numpy as np
 
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, rest_to_rest
+from ._base import Example, _rest_to_rest_params, example, rest_to_rest
 
 __all__ = ["crane", "Sc", "Su", "configuration", "reference", "h", "p", "qc_ref", "sigma_general"]
 
@@ -147,37 +147,16 @@ def crane(
     mech.cable("P2", "P3", name="F23")
     mech.cable("P2", "P4", name="F24")
     mech.thruster("payload", (1.0, 0.0), frame="bar", name="FT")
-    model = mech.build()
-
-    f = jnp.result_type(float)
-    ref = {
-        "start": jnp.asarray(start, f),
-        "target": jnp.asarray(target, f),
-        "T": jnp.asarray(T, f),
-        "L34": jnp.asarray(L34, f),
-    }
+    ref = _rest_to_rest_params(start, target, T, L34=L34)
     tasks = {
         "general": ServoConstraint(sigma_general, ref),
         "output": ServoConstraint.output(h, p, ref),
         "coordinates": ServoConstraint.coordinates(Sc, qc_ref, ref),
     }
     q0 = jax.jit(configuration)(ref["start"], ref["L34"])  # one program, not one per operation
-    return Example(
-        name="crane",
-        model=model,
-        servo=tasks["general"],
-        q0=q0,
-        qd0=jnp.zeros_like(q0),
-        t_final=float(t_final),
-        tasks=tasks,
-        mechanism=mech,
-        description=(
-            "Crane-like robot of Fig. 3.1 (planar Acroboter): connector P2 on a cable from the "
-            "ceiling point P1, payload bar P3-P4 on two cables from P2, fan thrust along the bar; "
-            "n = 6, m = 1, l = 4 (5 DoF, underactuated by one).  Task (3.16): payload centre, "
-            "connector height and payload tilt."
-        ),
-        extras={"Sc": Sc, "Su": Su, "configuration": configuration, "reference": reference},
-        structure=STRUCTURE,
-        cli_defaults=CLI_DEFAULTS,
-    )
+    return example(mech, DEFAULT_TASK, q0, None, t_final, tasks=tasks, structure=STRUCTURE, cli_defaults=CLI_DEFAULTS,
+                   extras={"Sc": Sc, "Su": Su, "configuration": configuration, "reference": reference},
+                   description="Crane-like robot of Fig. 3.1 (planar Acroboter): connector P2 on a cable from the "
+                   "ceiling point P1, payload bar P3-P4 on two cables from P2, fan thrust along the bar; "
+                   "n = 6, m = 1, l = 4 (5 DoF, underactuated by one).  Task (3.16): payload centre, "
+                   "connector height and payload tilt.")

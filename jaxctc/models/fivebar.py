@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, circle_intersection, rest_to_rest
+from ._base import Example, _rest_to_rest_params, circle_intersection, example, rest_to_rest
 
 __all__ = ["fivebar", "sigma_coupler", "inverse_kinematics"]
 
@@ -84,25 +84,9 @@ def fivebar(
     mech.bar("D", "E", mass=m_distal, length=distal, name="DE")
     mech.torque("AC", name="tauA")
     mech.torque("BD", name="tauB")
-    model = mech.build()
-    f = jnp.result_type(float)
-    ref = {"start": jnp.asarray(start, f), "target": jnp.asarray(target, f), "T": jnp.asarray(T, f)}
-    tasks = {"coupler": ServoConstraint(sigma_coupler, ref)}
+    ref = _rest_to_rest_params(start, target, T)
     q0 = inverse_kinematics(ref["start"], (0.0, 0.0), (base, 0.0), crank, distal)
-    return Example(
-        name="fivebar",
-        model=model,
-        servo=tasks["coupler"],
-        q0=q0,
-        qd0=jnp.zeros_like(q0),
-        t_final=float(t_final),
-        tasks=tasks,
-        mechanism=mech,
-        description=(
-            "Closed-loop five-bar linkage with torques on the two grounded cranks; n = 6, m = 4, "
-            "l = 2 (fully actuated).  Task: coupler point E."
-        ),
-        extras={"inverse_kinematics": inverse_kinematics},
-        structure=STRUCTURE,
-        cli_defaults=CLI_DEFAULTS,
-    )
+    return example(mech, DEFAULT_TASK, q0, None, t_final, tasks={"coupler": ServoConstraint(sigma_coupler, ref)},
+                   structure=STRUCTURE, cli_defaults=CLI_DEFAULTS, extras={"inverse_kinematics": inverse_kinematics},
+                   description="Closed-loop five-bar linkage with torques on the two grounded cranks; n = 6, m = 4, "
+                   "l = 2 (fully actuated).  Task: coupler point E.")

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, circle_intersection, rest_to_rest
+from ._base import Example, _rest_to_rest_params, circle_intersection, example, rest_to_rest
 
 __all__ = ["planar_arm", "sigma_tip", "inverse_kinematics"]
 
@@ -77,25 +77,9 @@ def planar_arm(
     mech.bar("elbow", "tip", mass=m2, length=L2, name="link2")
     mech.torque("link1", reaction=None, name="tau1")
     mech.torque("link2", reaction="link1", name="tau2")
-    model = mech.build()
-    f = jnp.result_type(float)
-    ref = {"start": jnp.asarray(start, f), "target": jnp.asarray(target, f), "T": jnp.asarray(T, f)}
-    tasks = {"tip": ServoConstraint(sigma_tip, ref)}
+    ref = _rest_to_rest_params(start, target, T)
     q0 = inverse_kinematics(ref["start"], L1, L2)
-    return Example(
-        name="planar_arm",
-        model=model,
-        servo=tasks["tip"],
-        q0=q0,
-        qd0=jnp.zeros_like(q0),
-        t_final=float(t_final),
-        tasks=tasks,
-        mechanism=mech,
-        description=(
-            "Two-link arm (base fixed, elbow and tip free points, two bars) with joint torques; "
-            "n = 4, m = 2, l = 2 (fully actuated).  Task: tip position."
-        ),
-        extras={"inverse_kinematics": inverse_kinematics},
-        structure=STRUCTURE,
-        cli_defaults=CLI_DEFAULTS,
-    )
+    return example(mech, DEFAULT_TASK, q0, None, t_final, tasks={"tip": ServoConstraint(sigma_tip, ref)},
+                   structure=STRUCTURE, cli_defaults=CLI_DEFAULTS, extras={"inverse_kinematics": inverse_kinematics},
+                   description="Two-link arm (base fixed, elbow and tip free points, two bars) with joint torques; "
+                   "n = 4, m = 2, l = 2 (fully actuated).  Task: tip position.")

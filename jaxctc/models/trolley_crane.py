@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from .. import _config
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, rest_to_rest
+from ._base import Example, _rest_to_rest_params, example, rest_to_rest
 
 __all__ = ["trolley_crane", "sigma_load", "exact_solution", "exact_inputs", "ExactSolution"]
 
@@ -137,25 +137,11 @@ def trolley_crane(
     mech.force("trolley", (1.0, 0.0), name="F")
     mech.cable("trolley", "load", name="T")
     model = mech.build()
-    f = jnp.result_type(float)
-    ref = {"start": jnp.asarray(start, f), "target": jnp.asarray(target, f), "T": jnp.asarray(T, f)}
-    tasks = {"load": ServoConstraint(sigma_load, ref)}
+    ref = _rest_to_rest_params(start, target, T)
     ex0 = _config.jit(exact_solution)(0.0, model.params, ref)
-    return Example(
-        name="trolley_crane",
-        model=model,
-        servo=tasks["load"],
-        q0=ex0.q,
-        qd0=ex0.qd,
-        t_final=float(t_final),
-        tasks=tasks,
-        mechanism=mech,
-        description=(
-            "Gantry crane: trolley on a rail (slider z = 0) driven by F, load point mass on a "
-            "cable of variable length with tension T; n = 4, m = 1, l = 2.  Task: load position "
-            "(relative degree 4, singular coupling: tangential)."
-        ),
-        extras={"exact_solution": exact_solution, "exact_inputs": exact_inputs},
-        structure=STRUCTURE,
-        cli_defaults=CLI_DEFAULTS,
-    )
+    return example(model, DEFAULT_TASK, ex0.q, ex0.qd, t_final, tasks={"load": ServoConstraint(sigma_load, ref)},
+                   mechanism=mech, structure=STRUCTURE, cli_defaults=CLI_DEFAULTS,
+                   extras={"exact_solution": exact_solution, "exact_inputs": exact_inputs},
+                   description="Gantry crane: trolley on a rail (slider z = 0) driven by F, load point mass on a "
+                   "cable of variable length with tension T; n = 4, m = 1, l = 2.  Task: load position "
+                   "(relative degree 4, singular coupling: tangential).")

@@ -30,21 +30,22 @@ import contextlib
 import dataclasses
 import math
 import warnings
-from typing import Any, NamedTuple, Optional
+from typing import Any, ClassVar, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _config
-from ._controller import ControlOutput, Controller
-from ._model import Model, ServoConstraint
-from ._loops import entangle
-from ._taylor import (
+from .. import _checks as checks, _config
+from .._controller import ControlOutput, Controller
+from .._model import Model, ServoConstraint
+from .._numerics.arrays import _array_residual, _cold_guess, _Layout
+from .._numerics.loops import entangle
+from .._numerics.taylor import (
     DETERMINED_TOL,
+    MODES,
     NULL_RCOND,
     RELATIVE_DEGREE_RTOL,
-    _after,
     _concrete,
     _dyn_series,
     _Opts,
@@ -52,11 +53,11 @@ from ._taylor import (
     _prepare,
     _sigma_series,
     _solve,
-    _state_series,
-    _static_guess,
     relative_degree,
-    taylor_shift,
 )
+from .._simulate import Trajectory
+from .._structure import task_structure
+from .base import InverseDynamicsMethod
 
 __all__ = [
     "relative_degree",
@@ -66,70 +67,10 @@ __all__ = [
     "RELATIVE_DEGREE_RTOL",
     "NULL_RCOND",
     "DETERMINED_TOL",
+    "DerivativeArray",
 ]
 
 Array = jax.Array
-
-
-class _Layout(NamedTuple):
-    """Sizes and the flat layout of the unknowns: Q = q^(0..r) (or q^(2..r) when `fixed`, the
-    controller's array with the measured (q, q')), Lam = lam^(0..r-2), U = u^(0..r-2)."""
-
-    n: int
-    m: int
-    l: int
-    r: int
-    fixed: bool = False
-
-    @property
-    def nq(self):
-        return self.r - 1 if self.fixed else self.r + 1
-
-    def split(self, z):
-        n, m, l, c = self.n, self.m, self.l, self.r - 1
-        a, b = self.nq * n, self.nq * n + c * m
-        return z[:a].reshape(self.nq, n), z[a:b].reshape(c, m), z[b:].reshape(c, l)
-
-    def join(self, Q, Lam, U):
-        return jnp.concatenate([jnp.ravel(Q), jnp.ravel(Lam), jnp.ravel(U)])
-
-    def shift(self, z, h):
-        return self.join(*(taylor_shift(x, h) for x in self.split(z)))
-
-    @property
-    def u_cols(self):
-        s = self.nq * self.n + (self.r - 1) * self.m
-        return (s, s + self.l)
-
-    @property
-    def state_cols(self):  # columns of (q, q') among the unknowns (none for the controller)
-        return None if self.fixed else (0, 2 * self.n)
-
-
-def _array_residual(lay: _Layout, mode: str):
-    """z -> [sigma^(0..r); phi^(0..r); g^(0..r-2)] of the inverse-dynamics array; args = (model,
-    servo, t)."""
-
-    def F(z, args):
-        model, servo, t = args
-        Q, Lam, U = lay.split(z)
-        parts = [_sigma_series(servo, Q, t, lay.r, mode).ravel()]
-        if lay.m:
-            parts.append(_phi_series(model, Q, t, lay.r, mode).ravel())
-        parts.append(_dyn_series(model, Q, Lam, U, t, lay.r - 2, mode).ravel())
-        return jnp.concatenate(parts)
-
-    return F
-
-
-@_config.jit(static_argnames=("lay", "mode"))
-def _cold_guess(model, q, qd, t, lay: _Layout, mode):
-    """Guess for the array at (q, qd, t): the motion under the static inputs held constant."""
-    lam0, u0 = _static_guess(model, q, qd, t)
-    U = [u0] + [jnp.zeros_like(u0)] * (lay.r - 2)
-    Q, Lam = _state_series(model, _after(q, u0), qd, t, U, lay.r - 2, mode)  # its LU after the guess's SVD
-    Qs = jnp.stack(Q[2:] if lay.fixed else Q)
-    return lay.join(Qs, jnp.stack(Lam).reshape(lay.r - 1, lay.m), jnp.stack(U))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -261,8 +202,6 @@ def derivative_array_inverse_dynamics(
         if not _concrete(q0, qd0, ts, model, servo):
             raise ValueError("derivative_array_inverse_dynamics: pass 'order' and 'integrate' when tracing "
                              "(the task structure is found from concrete values)")
-        from ._structure import task_structure
-
         ts_ = task_structure(model, servo, q0, qd0, t0, mode=mode)
         internal = ts_.internal_dimension
         order = ts_.order if order is None else int(order)
@@ -378,7 +317,7 @@ class DerivativeArrayCTC(Controller):
                              "pass relative_degree=(...) or use DerivativeArrayCTC.for_task(...) outside jit")
         # concrete values inside a caller's trace: evaluate now instead of staging; at top level
         # the compiled programs (under ensure_compile_time_eval they run op by op: 2x slower)
-        with contextlib.nullcontext() if _config._top_level() else jax.ensure_compile_time_eval():
+        with jax.ensure_compile_time_eval() if _config.staging() else contextlib.nullcontext():
             rd = relative_degree(model, servo, q0, qd0, t0, mode=mode)
         if np.any(rd < 0):
             raise ValueError(f"DerivativeArrayCTC: servo-constraint(s) {np.flatnonzero(rd < 0).tolist()} see no input")
@@ -460,3 +399,69 @@ class DerivativeArrayCTC(Controller):
             if lens != tuple(self.relative_degree):
                 raise ValueError(f"DerivativeArrayCTC: gains per output must have r_i = {self.relative_degree} "
                                  f"entries, got {lens}")
+
+
+# ------------------------------------------------------------------------------------------------
+# The inverse-dynamics method object
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DerivativeArray(InverseDynamicsMethod):
+    """Inverse dynamics from the derivative array, solved pointwise (docs/theory.md, section 4D).
+
+    At each time the servo-constraints sigma^(0..r), the geometric constraints phi^(0..r) and the
+    dynamics (3.1) differentiated 0..r-2 times, all exact by Taylor-mode autodiff, are solved by
+    minimum-norm Gauss-Newton for the derivatives of q (to order r), lam and u (to order r-2):
+    no numerical differentiation of the task, so the input error does not grow as h shrinks.
+    Free directions of (q, q') (the internal dynamics) are integrated by RK4 on the projected
+    vector field.
+
+    Arguments:
+        order: the array order r; None (default) finds it with `task_structure` at the start
+            (needs concrete arguments: under `jax.jit` pass `order` and `integrate`).
+        integrate: integrate the internal dynamics (None: when the internal dimension is > 0).
+        tol: tolerance on the scaled residual; max_iter: Gauss-Newton iterations per solve.
+        mode: Taylor mode, "jet" (`jax.experimental.jet`) or "jvp" (nested JVPs, for models
+            using a primitive jet lacks).
+
+    The stats hold per step "iterations", "residual", "cond" (equilibrated condition number),
+    "undetermined" (how much of u^(0) lies in the null space; SINGULAR when it does) and
+    "free_state", plus "order" (`task_structure` gives the internal dimension).
+    """
+
+    name: ClassVar[str] = "derivative_array"
+    float64_required: ClassVar[bool] = True
+
+    order: Optional[int] = dataclasses.field(default=None, metadata=dict(static=True))
+    integrate: Optional[bool] = dataclasses.field(default=None, metadata=dict(static=True))
+    tol: float = dataclasses.field(default=1e-10, metadata=dict(static=True))
+    max_iter: int = dataclasses.field(default=8, metadata=dict(static=True))
+    mode: str = dataclasses.field(default="jet", metadata=dict(static=True))
+
+    def check(self, model, servo, ts, q0, qd0, dims) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"DerivativeArray: 'mode' must be one of {MODES}, got {self.mode!r}")
+        checks.positive_int(self.max_iter, "max_iter", "DerivativeArray")
+        checks.positive_tol(self.tol, "tol", "DerivativeArray")
+        if self.order is not None and int(self.order) < 2:
+            raise ValueError(f"DerivativeArray: 'order' must be >= 2 (inputs act at acceleration level), got {self.order}")
+
+    def prepare(self, model, servo, ts, q0, qd0) -> "DerivativeArray":
+        """The method with `order` and `integrate` from `task_structure` at the (concrete)
+        start, found here once instead of inside the compiled solve; unchanged when both are
+        given or the arguments are traced (then `solve` asks for them)."""
+        if (self.order is not None and self.integrate is not None) or not _concrete(q0, qd0, ts, model, servo):
+            return self
+        st = task_structure(model, servo, q0, qd0, ts[0], mode=self.mode)
+        return dataclasses.replace(self, order=st.order if self.order is None else self.order,
+                                   integrate=st.internal_dimension > 0 if self.integrate is None else self.integrate)
+
+    def solve(self, model, servo, ts, q0, qd0):
+        q, qd, u, lam, status, stats = derivative_array_inverse_dynamics(
+            model, servo, ts, q0, qd0, order=self.order, integrate=self.integrate, tol=self.tol,
+            max_iter=self.max_iter, mode=self.mode,
+        )
+        arrays = {k: v for k, v in stats.items() if hasattr(v, "shape")}
+        scalars = {k: v for k, v in stats.items() if not hasattr(v, "shape") and v is not None}
+        return Trajectory(ts, q, qd, u, lam, status), {**arrays, **scalars}

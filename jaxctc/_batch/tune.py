@@ -4,7 +4,7 @@
 to the gains: the plant's Baumgarte gains alpha, beta (3.27), the servo gains K_alpha, K_beta of
 `LagrangeCTC` (3.31), or the PD gains K_P, K_D of `DiscretizationCTC` (docs/theory.md, section
 4B).  `tune` runs `optax` on the batch-mean loss over a `jaxctc.TaskSet` (`jax.vmap` of
-`closed_loop` over tasks) and returns a `TuneResult`.  Losses: `jaxctc._losses`; shipped tuning
+`closed_loop` over tasks) and returns a `TuneResult`.  Losses: `losses`; shipped tuning
 problems: `jaxctc.models.baumgarte_problem`, `servo_problem`, `crane_servo_problem`; command
 line ``jaxctc tune``: `jaxctc._cli`; loss curves: `jaxctc.plot.plot_tuning`.
 
@@ -56,16 +56,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _config
-from ._evaluate import configure
-from ._loops import entangle
-from ._gains import GainMap
-from ._losses import tracking_loss
-from ._simulate import Plant, Rollout, checks_delay, closed_loop
-from ._status import Status
-from ._stepping import DEFAULT_DIVERGENCE, Divergence
-from . import _checks as checks
-from ._tasks import TaskSet
+from .. import _config
+from .evaluate import configure
+from .._numerics.loops import entangle
+from .gains import GainMap
+from .losses import tracking_loss
+from .._simulate import Plant, Rollout, checks_delay, closed_loop
+from .._status import Status
+from .._stepping import DEFAULT_DIVERGENCE, Divergence
+from .. import _checks as checks
+from .tasks import TaskSet
 
 __all__ = ["TuneResult", "tune", "tuning_objective", "gradient_mode", "evaluation_counts", "FORWARD_MAX_PARAMS",
            "GainMap"]
@@ -159,6 +159,7 @@ def tuning_objective(
             pass only.  Neither is jitted; the task arrays are arguments, so one compilation
             serves every task set of the same shapes.
     """
+    _config.require_x64("tuning_objective")
     plant = Plant.of(plant, "tune")
     divergence = Divergence.of(divergence, "tune")
     checks.controller_gains(controller, f"tune: {type(controller).__name__}")
@@ -407,6 +408,7 @@ def tune(
             or gains that make every rollout fail: nothing to learn from), or when the loss or
             the gains become non-finite (e.g. a NaN learning rate), naming the step.
     """
+    _config.require_x64("tune")
     t_start = time.perf_counter()
     steps = int(steps)
     if steps < 0:

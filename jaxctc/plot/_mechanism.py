@@ -8,7 +8,7 @@ from typing import Optional
 
 import numpy as np
 
-from .plot import _np, figure
+from ._figure import _np, figure
 
 __all__ = ["draw_mechanism", "plot_snapshots", "animate"]
 

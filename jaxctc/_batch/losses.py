@@ -14,7 +14,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from ._simulate import Rollout
+from .._simulate import Rollout
 
 __all__ = ["tracking_loss", "constraint_drift_loss", "effort_loss", "input_rate_loss", "weighted"]
 

@@ -37,7 +37,7 @@ differentiated.  Parameter keys: ``"g"``; ``"m_<point>"`` (point mass); ``"m_<ba
 ``"d_<thruster>"``, ``"s_<thruster>"`` (application fraction along its bar); ``"k_<spring>"``,
 ``"l0_<spring>"``; ``"c_<damper>"`` (damper coefficient); ``"L_<distance>"``; ``"axis_<slider>"``,
 ``"origin_<slider>"``.  (The builder state is here; the records of a built mechanism (`Drawing`)
-and its model functions are in `jaxctc._natural_functions`.)
+and its model functions are in `jaxctc.natural._functions`.)
 """
 
 from __future__ import annotations
@@ -48,9 +48,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import Model, mass_matrix
-from ._natural_functions import (BarSpec, CableSpec, DamperSpec, DistanceSpec, Drawing, ForceSpec, PointSpec,
-                                 SliderSpec, SpringSpec, TorqueSpec, bar_mass_block, find, functions, point_position)
+from .._model import Model, mass_matrix
+from ._functions import (
+    BarSpec,
+    CableSpec,
+    DamperSpec,
+    DistanceSpec,
+    Drawing,
+    ForceSpec,
+    PointSpec,
+    SliderSpec,
+    SpringSpec,
+    TorqueSpec,
+    bar_mass_block,
+    find,
+    functions,
+    point_position,
+)
 
 __all__ = ["Mechanism", "Drawing", "bar_mass_block", "PointSpec", "BarSpec", "CableSpec", "ForceSpec",
            "TorqueSpec", "SliderSpec", "DistanceSpec", "SpringSpec", "DamperSpec"]

@@ -16,7 +16,7 @@ tasks), so memory stays bounded at any batch size:
   chunk's sha256 and rows in its manifest); `resume=True` skips the verified chunks already
   there, so an interrupted evaluation continues where it stopped and gives the same result as
   an uninterrupted one.  The result (`BatchResult`), its files and the
-  checkpoint files are in `jaxctc._results`.
+  checkpoint files are in `results` and `checkpoint`.
 
 Several hosts
 -------------
@@ -46,16 +46,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _config, _checks as checks
-from ._controller import Controller
-from ._dynamics import formulation
-from ._model import Model
-from ._results import (FORMAT_VERSION, TRAJECTORY, BatchResult, ResultFileError, json_default, load, new_run_id,
-                       open_checkpoint, save_chunk)
-from ._simulate import Plant, Rollout, checks_delay, closed_loop
-from ._stepping import DEFAULT_DIVERGENCE, Divergence
-from ._status import SolverError, Status
-from ._tasks import TaskSet
+from .. import _config, _checks as checks
+from .._version import __version__
+from .._controller import Controller
+from .._dynamics import formulation
+from .._model import Model
+from .results import FORMAT_VERSION, TRAJECTORY, BatchResult, ResultFileError, json_default, load, new_run_id
+from .checkpoint import open_checkpoint, save_chunk
+from .._simulate import Plant, Rollout, checks_delay, closed_loop
+from .._stepping import DEFAULT_DIVERGENCE, Divergence
+from .._status import SolverError, Status
+from .tasks import TaskSet
 
 __all__ = ["evaluate", "BatchResult", "load", "METRICS", "configure", "DEFAULT_SETTLE_TOL"]
 
@@ -337,6 +338,7 @@ def evaluate(
     Returns:
         `BatchResult` (metrics (B, ...) per task, status per task, kept trajectories, metadata).
     """
+    _config.require_x64("evaluate")
     plant = Plant.of(plant, "evaluate")
     if not isinstance(tasks, TaskSet):
         raise TypeError(f"evaluate: argument 'tasks' must be a jaxctc.TaskSet, got {type(tasks).__name__}")
@@ -406,7 +408,7 @@ def evaluate(
     n_slots = int(np.bincount(chunk_of_kept).max()) if keep_idx.size else 0
     ckdir = None if checkpoint is None else os.fspath(checkpoint)
     run_id = new_run_id()
-    ckpt = None  # locked (process 0), verified, resumed with the checkpoint's run id: jaxctc._results
+    ckpt = None  # locked (process 0), verified, resumed with the checkpoint's run id: checkpoint.open_checkpoint
     if ckdir is not None:
         ckpt = open_checkpoint(ckdir, fingerprint, n_chunks, resume=resume, write=is_main, run_id=run_id,
                                rows=[min(chunk, B - i * chunk) for i in range(n_chunks)],
@@ -462,11 +464,9 @@ def evaluate(
                                          "by another version); use another folder or resume=False to start over")
         trajectories = {f.name: gather(TRAJECTORY + f.name) for f in dataclasses.fields(Rollout)}
 
-    import jaxctc
-
     meta = dict(
         format=FORMAT_VERSION,
-        jaxctc_version=jaxctc.__version__,
+        jaxctc_version=__version__,
         jax_version=jax.__version__,
         date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         tasks=B,

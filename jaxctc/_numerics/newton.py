@@ -18,8 +18,8 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._loops import entangle
-from ._status import Status
+from .loops import entangle
+from .._status import Status
 
 __all__ = ["NewtonSolution", "newton", "equilibrate", "PIVOT_TOL"]
 

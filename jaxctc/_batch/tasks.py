@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _config
-from ._model import Model, ServoConstraint
-from ._simulate import consistent_initial_conditions
+from .. import _config
+from .._model import Model, ServoConstraint
+from .._simulate import consistent_initial_conditions
 
 __all__ = ["TaskSet", "MASS_KEYS"]
 

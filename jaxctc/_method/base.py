@@ -19,11 +19,11 @@ from typing import Any, ClassVar, Union
 
 import jax
 
-from . import _config, _checks as checks
-from ._model import Dims, Model, ServoConstraint, validate_servo
-from ._simulate import Trajectory
-from ._status import raise_on_failure
-from ._structure import warn_if_non_minimum_phase
+from .. import _config, _checks as checks
+from .._model import Dims, Model, ServoConstraint, validate_servo
+from .._simulate import Trajectory
+from .._status import raise_on_failure
+from .._structure import warn_if_non_minimum_phase
 
 __all__ = ["InverseDynamicsMethod", "inverse_dynamics", "method_from"]
 

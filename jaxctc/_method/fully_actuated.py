@@ -14,12 +14,12 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from . import _checks as checks
-from ._inverse import InverseDynamicsMethod
-from ._kinematics import levels, time_derivative
-from ._newton import newton
-from ._simulate import Trajectory
-from ._status import Status
+from .. import _checks as checks
+from .base import InverseDynamicsMethod
+from .._kinematics import levels, time_derivative
+from .._numerics.newton import newton
+from .._simulate import Trajectory
+from .._status import Status
 
 __all__ = ["FullyActuated"]
 

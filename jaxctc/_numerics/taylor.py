@@ -25,11 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import jet as _jet
 
-from . import _config
-from ._model import Model, ServoConstraint
-from ._loops import entangle
-from ._newton import equilibrate, _value_and_jacfwd
-from ._status import Status
+from .. import _config
+from .._model import Model, ServoConstraint
+from .loops import entangle
+from .newton import equilibrate, _value_and_jacfwd
+from .._status import Status
 
 __all__ = ["taylor_derivatives", "time_series", "taylor_shift", "relative_degree", "MODES", "RELATIVE_DEGREE_RTOL",
            "NULL_RCOND", "DETERMINED_TOL"]

@@ -21,6 +21,9 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ._figure import _np, figure
+from ._mechanism import animate, draw_mechanism, plot_snapshots
+
 __all__ = [
     "figure",
     "plot_trajectory",
@@ -47,18 +50,6 @@ _TITLES = {
     "servo_error": ("σ", "servo error σ"),
     "constraint_error": ("φ", "constraint error φ"),
 }
-
-
-def figure(figsize=(7.0, 4.0), **kwargs):
-    """An empty `matplotlib.figure.Figure` with an Agg canvas attached, without pyplot: savefig,
-    animation and notebook display all work.  Keyword arguments go to `Figure`; add axes with
-    ``fig.subplots()``."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize, **kwargs)
-    FigureCanvasAgg(fig)
-    return fig
 
 
 def _model_of(model):
@@ -90,10 +81,6 @@ def _labels(model, which: str, count: int) -> tuple[str, ...]:
         # one servo-constraint per input: name them after the input they are paired with
         return tuple(f"σ{i + 1}" for i in range(count))
     raise ValueError(f"unknown field {which!r}")
-
-
-def _np(x) -> np.ndarray:
-    return np.asarray(x, dtype=np.float64)
 
 
 def _mark_failures(ax, t: np.ndarray, status) -> None:
@@ -201,7 +188,7 @@ def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.
 
 
 def _status_names():
-    from ._status import Status
+    from .._status import Status
 
     return Status
 
@@ -367,7 +354,6 @@ def plot_tuning(result, *, title: Optional[str] = None, figsize=(7.0, 3.6)):
     return fig
 
 
-from ._plot_mechanism import animate, draw_mechanism, plot_snapshots  # noqa: E402
 
 
 def plot_stability_chart(chart, *, ax=None, points=None, title: Optional[str] = None, vmax: float = 2.0,

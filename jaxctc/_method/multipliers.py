@@ -22,15 +22,16 @@ from typing import Any, ClassVar, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import _config, _small, _checks as checks
-from ._controller import ControlOutput, Controller
-from ._dynamics import dynamics_terms, mass_inverse
-from ._inverse import InverseDynamicsMethod
-from ._kinematics import baumgarte_rhs, constraint_jacobian, jacobian, servo_levels
-from ._model import Model, ServoConstraint
-from ._simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory
-from ._status import Status
-from ._stepping import Sample, time_loop
+from .. import _config, _checks as checks
+from .._numerics import small as _small
+from .._controller import ControlOutput, Controller
+from .._dynamics import dynamics_terms, mass_inverse
+from .base import InverseDynamicsMethod
+from .._kinematics import baumgarte_rhs, constraint_jacobian, jacobian, servo_levels
+from .._model import Model, ServoConstraint
+from .._simulate import DEFAULT_ALPHA, DEFAULT_BETA, Trajectory
+from .._status import Status
+from .._stepping import Sample, time_loop
 
 __all__ = [
     "Coupling",

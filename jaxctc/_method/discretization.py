@@ -24,15 +24,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks as checks
-from ._controller import ControlOutput, Controller
-from ._inverse import InverseDynamicsMethod
-from ._kinematics import constraint_jacobian, servo_levels
-from ._loops import entangle
-from ._model import Model, ServoConstraint
-from ._newton import _newton
-from ._simulate import Trajectory
-from ._status import Status
+from .. import _checks as checks
+from .._controller import ControlOutput, Controller
+from .base import InverseDynamicsMethod
+from .._kinematics import constraint_jacobian, servo_levels
+from .._numerics.loops import entangle
+from .._model import Model, ServoConstraint
+from .._numerics.newton import _newton
+from .._simulate import Trajectory
+from .._status import Status
 
 __all__ = ["Discretization", "DiscretizationCTC", "static_inputs", "implicit_step", "SCHEMES"]
 
@@ -353,8 +353,8 @@ def input_relative_degree(model: Model, servo: ServoConstraint, q0, qd0, t0, *, 
     out are taken as relative degree 4, the mechanical case (a force acting through a cable or a
     spring).
     """
-    from ._multipliers import coupling
-    from ._taylor import _concrete, _input_appearance, _sensitivities
+    from .multipliers import coupling
+    from .._numerics.taylor import _concrete, _input_appearance, _sensitivities
 
     col = coupling(model, servo, q0, t0).column_coupled
     if not _concrete(q0, qd0, t0, model, servo):

@@ -1,0 +1,352 @@
+"""Result files of `jaxctc.evaluate`: `BatchResult`, `load`, atomic writes (checkpoints: `checkpoint`).
+
+A result file is one .npz: ``metric/<name>`` (B, ...) per metric, ``ts``, ``kept`` (K,) and
+``trajectory/<Rollout field>`` (K, N, ...) for the kept tasks, and ``meta.json`` (the metadata as
+a JSON string, with the ``run_id`` of the evaluation that produced it).  `load` checks all of it
+(every metric has B rows, every trajectory K) and raises `ResultFileError` naming the file and
+what is wrong.  `BatchResult.save` refuses to replace a result file of another run unless
+``overwrite=True``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import tempfile
+import uuid
+import zipfile
+import zlib
+from typing import Callable, Mapping, Optional, Union
+
+import jax
+import numpy as np
+
+from .._simulate import Rollout
+from .._status import Status
+
+__all__ = ["BatchResult", "load", "ResultFileError", "FORMAT_VERSION", "TRAJECTORY", "json_default", "atomic_savez",
+           "check_overwrite", "new_run_id"]
+
+FORMAT_VERSION = 1
+
+
+class ResultFileError(ValueError):
+    """A result file or checkpoint that cannot be used as it is.
+
+    Raised by `jaxctc.load` (truncated or empty file, bad CRC, missing entry, an array whose
+    leading dimension is not the task count, bad metadata), by `jaxctc.evaluate` with a
+    checkpoint (a folder in use by another process, a checkpoint of another evaluation, a
+    truncated manifest, chunks without a manifest) and by `BatchResult.save` (a result file of
+    another run in the way).  The message names the file and what is wrong; ``path`` and
+    ``problem`` hold the two parts.  The command line prints it as one line and exits with 2.
+    """
+
+    def __init__(self, path, problem: str):
+        self.path = os.fspath(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+    def __reduce__(self):  # picklable (e.g. across multiprocessing) despite the two-part constructor
+        return type(self), (self.path, self.problem)
+
+
+def new_run_id() -> str:
+    """A fresh run id (random, 16 hex digits) for one evaluation."""
+    return uuid.uuid4().hex[:16]
+
+#: Key prefixes in result files (TRAJECTORY also in checkpoint chunks).
+METRIC, TRAJECTORY = "metric/", "trajectory/"
+
+
+@dataclasses.dataclass
+class BatchResult:
+    """Per-task metrics of a batch evaluation (and the trajectories of a few kept tasks).
+
+    Fields:
+        metrics: {name: (B, ...) numpy array}, see the `metrics` argument of `jaxctc.evaluate`
+            (always "status" and "first_failure").
+        ts: (N,) control sample times.
+        kept: indices (K,) of the tasks whose full trajectories are stored.
+        trajectories: {Rollout field: (K, N, ...)} for the kept tasks (empty if none).
+        meta: JSON-able metadata (jaxctc version, model, controller and gains, seed, ts, date,
+            chunk size, devices, ...).
+    """
+
+    metrics: dict
+    ts: np.ndarray
+    kept: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0,), np.int64))
+    trajectories: dict = dataclasses.field(default_factory=dict)
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.metrics["status"].shape[0])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.metrics[name]
+
+    @property
+    def status(self) -> np.ndarray:
+        """(B,) worst step status per task (`jaxctc.Status` codes)."""
+        return self.metrics["status"]
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(B,) bool: tasks whose every step succeeded."""
+        return self.metrics["status"] == 0
+
+    def status_counts(self) -> dict[str, int]:
+        """{status name: number of tasks} for the statuses that occur."""
+        s = self.status
+        return {Status(int(c)).name: int(np.sum(s == c)) for c in np.unique(s)}
+
+    def trajectory(self, task: int) -> Rollout:
+        """The stored `Rollout` of a kept task (by its task index)."""
+        where = np.flatnonzero(self.kept == task)
+        if where.size == 0:
+            raise KeyError(f"BatchResult: task {task} was not kept; kept tasks: {self.kept.tolist()} "
+                           "(pass keep=[...] to jaxctc.evaluate)")
+        j = int(where[0])
+        return Rollout(**{f.name: self.trajectories[f.name][j] for f in dataclasses.fields(Rollout)})
+
+    def summary(self) -> str:
+        """A text table: status counts, quantiles of the error metrics, peak inputs."""
+        lines = [f"{len(self)} tasks, {self.meta.get('model', '?')} / {self.meta.get('controller', {}).get('name', '?')}"]
+        lines.append("status: " + ", ".join(f"{k} {v}" for k, v in self.status_counts().items()))
+        ok = self.ok
+        qs = (0.0, 0.5, 0.9, 0.99, 1.0)
+        head = f"{'metric (ok tasks)':<24}" + "".join(f"{'q' + format(q, 'g'):>12}" for q in qs)
+        lines += [head, "-" * len(head)]
+        for name in ("servo_rms", "servo_max", "servo_final", "constraint_max", "settling_time"):
+            if name not in self.metrics:
+                continue
+            v = np.asarray(self.metrics[name], np.float64)[ok]
+            row = "".join(f"{x:>12.3e}" for x in np.quantile(v, qs, method="nearest")) if v.size else "   (no successful task)"
+            lines.append(f"{name:<24}{row}")
+        if "u_peak" in self.metrics and ok.any():
+            up = np.asarray(self.metrics["u_peak"])[ok]
+            names = self.meta.get("input_names") or [f"u{i}" for i in range(up.shape[1])]
+            for i, nm in enumerate(names):
+                row = "".join(f"{x:>12.3e}" for x in np.quantile(up[:, i], qs, method="nearest"))
+                lines.append(f"{'|' + nm + '| peak':<24}{row}")
+        return "\n".join(lines)
+
+    # --- files ------------------------------------------------------------------------------------
+    def _arrays(self) -> dict[str, np.ndarray]:
+        arrays = {f"{METRIC}{k}": np.asarray(v) for k, v in self.metrics.items()}
+        arrays["ts"] = np.asarray(self.ts)
+        arrays["kept"] = np.asarray(self.kept, np.int64)
+        arrays.update({f"{TRAJECTORY}{k}": np.asarray(v) for k, v in self.trajectories.items()})
+        return arrays
+
+    def save(self, path: Union[str, os.PathLike], *, overwrite: bool = False) -> str:
+        """Write the result to `path` (an .npz: arrays plus the JSON metadata), atomically.
+
+        The file is written to a temporary file in the same folder and moved into place with
+        `os.replace`, so a reader (or a kill) never sees a half-written file; its mode is the
+        usual 0666 less the umask (0644 by default).  Load with `jaxctc.load`.
+
+        A file already at `path` is replaced only if it holds a result of the same run (the same
+        ``meta["run_id"]``, e.g. the same result saved twice) or if `overwrite` is true; else
+        `ResultFileError` (so two runs writing into one folder do not silently replace each
+        other's results).  Returns the path written.
+        """
+        path = os.fspath(path)
+        if not path.endswith(".npz"):
+            path += ".npz"
+        if not overwrite:
+            check_overwrite(path, self.meta.get("run_id"))
+        arrays = self._arrays()
+        arrays["meta.json"] = np.asarray(json.dumps(self.meta, sort_keys=True, default=json_default))
+        atomic_savez(path, arrays)
+        return path
+
+
+def check_overwrite(path: Union[str, os.PathLike], run_id: Optional[str], flag: str = "overwrite=True") -> None:
+    """Raise `ResultFileError` if `path` exists and is not a result file of run `run_id`.
+
+    `flag` is how the caller's user says "replace it" (``overwrite=True``, ``--overwrite``).
+    """
+    path = os.fspath(path)
+    if not os.path.lexists(path):
+        return
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta.json"]))
+    except Exception as e:
+        raise ResultFileError(path, f"exists and is not a readable jaxctc result file ({_why(e)}); pass {flag} to "
+                                    "replace it, or write elsewhere") from None
+    old = meta.get("run_id")
+    if run_id is None or old != run_id:
+        raise ResultFileError(
+            path, f"holds the result of another run (run id {old}, written {meta.get('date', '?')}, "
+                  f"command {meta.get('command')!r}); " + (f"this run is {run_id}" if run_id else "this is a new run")
+                  + f": pass {flag} to replace it, or write elsewhere")
+
+
+def _why(e: BaseException) -> str:
+    """A short description of a read error."""
+    if isinstance(e, EOFError) or (isinstance(e, ValueError) and "empty" in str(e).lower()):
+        return "empty or truncated file"
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _read_npz(path: str) -> dict[str, np.ndarray]:
+    """Every array of an .npz, read now (so that CRC errors show here).
+
+    Raises OSError if the file cannot be opened (missing, permissions), `ResultFileError` if its
+    content is not a readable npz (empty, truncated, bad CRC, pickled data, ...).
+    """
+    if os.path.isfile(path) and os.path.getsize(path) == 0:
+        raise ResultFileError(path, "is empty (0 bytes)")
+    with open(path, "rb") as fh:  # OSError for a missing or unreadable file
+        try:
+            z = np.load(fh, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            with z:
+                return {k: z[k] for k in z.files}
+        except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, KeyError, OSError, AttributeError) as e:
+            raise ResultFileError(path, f"is not a readable .npz file ({_why(e)}; truncated or corrupted?)") from None
+
+
+def _leading(path: str, arrays: Mapping[str, np.ndarray], keys, rows: int, what: str) -> None:
+    for k in keys:
+        a = arrays[k]
+        if a.ndim == 0 or a.shape[0] != rows:
+            raise ResultFileError(path, f"entry {k!r} has shape {a.shape}, expected a leading dimension of "
+                                        f"{rows} ({what}); the file is inconsistent (truncated or edited?)")
+
+
+def load(path: Union[str, os.PathLike]) -> BatchResult:
+    """Read a `BatchResult` written by `BatchResult.save`, checking it.
+
+    Every entry is read and checked: the metadata is valid JSON, every metric named in
+    ``meta["metrics"]`` (and "status") is there, every metric has one row per task
+    (``meta["tasks"]``), ``kept`` holds K task indices in range, every trajectory has K rows and
+    one sample per entry of ``ts``.
+
+    Raises:
+        OSError: a missing or unreadable file.
+        ResultFileError (a ValueError): anything wrong with its content (empty, truncated, bad
+            CRC, not a jaxctc result file, a missing entry, an array of the wrong length); the
+            message names the file and the problem.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path) and os.path.exists(path + ".npz"):
+        path += ".npz"
+    z = _read_npz(path)
+    if "meta.json" not in z:
+        raise ResultFileError(path, "is not a jaxctc result file (no 'meta.json' entry)")
+    try:
+        meta = json.loads(str(z["meta.json"]))
+    except ValueError as e:
+        raise ResultFileError(path, f"its 'meta.json' entry is not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise ResultFileError(path, "its 'meta.json' entry is not a JSON object")
+    names = list(meta.get("metrics") or [])
+    for name in names + ["status"]:
+        if METRIC + name not in z:
+            raise ResultFileError(path, f"has no entry {METRIC + name!r} (metric {name!r} of meta['metrics']); "
+                                        "the file is incomplete")
+    for k in ("ts", "kept"):
+        if k not in z:
+            raise ResultFileError(path, f"has no entry {k!r}; the file is incomplete")
+    B = meta.get("tasks", z[METRIC + "status"].shape[0] if z[METRIC + "status"].ndim else -1)
+    if not isinstance(B, int) or isinstance(B, bool):
+        raise ResultFileError(path, f"its metadata entry 'tasks' must be the task count, got {B!r}")
+    metric_keys = [k for k in z if k.startswith(METRIC)]
+    _leading(path, z, metric_keys, int(B), f"meta['tasks'] = {B} tasks")
+    kept, ts = z["kept"], z["ts"]
+    in_range = kept.size == 0 or (kept.min() >= 0 and kept.max() < B)
+    if kept.ndim != 1 or not np.issubdtype(kept.dtype, np.integer) or not in_range:
+        raise ResultFileError(path, f"entry 'kept' must hold task indices in [0, {B}), got {kept.dtype} {kept.shape}")
+    if ts.ndim != 1:
+        raise ResultFileError(path, f"entry 'ts' must be 1-D, got shape {ts.shape}")
+    traj_keys = [k for k in z if k.startswith(TRAJECTORY)]
+    _leading(path, z, traj_keys, kept.shape[0], f"{kept.shape[0]} kept tasks")
+    if kept.size:
+        missing = [f.name for f in dataclasses.fields(Rollout) if TRAJECTORY + f.name not in z]
+        if missing:
+            raise ResultFileError(path, f"has no entries {[TRAJECTORY + m for m in missing]} for its kept tasks")
+        for k in traj_keys:
+            if z[k].ndim < 2 or z[k].shape[1] != ts.shape[0]:
+                raise ResultFileError(path, f"entry {k!r} has shape {z[k].shape}, expected {ts.shape[0]} samples "
+                                            "(the length of 'ts') in its second dimension")
+
+    def strip(prefix):
+        return {k[len(prefix):]: z[k] for k in z if k.startswith(prefix)}
+
+    return BatchResult(metrics=strip(METRIC), ts=ts, kept=kept, trajectories=strip(TRAJECTORY), meta=meta)
+
+
+def json_default(x):
+    """`json.dumps` fallback: numpy scalars and arrays as numbers and lists, tuples as lists, else repr."""
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, tuple):
+        return list(x)
+    return repr(x)
+
+
+def _umask() -> int:
+    """The process's umask (read from /proc where possible: os.umask can only be read by setting it)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _atomic_write(path: str, write: Callable, mode: str, suffix: str = "") -> None:
+    """write(file) into a temporary file next to `path`, fsync, then os.replace it onto `path`.
+
+    The file gets mode 0666 less the umask (as `open` would give it), not mkstemp's 0600.
+    """
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=folder)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+        with os.fdopen(fd, mode) as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def atomic_savez(path: str, arrays: Mapping[str, np.ndarray]) -> str:
+    """np.savez(path, **arrays), atomically; returns the sha256 (hex) of the file written."""
+    data = _npz_bytes(arrays)
+    _atomic_write(path, lambda fh: fh.write(data), "wb", ".npz")
+    return hashlib.sha256(data).hexdigest()
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,43 @@
+"""Exit codes, usage errors and argument types of the command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+
+
+class UsageError(ValueError):
+    """A mistake in the arguments (unknown model or task, a controller the task cannot use, an
+    unwritable output folder, ...): one line on stderr and exit code 2, as argparse's errors."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors are one line on stderr (no usage dump)."""
+
+    def error(self, message):  # noqa: D401
+        sys.stderr.write(f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _number(cast, ok, expected: str):
+    """An argparse type: cast the text, keep it if ok(value), else say what was expected."""
+
+    def parse(text: str):
+        try:
+            v = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text}")
+        return v
+
+    return parse
+
+
+_positive_int = _number(int, lambda v: v >= 1, "a positive integer")
+_nonneg_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+_positive_float = _number(float, lambda v: 0 < v < float("inf"), "a positive number")
+_nonneg_float = _number(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
