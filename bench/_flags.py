@@ -6,7 +6,7 @@ none), used by `python -m bench` and the standalone workloads (`python -m bench.
   (measured, bench/NOTES.md); results are unchanged (checked against the CasADi and NumPy runs);
 - XLA's classic loop emitters instead of the newer fusion emitters (`jaxctc.COMPILER_OPTIONS`,
   here for every program, the jax.jit of the benchmark's own functions too): -15 % CPU time on
-  the W1 step (bench/NOTES.md, round 4); same results;
+  the W1 step (bench/NOTES.md, "XLA CPU flags"); same results;
 - one host device per core, so that W1 can also be run with the batch sharded over the cores
   ("jaxctc_sharded"), the counterpart of CasADi's map(B, "thread", cores).
 

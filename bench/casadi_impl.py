@@ -13,7 +13,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from .common import ALPHA, BETA, DT, K_ALPHA, K_BETA
+from .workloads import ALPHA, BETA, DT, K_ALPHA, K_BETA
 
 BUILD = os.path.join(os.path.dirname(__file__), "_build")
 

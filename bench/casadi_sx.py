@@ -1,12 +1,19 @@
 """CasADi SX functions (C, H, phi, sigma with the target as a parameter) of the W2 models, from
-the same parameter values as the jaxctc models."""
+the same parameter values as the jaxctc models, and the CasADi counterpart of jaxctc's direct
+discretization on them (`be_rollout`: W2 and W4)."""
 
 from __future__ import annotations
 
 import casadi as ca
 import numpy as np
 
+# private, kept: the least-squares static guess for (lam, u) that starts jaxctc's own Newton
+# march, so that CasADi's rootfinder starts from the same point (no public name computes it)
+from jaxctc._method.discretization import static_inputs
+
+from ._report import best_of
 from .casadi_impl import _norm, _smooth
+from .workloads import DT
 
 
 def model_sx(exm, servo):
@@ -70,3 +77,47 @@ def model_sx(exm, servo):
         sigma=ca.Function("sigma", [q, t, tg], [sig]),
     )
     return n, m, l, fns
+
+
+def be_rollout(exm, servo, targets, Nd, n_cores, reps, h=DT):
+    """The same backward-Euler residual as jaxctc's (`jaxctc.Discretization(scheme="be")`) in
+    CasADi SX, solved by CasADi's rootfinder('newton'), mapaccum over Nd steps of h, map over the
+    batch of targets (B, l) (threads): (best wall time of `reps` calls, final q (B, n))."""
+    n, m, l, fns = model_sx(exm, servo)
+    nz = n + m + l
+    z = ca.SX.sym("z", nz)
+    qk, vk = ca.SX.sym("q", n), ca.SX.sym("v", n)
+    t1 = ca.SX.sym("t1")
+    tg = ca.SX.sym("tg", servo.params["target"].shape[0])
+    v1, lam, u = z[:n], z[n:n + m], z[n + m:]
+    q1 = qk + h * v1
+    Mx = ca.DM(np.asarray(exm.model.M(exm.q0)))
+    A = fns["A"](q1)
+    dyn = ca.mtimes(Mx, v1 - vk) + h * (fns["C"](q1) + ca.mtimes(A.T, lam) - ca.mtimes(fns["H"](q1), u))
+    F = ca.vertcat(dyn, fns["phi"](q1), fns["sigma"](q1, t1, tg))
+    par = ca.vertcat(qk, vk, t1, tg)
+    G = ca.Function("G", [z, par], [F])
+    rf = ca.rootfinder("rf", "newton", G, {"abstol": 1e-13, "max_iter": 20, "error_on_fail": False})
+    # one step: carry x = (q, v, z) -> next carry
+    x = ca.MX.sym("x", 2 * n + nz)
+    tt = ca.MX.sym("tt")
+    tgm = ca.MX.sym("tg", tg.shape[0])
+    zn = rf(x[2 * n:], ca.vertcat(x[:n], x[n:2 * n], tt, tgm))
+    qn = x[:n] + h * zn[:n]
+    stepf = ca.Function("be_step", [x, tt, tgm], [ca.vertcat(qn, zn[:n], zn)])
+    acc = stepf.mapaccum("acc", Nd)
+    x0 = ca.MX.sym("x0", 2 * n + nz)
+    tsm = ca.MX.sym("ts", 1, Nd)
+    tgs = ca.MX.sym("tgs", tg.shape[0])
+    X = acc(x0, tsm, ca.repmat(tgs, 1, Nd))
+    roll = ca.Function("roll", [x0, tsm, tgs], [X[:n, Nd - 1]])
+    B = targets.shape[0]
+    rollB = roll.map(B, "thread", n_cores)
+    # every member starts at the model's start, with (lam, u) from the static guess (it does not
+    # depend on the target)
+    lam0, u0 = static_inputs(exm.model, exm.q0, exm.qd0, 0.0)
+    start = np.concatenate([np.asarray(exm.q0), np.asarray(exm.qd0), np.asarray(exm.qd0), np.asarray(lam0), np.asarray(u0)])
+    X0 = np.tile(start[:, None], (1, B))
+    ts = (np.arange(1, Nd + 1) * h)[None, :]
+    t, out = best_of(lambda: np.asarray(rollB(X0, ts, targets.T)), reps)
+    return t, out.T

@@ -9,11 +9,12 @@ being measured: ``python -m bench.host_speed --reference`` takes jaxctc's source
 from git into a temporary folder and builds there, in a child process that imports it (the line
 names the folder it imported).  2.6-3.0 s on a quiet host, 3.5-4.5 s on a slow one.  (Run from
 the repository's root with that code only on PYTHONPATH, `python -m` puts the root, and so the
-working tree's jaxctc, first on the import path: bench/NOTES.md, round 14.)  Nothing is run,
-only built.
+working tree's jaxctc, first on the import path: bench/NOTES.md, "How to measure".)  Nothing is
+run, only built.
 
-``python -m bench.host_speed --jaxctc-jit`` builds the same program with `jaxctc.jit` (jaxctc's
-XLA options, as its own entry points compile) instead: the figure of W7 (bench/startup.py).
+``python -m bench.host_speed --jaxctc-options`` builds the same program with jaxctc's XLA options
+(``jax.jit(..., compiler_options=jaxctc.COMPILER_OPTIONS)``, as jaxctc's own entry points
+compile) instead: the figure of W7 (bench/startup.py).
 """
 
 import io
@@ -57,7 +58,7 @@ def main(argv=None) -> float:
     args = sys.argv[1:] if argv is None else list(argv)
     if "--reference" in args:
         return _reference([a for a in args if a != "--reference"])
-    use_jaxctc_jit = "--jaxctc-jit" in args
+    with_options = "--jaxctc-options" in args
     jax.config.update("jax_enable_x64", True)
     import jaxctc
     from jaxctc import models
@@ -66,12 +67,12 @@ def main(argv=None) -> float:
     ctrl = jaxctc.LagrangeCTC(c.model, c.servo, k_alpha=10.0, k_beta=25.0)
     q0 = jnp.tile(c.q0, (64, 1))
     ts = jnp.linspace(0.0, 1.0, 100)
-    jit = jaxctc.jit if use_jaxctc_jit else jax.jit
-    f = jit(jax.vmap(lambda q: jaxctc.closed_loop(c.model, ctrl, q, c.qd0, ts, throw=False).servo_error))
+    kw = dict(compiler_options=jaxctc.COMPILER_OPTIONS) if with_options else {}
+    f = jax.jit(jax.vmap(lambda q: jaxctc.closed_loop(c.model, ctrl, q, c.qd0, ts, throw=False).servo_error), **kw)
     t0 = time.perf_counter()
     f.lower(q0).compile()
     dt = time.perf_counter() - t0
-    how = " with jaxctc.jit" if use_jaxctc_jit else ""
+    how = " with jaxctc.COMPILER_OPTIONS" if with_options else ""
     where = os.path.dirname(os.path.dirname(os.path.abspath(jaxctc.__file__)))
     print(f"host speed: {dt:.2f} s to build one closed-loop configuration{how} (jaxctc {jaxctc.__version__} from {where})")
     return dt

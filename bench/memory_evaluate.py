@@ -12,13 +12,13 @@ import argparse
 import resource
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import jaxctc
 import jaxctc.models
-from jaxctc._evaluate import evaluate
-from jaxctc._tasks import TaskSet
+from jaxctc import TaskSet, evaluate
 
 
 def rss_mib() -> float:
@@ -31,11 +31,12 @@ def main():
     ap.add_argument("--chunk", type=int, default=64)
     ap.add_argument("--horizon", type=float, default=0.5)
     a = ap.parse_args()
+    jax.config.update("jax_enable_x64", True)
     ex = jaxctc.models.get("crane")
     ctrl = jaxctc.LagrangeCTC(ex.model, ex.servo)
     ts = jnp.arange(int(round(a.horizon / 0.005)) + 1) * 0.005
     tasks = TaskSet.sample(ex, a.tasks, seed=0)
-    kw = dict(substeps=2, disturbance_std=0.2, chunk_size=a.chunk, progress=False)
+    kw = dict(substeps=2, options=jaxctc.LoopOptions(disturbance_std=0.2), chunk_size=a.chunk, progress=False)
     t = time.perf_counter()
     evaluate(jaxctc.Plant(ex.model), ctrl, tasks[: a.chunk], ts, **kw)
     base = rss_mib()

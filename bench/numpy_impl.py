@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .common import ALPHA, BETA, DT, K_ALPHA, K_BETA, smooth
+from .workloads import ALPHA, BETA, DT, K_ALPHA, K_BETA, smooth
 
 
 class CraneNumpy:

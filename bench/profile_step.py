@@ -2,10 +2,10 @@
 
 Runs the W1 rollout (jit(vmap(closed_loop)), LagrangeCTC + RK4 crane, 50 steps) once under
 `jax.profiler.trace`, takes the duration of every XLA CPU thunk (fusion, dot, copy, ...) that runs
-once per step, and attributes it to the jaxctc source line of the thunk's root instruction (the
+inside the time loop, and attributes it to the jaxctc source line of the thunk's root instruction (the
 stack frames XLA keeps in the optimised HLO).  Prints ns per batch member and step, by line and by
 thunk.  Uses the same XLA flags as `python -m bench` (set them in XLA_FLAGS before running to
-compare others).  This is how the rounds in bench/NOTES.md were profiled.
+compare others).  This is how the profiles in bench/NOTES.md were taken.
 """
 
 from __future__ import annotations
@@ -24,8 +24,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type= --xl
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from .common import batch_states, crane  # noqa: E402
-from .run import jax_w1  # noqa: E402
+from .workloads import W1_UNROLL, batch_states, crane, jax_w1  # noqa: E402
 
 STEPS = 50
 
@@ -74,6 +73,7 @@ def main(argv=None) -> int:
         top = int(args[i + 1])
         del args[i : i + 2]
     B = int(args[0]) if args else 2048
+    jax.config.update("jax_enable_x64", True)
     ex = crane()
     q0, qd0 = (jnp.asarray(a) for a in batch_states(ex, B))
     comp = jax_w1(ex, STEPS).lower(q0, qd0).compile()
@@ -88,16 +88,22 @@ def main(argv=None) -> int:
         if e.get("ph") == "X":
             total[e["name"]] += e.get("dur", 0.0)
             count[e["name"]] += 1
-    # thunks inside the time loop run once per step (STEPS or STEPS + 1 times); us -> ns per member-step
-    per = {k: v * 1e3 / count[k] / B for k, v in total.items() if count[k] in (STEPS, STEPS + 1)}
+    # thunks inside the time loop run at least once per loop iteration (W1_UNROLL steps each; the
+    # RK4 stage loop's more often); the others once or a few times per call.  us -> ns per member-step
+    # (only the HLO's own instructions, not the containers that hold others: the executor, loops, calls)
+    def leaf(name):
+        return (not name.startswith(("while", "conditional", "call"))
+                and re.search(r"^\s*%" + re.escape(name) + r" = ", hlo, re.M) is not None)
+
+    per = {k: v * 1e3 / STEPS / B for k, v in total.items() if count[k] >= STEPS // W1_UNROLL and leaf(k)}
     stack = _frames(hlo)
     by_line = collections.Counter()
     for name, ns in per.items():
         m = re.search(r"^\s*%" + re.escape(name) + r" = .*?stack_frame_id=(\d+)", hlo, re.M)
         frames = [f for f in stack(int(m.group(1)))] if m else []
-        frames = [f for f in frames if not f[0].startswith(("run.py", "profile_step.py"))]
+        frames = [f for f in frames if not f[0].startswith(("workloads.py", "profile_step.py"))]
         by_line[f"{frames[-1][0]}:{frames[-1][2]} ({frames[-1][1]})" if frames else "(no source)"] += ns
-    print(f"W1 step, B = {B}: {len(per)} thunks per step, {sum(per.values()):.0f} ns per member-step "
+    print(f"W1 step, B = {B}: {len(per)} thunks in the time loop, {sum(per.values()):.0f} ns per member-step "
           f"(under the profiler); XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     print("\nby source line of the root instruction:")
     for k, v in by_line.most_common(top):

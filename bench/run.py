@@ -1,5 +1,11 @@
-"""`python -m bench [--smoke] [--out DIR]`: W1 closed loop, W2 direct discretization, W3 gradient, W4 tangential inverse dynamics at equal accuracy,
-W5 stability chart, W6 derivative-array controller and inverse dynamics (bench/w6.py), compile times, horizon scaling; jaxctc vs CasADi generated C vs batched NumPy, side by side."""
+"""`python -m bench [--smoke] [--out DIR]`: W1 closed loop, W2 direct discretization, W3 gradient,
+W4 tangential inverse dynamics at equal accuracy (bench/w4.py), W5 stability chart
+(bench/stability.py), W6 derivative-array controller and inverse dynamics (bench/w6.py), W7 build
+time and start-up (bench/startup.py), compile times, horizon scaling; jaxctc vs CasADi generated C
+vs batched NumPy, side by side.
+
+The top of bench/'s imports: this module imports the workload modules, which import only
+`bench.workloads`, `bench._report` and the competitors' implementations, never this one."""
 
 from __future__ import annotations
 
@@ -9,7 +15,6 @@ import json
 import os
 import platform
 import sys
-import time
 
 import numpy as np
 
@@ -17,14 +22,14 @@ import jax
 import jax.numpy as jnp
 
 import jaxctc
-from jaxctc._discretization import static_inputs
 
-from .common import DT, batch_states, best_of as _best, crane, crane_numbers
+from . import stability as w5_mod, startup as w7_mod, w4 as w4_mod, w6 as w6_mod
+from ._report import batch_timing, best_of as _best, compiled_timing, fmt as _fmt, rel
 from .numpy_impl import CraneNumpy
+from .workloads import (DT, W1_UNROLL, batch_states, crane, crane_numbers, crane_tuning, gradient_mode, jax_w1,
+                        jax_w1_sharded)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
 
 
 def peak_flops():
@@ -35,57 +40,13 @@ def peak_flops():
     return 2.0 * n**3 / t
 
 
-#: closed_loop(unroll=...) of the W1 rollout: 2 steps per loop iteration (+10 % throughput,
-#: about twice the compile time, same results; bench/NOTES.md round 4)
-W1_UNROLL = 2
-
-
-def jax_w1(ex, N):
-    """The W1 rollout, jit(vmap) over the starts: the state after N steps and the run's worst
-    status, stored as the reference stores it (closed_loop(save="final"): nothing per step)."""
-    ctl = jaxctc.LagrangeCTC(ex.model, ex.servo)
-    plant = jaxctc.Plant(ex.model)
-    ts = jnp.asarray(np.arange(N + 1) * DT)  # N steps: state after N steps is q[-1]
-
-    def roll(q0, qd0):
-        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, unroll=W1_UNROLL, throw=False, save="final")
-        return r.q[-1], r.qd[-1], r.status[0]
-
-    return jax.jit(jax.vmap(roll))
-
-
-def jax_w1_sharded(ex, N):
-    """`jax_w1` with the batch sharded over the host devices (one per core, bench/_flags.py), or
-    None with a single device."""
-    devs = jax.devices()
-    if len(devs) < 2:
-        return None
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    sh = NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
-    return jax.jit(jax_w1(ex, N), in_shardings=(sh, sh), out_shardings=(sh, sh, None))
-
-
-def run_jax(f, q0, qd0, reps):
-    q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
-    t0 = time.perf_counter()
-    comp = f.lower(q0, qd0).compile()
-    t_compile = time.perf_counter() - t0
-    jax.block_until_ready(comp(q0, qd0))
-    t, out = _best(lambda: jax.block_until_ready(comp(q0, qd0)), reps)
-    return t, t_compile, [np.asarray(o) for o in out], comp
-
-
-def rel(a, b):
-    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m bench")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes (B in {1, 4}, 20 steps)")
     ap.add_argument("--out", default=HERE, help="where results/, RESULTS.md and the PNG go")
     ap.add_argument("--no-casadi", action="store_true")
     args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)  # jaxctc computes in float64 and asks its caller to switch it on
     smoke = args.smoke
     Bs = [1, 4] if smoke else [1, 64, 1024, 4096]
     N = 20 if smoke else 2000
@@ -97,6 +58,7 @@ def main(argv=None):
         import casadi as ca
 
         from .casadi_impl import CraneCasadi, batched, compile_external, rollout_fold, rollout_function
+        from .casadi_sx import be_rollout
     except ImportError:
         ca = None
 
@@ -134,18 +96,17 @@ def main(argv=None):
         res["casadi_fold_build"] = {k: v for k, v in finfo.items() if k != "so"}
     for B in Bs:
         q0, qd0 = batch_states(ex, B)
-        t, tc, (qj, qdj, st), w1_compiled[B] = run_jax(fj, q0, qd0, reps)
+        t, tc, (qj, qdj, st), w1_compiled[B] = batch_timing(fj, q0, qd0, reps)
         w1["jaxctc"][B] = dict(s=t, steps_per_s=B * N / t, compile_s=tc, status_max=int(st.max()))
         finals = {"jaxctc": np.hstack([qj, qdj])}
         w1_finals[B] = (qj, qdj)
         if fs is not None and B % len(jax.devices()) == 0:
-            t, tc, (qs, qds, sts), _ = run_jax(fs, q0, qd0, reps)
+            t, tc, (qs, qds, sts), _ = batch_timing(fs, q0, qd0, reps)
             w1["jaxctc_sharded"][B] = dict(s=t, steps_per_s=B * N / t, compile_s=tc, status_max=int(sts.max()),
                                            devices=len(jax.devices()))
             finals["jaxctc_sharded"] = np.hstack([qs, qds])
-        nN = N if B <= 64 or not smoke else N
-        tn, (qn, qdn) = _best(lambda: nb.rollout(q0, qd0, nN), 1 if B >= 1024 else reps)
-        w1["numpy"][B] = dict(s=tn, steps_per_s=B * nN / tn)
+        tn, (qn, qdn) = _best(lambda: nb.rollout(q0, qd0, N), 1 if B >= 1024 else reps)
+        w1["numpy"][B] = dict(s=tn, steps_per_s=B * N / tn)
         finals["numpy"] = np.hstack([qn, qdn])
         if ca is not None:
             roll = rollout_function(ext, N, B, n_cores)
@@ -192,7 +153,7 @@ def main(argv=None):
             t, _ = _best(lambda: jax.block_until_ready(comp(jnp.asarray(q0), jnp.asarray(qd0))), reps)
             tc = w1["jaxctc"][Bh]["compile_s"]
         else:
-            t, tc, _, _ = run_jax(jax_w1(ex, Nh), q0, qd0, reps)
+            t, tc, _, _ = batch_timing(jax_w1(ex, Nh), q0, qd0, reps)
         hz["jaxctc"][Nh] = dict(steps_per_s=Bh * Nh / t, compile_s=tc)
         if ca is not None:
             roll = rollout_function(ext, Nh, Bh, n_cores)
@@ -204,34 +165,21 @@ def main(argv=None):
     # ---------------- W3 gradient of the tuning loss w.r.t. (log k_alpha, log k_beta)
     # `jaxctc.tune`'s own objective (tracking loss, masked batch mean over B tasks, mis-modelled
     # plant): "forward" is its loss alone; "gradient" is its value_and_grad as `tune` computes it
-    # (gradient="auto" without checkpoint: forward mode for 2 parameters); reverse mode is reported
-    # beside it, plain and with checkpoint=True (what gradient="auto" uses with checkpoint).
-    from jaxctc._tune import gradient_mode, tuning_objective
-
+    # (gradient="auto" without remat: forward mode for 2 parameters); reverse mode is reported
+    # beside it, plain and with LoopOptions(remat=True) (what gradient="auto" uses with remat).
     Bg = 4 if smoke else 256
-    mis = ex.model.replace(params={**ex.model.params, "m_payload": jnp.asarray(4.4)})
-    tsg = jnp.asarray(np.arange(N) * DT)
-    q0, qd0 = batch_states(ex, Bg)
     ctl = jaxctc.LagrangeCTC(ex.model, ex.servo, k_alpha=20.0, k_beta=100.0)
-
-    def objective(**kw):
-        return tuning_objective(jaxctc.Plant(mis), ctl, jaxctc.TaskSet(jnp.asarray(q0), jnp.asarray(qd0)), tsg,
-                                params_to_tune=("controller.k_alpha", "controller.k_beta"), **kw)
-
+    objective = crane_tuning(ctl, ("controller.k_alpha", "controller.k_beta"), Bg, N)
     _, theta0, vg_auto, batch_loss, data = objective()
     vg_rev = objective(gradient="reverse")[2]
-    vg_ck = objective(gradient="reverse", checkpoint=True)[2]
+    vg_ck = objective(gradient="reverse", options=jaxctc.LoopOptions(remat=True))[2]
     w3 = dict(mode_auto=gradient_mode("auto", theta0), batch=Bg, steps=N)
     variants = (("forward", jax.jit(batch_loss)), ("gradient", jax.jit(vg_auto)),
                 ("gradient_reverse", jax.jit(vg_rev)), ("gradient_checkpoint", jax.jit(vg_ck)))
     if smoke:  # the smoke test checks that the code runs: the reverse-mode variants differ by keywords
         variants = variants[:2]
     for name, fn in variants:
-        t0 = time.perf_counter()
-        comp = fn.lower(theta0, data).compile()
-        tc = time.perf_counter() - t0
-        jax.block_until_ready(comp(theta0, data))
-        t, out = _best(lambda: jax.block_until_ready(comp(theta0, data)), reps)
+        t, tc, out, comp = compiled_timing(fn, theta0, data, reps=reps)
         try:
             ma = comp.memory_analysis()
             mem = int(ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
@@ -269,17 +217,12 @@ def main(argv=None):
 
         def one_id(tg, servo=servo, exm=exm, ts=ts):
             sv = servo.replace(params={**servo.params, "target": tg})
-            tr, info = jaxctc.inverse_dynamics(exm.model, sv, ts, exm.q0, exm.qd0, method="discretization",
-                                               throw=False, return_info=True, align=False)
-            return tr.q[-1], tr.qd[-1], jnp.max(tr.status), jnp.mean(info["iterations"][1:])
+            tr = jaxctc.inverse_dynamics(exm.model, sv, ts, exm.q0, exm.qd0, method=jaxctc.Discretization(align=False),
+                                         throw=False)
+            return tr.q[-1], tr.qd[-1], jnp.max(tr.status), jnp.mean(tr.stats["iterations"][1:])
 
-        f = jax.jit(jax.vmap(one_id))
         tgj = jnp.asarray(targets)
-        t0 = time.perf_counter()
-        comp = f.lower(tgj).compile()
-        tc = time.perf_counter() - t0
-        jax.block_until_ready(comp(tgj))
-        t, (qf, vf, st, its) = _best(lambda: jax.block_until_ready(comp(tgj)), reps)
+        t, tc, (qf, vf, st, its), _ = compiled_timing(jax.jit(jax.vmap(one_id)), tgj, reps=reps)
         entry = dict(jaxctc=dict(s=t, steps_per_s=Bd * Nd / t, compile_s=tc, newton_iters_per_step=float(np.mean(its)),
                                  status_max=int(np.max(st))))
         devs = jax.devices()
@@ -297,16 +240,14 @@ def main(argv=None):
             spec = PartitionSpec("batch")
             fsh = jax.jit(smap(jax.vmap(one_id), mesh=Mesh(np.array(devs), ("batch",)), in_specs=spec,
                                out_specs=spec, check_vma=False))
-            compsh = fsh.lower(tgj).compile()
-            jax.block_until_ready(compsh(tgj))
-            tsh, (qsh, _, stsh, _) = _best(lambda: jax.block_until_ready(compsh(tgj)), reps)
+            tsh, _, (qsh, _, stsh, _), _ = compiled_timing(fsh, tgj, reps=reps)
             entry["jaxctc_sharded"] = dict(s=tsh, steps_per_s=Bd * Nd / tsh, devices=len(devs), status_max=int(np.max(stsh)))
             dsh = rel(np.asarray(qsh), np.asarray(qf))
             entry["agreement_sharded"] = dsh
             if not dsh <= 1e-10:
                 failures.append(f"W2 {name}: sharded and single-device final q differ, rel {dsh:.2e}")
         if ca is not None:
-            tcas, qc = _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps)
+            tcas, qc = be_rollout(exm, servo, targets, Nd, n_cores, reps)
             entry["casadi"] = dict(s=tcas, steps_per_s=Bd * Nd / tcas)
             d = rel(np.asarray(qf), qc)
             entry["agreement"] = d
@@ -317,19 +258,11 @@ def main(argv=None):
               f"{entry['jaxctc']['newton_iters_per_step']:.2f} it/step"
               + (f"; casadi {entry['casadi']['steps_per_s']:.3g}" if "casadi" in entry else ""), flush=True)
 
-    # ---------------- W4 tangential inverse dynamics at equal accuracy
-    from . import w4 as w4_mod
-
-    res["W4"] = w4_mod.run(smoke, ca, n_cores, reps, failures)
-    from . import stability as w5_mod  # W5: a 100 x 100 stability chart in one call
-
-    res["W5"] = w5_mod.run(smoke, reps, failures)
-    from . import w6 as w6_mod  # W6: the derivative-array controller and inverse dynamics
-
+    res["W4"] = w4_mod.run(smoke, ca, n_cores, reps, failures)  # W4: tangential inverse dynamics at equal accuracy
+    res["W5"] = w5_mod.run(smoke, reps, failures)  # W5: a 100 x 100 stability chart in one call
+    # W6: the derivative-array controller and inverse dynamics
     res["W6"] = w6_mod.run(smoke, reps, failures, w1=dict(N=N, rows=w1["jaxctc"], finals=w1_finals))
-    from . import startup as w7_mod  # W7: build time and start-up in fresh processes
-
-    res["W7"] = w7_mod.run(smoke, reps, failures)
+    res["W7"] = w7_mod.run(smoke, reps, failures)  # W7: build time and start-up in fresh processes
 
     res["failures"] = failures
     _write(res, args.out, smoke)
@@ -337,61 +270,6 @@ def main(argv=None):
         print("BENCH FAILED:\n  " + "\n  ".join(failures), file=sys.stderr)
         return 1
     return 0
-
-
-def _casadi_w2(ca, exm, servo, targets, Nd, n_cores, reps, h=None):
-    """The same backward-Euler residual as jaxctc's (`jaxctc._discretization._residual`) in CasADi
-    SX, solved by CasADi's rootfinder('newton'), mapaccum over time, map over the batch (threads);
-    step h (default DT)."""
-    import casadi as ca
-
-    from .casadi_sx import model_sx
-
-    n, m, l, fns = model_sx(exm, servo)
-    nz = n + m + l
-    z = ca.SX.sym("z", nz)
-    qk, vk = ca.SX.sym("q", n), ca.SX.sym("v", n)
-    t1 = ca.SX.sym("t1")
-    tg = ca.SX.sym("tg", l if servo.params["target"].shape[0] == l else servo.params["target"].shape[0])
-    h = DT if h is None else h
-    v1, lam, u = z[:n], z[n:n + m], z[n + m:]
-    q1 = qk + h * v1
-    Mx = ca.DM(np.asarray(exm.model.M(exm.q0)))
-    A = fns["A"](q1)
-    dyn = ca.mtimes(Mx, v1 - vk) + h * (fns["C"](q1) + ca.mtimes(A.T, lam) - ca.mtimes(fns["H"](q1), u))
-    F = ca.vertcat(dyn, fns["phi"](q1), fns["sigma"](q1, t1, tg))
-    par = ca.vertcat(qk, vk, t1, tg)
-    G = ca.Function("G", [z, par], [F])
-    rf = ca.rootfinder("rf", "newton", G, {"abstol": 1e-13, "max_iter": 20, "error_on_fail": False})
-    # one step: carry x = (q, v, z) -> next carry
-    x = ca.MX.sym("x", 2 * n + nz)
-    tt = ca.MX.sym("tt")
-    tgm = ca.MX.sym("tg", tg.shape[0])
-    zn = rf(x[2 * n:], ca.vertcat(x[:n], x[n:2 * n], tt, tgm))
-    qn = x[:n] + h * zn[:n]
-    stepf = ca.Function("be_step", [x, tt, tgm], [ca.vertcat(qn, zn[:n], zn)])
-    acc = stepf.mapaccum("acc", Nd)
-    x0 = ca.MX.sym("x0", 2 * n + nz)
-    tsm = ca.MX.sym("ts", 1, Nd)
-    tgs = ca.MX.sym("tgs", tg.shape[0])
-    X = acc(x0, tsm, ca.repmat(tgs, 1, Nd))
-    roll = ca.Function("roll", [x0, tsm, tgs], [X[:n, Nd - 1]])
-    B = targets.shape[0]
-    rollB = roll.map(B, "thread", n_cores)
-    X0 = []
-    for b in range(B):
-        sv = servo.replace(params={**servo.params, "target": jnp.asarray(targets[b])})
-        lam0, u0 = static_inputs(exm.model, exm.q0, exm.qd0, 0.0)
-        del sv
-        X0.append(np.concatenate([np.asarray(exm.q0), np.asarray(exm.qd0), np.asarray(exm.qd0), np.asarray(lam0), np.asarray(u0)]))
-    X0 = np.stack(X0, axis=1)
-    ts = (np.arange(1, Nd + 1) * h)[None, :]
-    t, out = _best(lambda: np.asarray(rollB(X0, ts, targets.T)), reps)
-    return t, out.T
-
-
-def _fmt(x, d=3):
-    return "-" if x is None else f"{x:.{d}g}"
 
 
 def _items(res) -> list:
@@ -415,7 +293,7 @@ def _items(res) -> list:
     if w7:
         if "closed_loop_build_s" in w7:
             b = w7["closed_loop_build_s"]["best"]
-            rows.append(("4", "one closed-loop configuration built (jaxctc.jit), s", f"{b:.2f}", "<= 2", "yes" if b <= 2 else "no"))
+            rows.append(("4", "one closed-loop configuration built (jaxctc.COMPILER_OPTIONS), s", f"{b:.2f}", "<= 2", "yes" if b <= 2 else "no"))
         g = res.get("W3", {}).get("gradient", {}).get("compile_s")
         if g is not None:
             rows.append(("4", "the tuning gradient built (W3), s", f"{g:.1f}", "<= 5", "yes" if g <= 5 else "no"))
@@ -482,14 +360,14 @@ def _write(res, out, smoke):
     for Nh, v in res["horizon"]["jaxctc"].items():
         L.append(f"| {Nh} | {_fmt(v['steps_per_s'])} | {v['compile_s']:.1f} | {_fmt(res['horizon']['casadi'].get(Nh, {}).get('steps_per_s'))} |")
     w3 = res["W3"]
-    L += ["", "## W3 gradient of the tuning loss (jaxctc._tune.tuning_objective) w.r.t. (log k_alpha, log k_beta)", "",
+    L += ["", "## W3 gradient of the tuning loss (jaxctc.tuning_objective) w.r.t. (log k_alpha, log k_beta)", "",
           f"B = {w3.get('batch', '?')} tasks, {w3.get('steps', '?')} steps; forward (the masked batch-mean loss) "
           f"{w3['forward']['s']:.3f} s, memory {_fmt(w3['forward']['peak_bytes'])} B (XLA memory_analysis, "
           f"args + outputs + temps), compile {w3['forward']['compile_s']:.1f} s.", "",
           "| gradient | s | gradient / forward | memory B | compile s | agreement with auto |", "|---|---|---|---|---|---|"]
     labels = dict(gradient=f"`tune` default (gradient=\"auto\" -> {w3.get('mode_auto')} mode)",
                   gradient_reverse="reverse mode (jax.value_and_grad)",
-                  gradient_checkpoint="reverse mode, closed_loop(checkpoint=True)")
+                  gradient_checkpoint="reverse mode, LoopOptions(remat=True)")
     for name, lab in labels.items():
         if name not in w3:
             continue
@@ -509,20 +387,12 @@ def _write(res, out, smoke):
                  f"{_fmt(None if c is None else j / c)} | {_fmt(None if c is None or js is None else js / c)} | "
                  f"{_fmt(e.get('agreement'))} | {e['jaxctc']['compile_s']:.1f} |")
     if "W4" in res:
-        from . import w4 as w4_mod
-
         L += w4_mod.markdown(res["W4"])
     if "W5" in res:
-        from . import stability as w5_mod
-
         L += w5_mod.markdown(res["W5"])
     if "W6" in res:
-        from . import w6 as w6_mod
-
         L += w6_mod.markdown(res["W6"])
     if "W7" in res:
-        from . import startup as w7_mod
-
         L += w7_mod.markdown(res["W7"], res.get("W3"))
     L += ["", "Agreement of final states (max relative difference), W1: "
           + ", ".join(f"{k} {v:.1e}" for k, v in w1.get("agreement", {}).items()), "",

@@ -13,6 +13,8 @@ import numpy as np
 
 import jaxctc
 
+from .workloads import crane
+
 
 _MODEL = {}  # model and task, built once outside any trace (run)
 
@@ -32,7 +34,7 @@ def run(smoke: bool, reps: int, failures: list) -> dict:
     if smoke:
         name, (model, servo, q0, qd0) = "unit mass", _unit_mass()
     else:
-        ex = jaxctc.models.get("crane")
+        ex = crane()
         name, model, servo, q0, qd0 = "crane", ex.model, ex.servo, ex.q0, ex.qd0
     _MODEL.update(model=model, servo=servo)
     n = 10 if smoke else 100

@@ -3,7 +3,7 @@
     python bench/tune_memory.py [N ...]
 
 Compiles jax.grad of a tracking loss over an N-step crane rollout (LagrangeCTC, and
-DiscretizationCTC with its Newton solves) with closed_loop(checkpoint=False/True) and prints
+DiscretizationCTC with its Newton solves) with LoopOptions(remat=False/True) and prints
 XLA's temp buffer size (memory_analysis().temp_size_in_bytes): nothing is run.
 """
 
@@ -23,7 +23,7 @@ def temp_mib(ctrl, name, N, checkpoint):
 
     def f(g, q0, qd0):
         c = dataclasses.replace(ctrl, **{name: g})
-        r = jaxctc.closed_loop(ex.model, c, q0, qd0, ts, checkpoint=checkpoint)
+        r = jaxctc.closed_loop(ex.model, c, q0, qd0, ts, options=jaxctc.LoopOptions(remat=checkpoint))
         return tracking_loss(r)
 
     mem = jax.jit(jax.grad(f)).lower(jnp.asarray(100.0), ex.q0, ex.qd0).compile().memory_analysis()
@@ -31,6 +31,7 @@ def temp_mib(ctrl, name, N, checkpoint):
 
 
 def main(Ns):
+    jax.config.update("jax_enable_x64", True)
     ex = models.get("crane")
     ctrls = [("LagrangeCTC", jaxctc.LagrangeCTC(ex.model, ex.servo), "k_beta"),
              ("DiscretizationCTC", jaxctc.DiscretizationCTC(ex.model, ex.servo, dt=1e-3), "kp")]

@@ -11,8 +11,6 @@ state).
 
 from __future__ import annotations
 
-import time
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,20 +18,19 @@ import numpy as np
 import jaxctc
 from jaxctc.models.trolley_crane import exact_inputs
 
-from .common import best_of as _best
+from ._report import compiled_timing, standalone
+from .workloads import derivative_array, trolley
 
 TOLS = (1e-2, 1e-6)
 
 
-
-
 def run(smoke: bool, ca, n_cores: int, reps: int, failures: list) -> dict:
-    tc = jaxctc.models.get("trolley_crane")
+    tc = trolley()
     horizon = 0.5 if smoke else tc.t_final
     steps = (16e-3,) if smoke else (16e-3, 8e-3, 4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4)
     exact = jax.jit(jax.vmap(lambda t: exact_inputs(t, tc.model.params, tc.servo.params)))
     methods = {
-        "derivative_array": jaxctc.DerivativeArray(),
+        "derivative_array": derivative_array(tc),  # order and integrate static: found once, eagerly
         "be": jaxctc.Discretization(scheme="be"),
         "bdf2": jaxctc.Discretization(scheme="bdf2"),
     }
@@ -43,14 +40,8 @@ def run(smoke: bool, ca, n_cores: int, reps: int, failures: list) -> dict:
         for h in steps:
             N = int(round(horizon / h)) + 1
             ts = jnp.asarray(np.arange(N) * h)
-            if name == "derivative_array":  # order and integrate static: found once, eagerly
-                st = jaxctc.task_structure(tc.model, tc.servo, tc.q0, tc.qd0, 0.0)
-                method = jaxctc.DerivativeArray(order=st.order, integrate=st.internal_dimension > 0)
             f = jax.jit(lambda ts, m=method: jaxctc.inverse_dynamics(tc.model, tc.servo, ts, tc.q0, tc.qd0, method=m, throw=False))
-            t0 = time.perf_counter()
-            comp = f.lower(ts).compile()
-            tcomp = time.perf_counter() - t0
-            t, tr = _best(lambda: jax.block_until_ready(comp(ts)), reps)
+            t, tcomp, tr, _ = compiled_timing(f, ts, reps=reps, warm=False)
             ue = np.asarray(exact(ts))
             err = float(np.max(np.abs(np.asarray(tr.u) - ue) / np.max(np.abs(ue), axis=0)))
             status = np.asarray(tr.status)
@@ -60,12 +51,12 @@ def run(smoke: bool, ca, n_cores: int, reps: int, failures: list) -> dict:
             print(f"W4 {name} h={h * 1e3:g} ms: error {err:.2e}, {t * 1e3:.1f} ms, "
                   f"success {rows[-1]['success']:.2f}", flush=True)
     if ca is not None:
-        from .run import _casadi_w2
+        from .casadi_sx import be_rollout
 
         rows = out["rows"]["casadi_be"] = []
         for h, be in zip(steps, out["rows"]["be"]):
             Nd = be["N"] - 1
-            tcas, qc = _casadi_w2(ca, tc, tc.servo, np.asarray(tc.servo.params["target"])[None, :], Nd, 1, reps, h=h)
+            tcas, qc = be_rollout(tc, tc.servo, np.asarray(tc.servo.params["target"])[None, :], Nd, 1, reps, h=h)
             d = float(np.max(np.abs(qc[0] - np.asarray(be["q_final"]))) / np.max(np.abs(qc[0])))
             if not d <= 1e-8:
                 failures.append(f"W4: CasADi and jaxctc backward Euler differ at h = {h}: rel {d:.2e}")
@@ -100,8 +91,6 @@ def main(argv=None):
     """`python -m bench.w4 [--smoke]`: W4 alone (the full `python -m bench` runs it too); writes
     bench/results/w4-<time>.json and prints the markdown table."""
     import os
-
-    from .common import standalone
 
     try:
         import casadi as ca

@@ -1,14 +1,14 @@
 """W6: the derivative-array controller and inverse dynamics (issue 19, item 5).
 
 (a) `jaxctc.DerivativeArrayCTC` in closed loop (`jaxctc.closed_loop`, throw=False, jitted and
-vmapped over initial states, final state only returned, like `bench.run.jax_w1`) on the W1 crane
-(relative degrees (2, 2, 2, 2); bandwidth 10 gives the gains (K_beta, K_alpha) = (100, 20) of W1's
+vmapped over initial states, final state only returned, like `bench.workloads.jax_w1`) on the W1
+crane (relative degrees (2, 2, 2, 2); bandwidth 10 gives the gains (K_beta, K_alpha) = (100, 20) of W1's
 LagrangeCTC, so the two controllers compute the same inputs and their final states are compared)
 and on the trolley crane's load task (relative degrees (4, 2), tangential: LagrangeCTC cannot
 run it).  Trajectory-steps/s at B = 1 and 4096, compile time, and on the crane LagrangeCTC's W1
-function (`bench.run.jax_w1`) at the same B and steps in the same run.
+function (`bench.workloads.jax_w1`) at the same B and steps in the same run.
 
-(b) Gradient cost for tuning: `jaxctc._tune.tuning_objective` (as W3) with DerivativeArrayCTC's
+(b) Gradient cost for tuning: `jaxctc.tuning_objective` (as W3) with DerivativeArrayCTC's
 ("controller.bandwidth", "controller.alpha") on the crane, mis-modelled payload, B = 64 tasks:
 (value and gradient) / (forward loss), forward mode (`tune`'s default for 2 parameters) and
 reverse mode.
@@ -21,7 +21,6 @@ jitted solve, against the forward solve; checked against central differences.
 from __future__ import annotations
 
 import os
-import time
 
 if __name__ == "__main__":  # `python -m bench.w6`: the XLA CPU settings of `python -m bench`
     from ._flags import set_xla_flags
@@ -34,64 +33,36 @@ import numpy as np
 
 import jaxctc
 
-from .common import DT, batch_states, best_of as _best, crane, standalone
+from ._report import batch_timing, compiled_timing, rel, standalone
+from .workloads import (DT, batch_states, crane, crane_tuning, derivative_array, gradient_mode, jax_w1, trolley,
+                        trolley_states)
 
 #: the crane's DerivativeArrayCTC bandwidth: (s + 10)^2 = s^2 + 20 s + 100, W1's LagrangeCTC gains
 BANDWIDTH_CRANE = 10.0
 BANDWIDTH_TROLLEY = 20.0  # as tests/test_derivative_array.py
 
 
-
-
 def da_roll(model, servo, q0, qd0, N, bandwidth, dt=DT):
     """jit(vmap(closed loop of DerivativeArrayCTC)) -> (q[-1], qd[-1], the run's worst status)
-    per start, storing only the final sample (closed_loop(save="final"), as W1); the relative
+    per start, storing only the final sample (LoopOptions(save="final"), as W1); the relative
     degrees found once at the concrete (q0, qd0)."""
     ctl = jaxctc.DerivativeArrayCTC.for_task(model, servo, q0, qd0, bandwidth=bandwidth)
     plant = jaxctc.Plant(model)
     ts = jnp.asarray(np.arange(N + 1) * dt)
 
     def roll(q0, qd0):
-        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, throw=False, save="final")
+        r = jaxctc.closed_loop(plant, ctl, q0, qd0, ts, options=jaxctc.LoopOptions(save="final"), throw=False)
         return r.q[-1], r.qd[-1], r.status[0]
 
     return jax.jit(jax.vmap(roll)), ctl
-
-
-def trolley_states(tc, B):
-    """B consistent starts of the trolley crane at rest: trolley and load shifted together along
-    the rail by up to +-8 mm (the rail constraint and the cable geometry are unchanged)."""
-    q0 = np.tile(np.asarray(tc.q0, np.float64), (B, 1))
-    d = 1e-3 * ((np.arange(B) % 17) - 8.0)
-    q0[:, 0] += d
-    q0[:, 2] += d
-    return q0, np.zeros_like(q0)
-
-
-def _timed(f, q0, qd0, reps, warm=True):
-    """(best wall time, compile time, outputs) of f on the batch (one call)."""
-    q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
-    t0 = time.perf_counter()
-    comp = f.lower(q0, qd0).compile()
-    tc = time.perf_counter() - t0
-    if warm:
-        jax.block_until_ready(comp(q0, qd0))
-    t, out = _best(lambda: jax.block_until_ready(comp(q0, qd0)), reps)
-    return t, tc, [np.asarray(o) for o in out]
-
-
-def _rel(a, b):
-    return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-300))
 
 
 def closed_loop_rows(smoke, reps, failures, w1=None):
     """w1: optional dict(N=steps, rows=W1's "jaxctc" entries by B, finals={B: (q, qd)}) of the same
     run (`python -m bench`): LagrangeCTC's numbers at a matching (B, steps) are taken from there
     instead of compiling `jax_w1` again."""
-    from .run import jax_w1
-
     ex = crane()
-    tc = jaxctc.models.get("trolley_crane")
+    tc = trolley()
     # (B, steps): the derivative-array step costs ~1e-4 s per trajectory-step here, so the large
     # batch runs fewer steps (the rate is per trajectory-step; compile does not depend on N)
     sizes = ((4, 20),) if smoke else ((1, 2000), (4096, 20))  # smoke: one batch size, one compile
@@ -109,7 +80,7 @@ def closed_loop_rows(smoke, reps, failures, w1=None):
             f, ctl = fns[N]
             q0, qd0 = states(B)
             r = 1 if B >= 1024 else reps
-            t, tcomp, (qf, qdf, st) = _timed(f, q0, qd0, r, warm=B < 1024)
+            t, tcomp, (qf, qdf, st), _ = batch_timing(f, q0, qd0, r, warm=B < 1024)
             row = dict(B=B, N=N, s=t, steps_per_s=B * N / t, compile_s=tcomp, status_max=int(st.max()),
                        relative_degree=list(ctl.relative_degree), finite=bool(np.all(np.isfinite(qf)) and np.all(np.isfinite(qdf))))
             if name == "crane":
@@ -122,10 +93,10 @@ def closed_loop_rows(smoke, reps, failures, w1=None):
                     row["lagrange"] = dict(s=e["s"], steps_per_s=e["steps_per_s"], compile_s=e["compile_s"],
                                            status_max=e["status_max"], from_w1=True)
                 else:
-                    tl, tcl, (ql, qdl, stl) = _timed(jax_w1(ex, N), q0, qd0, r, warm=B < 1024)
+                    tl, tcl, (ql, qdl, stl), _ = batch_timing(jax_w1(ex, N), q0, qd0, r, warm=B < 1024)
                     row["lagrange"] = dict(s=tl, steps_per_s=B * N / tl, compile_s=tcl, status_max=int(stl.max()))
                 row["ratio_to_lagrange"] = row["steps_per_s"] / row["lagrange"]["steps_per_s"]
-                row["agreement_lagrange"] = _rel(np.hstack([qf, qdf]), np.hstack([ql, qdl]))
+                row["agreement_lagrange"] = rel(np.hstack([qf, qdf]), np.hstack([ql, qdl]))
                 if not row["agreement_lagrange"] <= 1e-8:
                     failures.append(f"W6 crane B={B}: DerivativeArrayCTC and LagrangeCTC (same gains) final states "
                                     f"differ, rel {row['agreement_lagrange']:.2e}")
@@ -139,32 +110,18 @@ def closed_loop_rows(smoke, reps, failures, w1=None):
 
 def tuning_gradient(smoke, reps, failures):
     """(value and gradient) / forward of `tuning_objective` for DerivativeArrayCTC on the crane."""
-    from jaxctc._tune import gradient_mode, tuning_objective
-
     ex = crane()
     Bg, N = (4, 10) if smoke else (64, 200)
-    mis = ex.model.replace(params={**ex.model.params, "m_payload": jnp.asarray(4.4)})
-    ts = jnp.asarray(np.arange(N) * DT)
-    q0, qd0 = batch_states(ex, Bg)
     ctl = jaxctc.DerivativeArrayCTC.for_task(ex.model, ex.servo, ex.q0, ex.qd0, bandwidth=BANDWIDTH_CRANE)
     names = ("controller.bandwidth", "controller.alpha")
-
-    def objective(**kw):
-        return tuning_objective(jaxctc.Plant(mis), ctl, jaxctc.TaskSet(jnp.asarray(q0), jnp.asarray(qd0)), ts,
-                                params_to_tune=names, **kw)
-
+    objective = crane_tuning(ctl, names, Bg, N)
     _, theta0, vg_auto, batch_loss, data = objective()
     out = dict(batch=Bg, steps=N, params=list(names), mode_auto=gradient_mode("auto", theta0))
     variants = [("forward", batch_loss), ("gradient", vg_auto)]
     if not smoke:
         variants.append(("gradient_reverse", objective(gradient="reverse")[2]))
     for name, fn in variants:
-        fn = jax.jit(fn)
-        t0 = time.perf_counter()
-        comp = fn.lower(theta0, data).compile()
-        tcomp = time.perf_counter() - t0
-        jax.block_until_ready(comp(theta0, data))
-        t, res = _best(lambda: jax.block_until_ready(comp(theta0, data)), reps)
+        t, tcomp, res, _ = compiled_timing(jax.jit(fn), theta0, data, reps=reps)
         out[name] = dict(s=t, compile_s=tcomp, ratio=None)
         if name == "forward":
             out[name]["masked"] = int(np.sum(~np.asarray(res[2])))
@@ -176,7 +133,7 @@ def tuning_gradient(smoke, reps, failures):
         print(f"W6 tuning {name}: {t:.3f} s, compile {tcomp:.1f} s"
               + (f", ratio {out[name]['ratio']:.2f}" if out[name]["ratio"] else ""), flush=True)
     if "gradient_reverse" in out:
-        d = _rel(np.asarray(out["gradient_reverse"]["grad"]), np.asarray(out["gradient"]["grad"]))
+        d = rel(np.asarray(out["gradient_reverse"]["grad"]), np.asarray(out["gradient"]["grad"]))
         out["gradient_reverse"]["agreement"] = d
         if not d <= 1e-8:
             failures.append(f"W6 tuning: reverse and forward-mode gradients differ, rel {d:.2e}")
@@ -186,13 +143,12 @@ def tuning_gradient(smoke, reps, failures):
 
 def inverse_gradient(smoke, reps, failures):
     """d J / d m_load, J = h sum |u_k|^2 of the trolley crane's derivative-array inverse dynamics."""
-    tc = jaxctc.models.get("trolley_crane")
+    tc = trolley()
     h = 16e-3  # W4: the derivative array is exact to 1e-13 at every h (flat task), so the coarsest
     horizon = 0.5 if smoke else tc.t_final
     N = int(round(horizon / h)) + 1
     ts = jnp.asarray(np.arange(N) * h)
-    st = jaxctc.task_structure(tc.model, tc.servo, tc.q0, tc.qd0, 0.0)
-    method = jaxctc.DerivativeArray(order=st.order, integrate=st.internal_dimension > 0)
+    method = derivative_array(tc)
 
     def J(m_load):
         model = tc.model.replace(params={**tc.model.params, "m_load": m_load})
@@ -200,14 +156,10 @@ def inverse_gradient(smoke, reps, failures):
         return h * jnp.sum(tr.u**2), jnp.max(tr.status)
 
     m0 = jnp.asarray(tc.model.params["m_load"])
-    out = dict(h=h, N=N, order=st.order, integrate=bool(st.internal_dimension > 0))
+    out = dict(h=h, N=N, order=method.order, integrate=bool(method.integrate))
     for name, fn in (("forward", jax.jit(J)), ("gradient", jax.jit(jax.grad(lambda m: J(m)[0]))),
                      ("value_and_gradient", jax.jit(jax.value_and_grad(J, has_aux=True)))):
-        t0 = time.perf_counter()
-        comp = fn.lower(m0).compile()
-        tcomp = time.perf_counter() - t0
-        jax.block_until_ready(comp(m0))
-        t, res = _best(lambda: jax.block_until_ready(comp(m0)), reps)
+        t, tcomp, res, comp = compiled_timing(fn, m0, reps=reps)
         out[name] = dict(s=t, compile_s=tcomp)
         if name == "forward":
             out[name]["status_max"] = int(res[1])

@@ -12,6 +12,7 @@ from ._version import __version__ as __version__
 # status codes and errors
 from ._status import SolverError as SolverError, Status as Status  # noqa: E402
 from ._stepping import Divergence as Divergence  # noqa: E402
+from ._options import LoopOptions as LoopOptions  # noqa: E402
 
 # the model layer (3.1)-(3.3) and its kinematics (3.25)-(3.31)
 from ._model import Dims as Dims, Model as Model, ServoConstraint as ServoConstraint  # noqa: E402
@@ -35,7 +36,6 @@ from ._dynamics import (
 from ._simulate import (
     Plant as Plant,
     ProjectedState as ProjectedState,
-    Rollout as Rollout,
     Trajectory as Trajectory,
     closed_loop as closed_loop,
     consistent_initial_conditions as consistent_initial_conditions,
@@ -113,6 +113,7 @@ __all__ = [
     "InverseDynamicsMethod",
     "LagrangeCTC",
     "Levels",
+    "LoopOptions",
     "Mechanism",
     "Model",
     "Multipliers",
@@ -122,7 +123,6 @@ __all__ = [
     "ProjectedState",
     "Projection",
     "ResultFileError",
-    "Rollout",
     "SampledStability",
     "ServoConstraint",
     "SolverError",

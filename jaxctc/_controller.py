@@ -10,7 +10,8 @@ in without touching the loop.
 from __future__ import annotations
 
 import abc
-from typing import Any, NamedTuple
+import dataclasses
+from typing import Any
 
 import jax
 
@@ -21,9 +22,12 @@ __all__ = ["Controller", "ControlOutput"]
 Array = jax.Array
 
 
-class ControlOutput(NamedTuple):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ControlOutput:
     """What `Controller.step` returns: the input for the coming sample, the new controller state,
-    and an int32 `jaxctc.Status` (0 = success)."""
+    and an int32 `jaxctc.Status` (0 = success).  A frozen dataclass pytree (read the fields by
+    name: ``out.u``, ``out.state``, ``out.status``)."""
 
     u: Array
     state: Any

@@ -1,11 +1,12 @@
 """Forward dynamics of the plant (given u), in the four formulations of the source text.
 
-All four give the same q'' on a consistent state (tested):
+All four give the same q'' on a consistent state (tested); each is a `Formulation` object, the
+only form the API takes (``method=HyperMatrix()``):
 
-- "hypermatrix" (3.28): [[M, A^T], [A, 0]] [q''; lam] = [H u - C; b]
-- "multipliers" (3.32): lam = (A M^-1 A^T)^-1 (A M^-1 (H u - C) - b), q'' = M^-1 (H u - C - A^T lam)
-- "projection" (3.37)-(3.39): P_a^T (M q'' + C - H u) = 0 with P_a = I - A^+ A, and A q'' = b
-- "weighted_projection" (3.40)-(3.41): the same with the mass-weighted pseudoinverse
+- `HyperMatrix` (3.28): [[M, A^T], [A, 0]] [q''; lam] = [H u - C; b]
+- `ClosedFormMultipliers` (3.32): lam = (A M^-1 A^T)^-1 (A M^-1 (H u - C) - b), q'' = M^-1 (H u - C - A^T lam)
+- `Projection` (3.37)-(3.39): P_a^T (M q'' + C - H u) = 0 with P_a = I - A^+ A, and A q'' = b
+- `WeightedProjection` (3.40)-(3.41): the same with the mass-weighted pseudoinverse
   A~ = L^-1 (A L^-1)^+ (M = L^T L), P_a = I - A~ A
 
 where A = phi_q and b = -gamma - 2 alpha phi' - beta^2 phi is the Baumgarte-stabilised
@@ -15,7 +16,7 @@ acceleration-level constraint (3.27).  The projection forms yield lam by least s
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar, NamedTuple, Union
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +27,6 @@ from ._model import Model
 
 __all__ = [
     "forward_dynamics",
-    "METHODS",
     "DynamicsTerms",
     "dynamics_terms",
     "Formulation",
@@ -34,7 +34,7 @@ __all__ = [
     "ClosedFormMultipliers",
     "Projection",
     "WeightedProjection",
-    "formulation",
+    "formulation_object",
 ]
 
 Array = jax.Array
@@ -112,7 +112,6 @@ class Formulation:
     complement of a constant M (docs/theory.md, section 6): the same q'' and lam to round-off.
     """
 
-    name: ClassVar[str] = ""
     schur: ClassVar[bool] = False
 
     def __call__(self, M: Array, A: Array, f: Array, b: Array) -> tuple[Array, Array]:
@@ -123,7 +122,6 @@ class Formulation:
 class HyperMatrix(Formulation):
     """The hyper-matrix (3.28): [[M, A^T], [A, 0]] [q''; lam] = [f; b], one dense solve."""
 
-    name: ClassVar[str] = "hypermatrix"
     schur: ClassVar[bool] = True
 
     def __call__(self, M, A, f, b):
@@ -134,7 +132,6 @@ class HyperMatrix(Formulation):
 class ClosedFormMultipliers(Formulation):
     """Closed-form multipliers (3.32), then q'' = M^-1 (f - A^T lam)."""
 
-    name: ClassVar[str] = "multipliers"
     schur: ClassVar[bool] = True
 
     def __call__(self, M, A, f, b):
@@ -145,8 +142,6 @@ class ClosedFormMultipliers(Formulation):
 class Projection(Formulation):
     """Projection onto the admissible motions (3.37)-(3.39) with the Moore-Penrose pseudoinverse."""
 
-    name: ClassVar[str] = "projection"
-
     def __call__(self, M, A, f, b):
         return _projection(M, A, f, b)
 
@@ -155,23 +150,26 @@ class Projection(Formulation):
 class WeightedProjection(Formulation):
     """Projection with the mass-weighted pseudoinverse (3.40)-(3.41)."""
 
-    name: ClassVar[str] = "weighted_projection"
-
     def __call__(self, M, A, f, b):
         return _weighted_projection(M, A, f, b)
 
 
-_FORMULATIONS = {cls.name: cls for cls in (HyperMatrix, ClosedFormMultipliers, Projection, WeightedProjection)}
-METHODS = tuple(_FORMULATIONS)
+#: the shipped formulations, as an error message names them
+_SHIPPED = "jaxctc.HyperMatrix(), jaxctc.ClosedFormMultipliers(), jaxctc.Projection(), jaxctc.WeightedProjection()"
 
 
-def formulation(method: Union[str, Formulation], where: str = "forward_dynamics") -> Formulation:
-    """The `Formulation` named by `method` (one of `METHODS`), or `method` itself."""
+def formulation_object(method, where: str = "forward_dynamics") -> Formulation:
+    """`method` itself if it is a `Formulation` object; TypeError otherwise (a formulation name,
+    the class instead of an instance, anything else), naming the argument and the classes."""
     if isinstance(method, Formulation):
         return method
-    if method not in _FORMULATIONS:
-        raise ValueError(f"{where}: method must be one of {METHODS} or a jaxctc.Formulation, got {method!r}")
-    return _FORMULATIONS[method]()
+    if isinstance(method, str):
+        got = f"the string {method!r}"
+    elif isinstance(method, type) and issubclass(method, Formulation):
+        got = f"the class {method.__name__} (call it: {method.__name__}())"
+    else:
+        got = type(method).__name__
+    raise TypeError(f"{where}: argument 'method' must be a Formulation object ({_SHIPPED}), got {got}")
 
 
 def forward_dynamics(
@@ -183,7 +181,7 @@ def forward_dynamics(
     *,
     alpha=0.0,
     beta=0.0,
-    method: Union[str, Formulation] = "hypermatrix",
+    method: Formulation = HyperMatrix(),
     f_ext: Array | None = None,
 ) -> tuple[Array, Array]:
     """Accelerations and multipliers of the constrained plant for a given input u.
@@ -195,8 +193,8 @@ def forward_dynamics(
         u: inputs, (l,).
         alpha, beta: Baumgarte gains of (3.27) (0 = no stabilisation).
         method: a `Formulation` (`HyperMatrix()` (3.28), `ClosedFormMultipliers()` (3.32),
-            `Projection()` (3.37)-(3.39), `WeightedProjection()` (3.40)-(3.41)), or its name:
-            "hypermatrix", "multipliers", "projection", "weighted_projection".
+            `Projection()` (3.37)-(3.39), `WeightedProjection()` (3.40)-(3.41)); a name is a
+            TypeError.
         f_ext: optional external generalised force (n,) added to the right-hand side of (3.1)
             (disturbances): M q'' + C + phi_q^T lam = H u + f_ext.
 
@@ -204,13 +202,14 @@ def forward_dynamics(
         (qdd, lam): (n,) accelerations and (m,) Lagrange multipliers.
 
     Raises:
+        TypeError: `method` is not a `Formulation` object (e.g. a name).
         ValueError, on a concrete (not traced) state: wrong shapes of q, qd, u, f_ext (naming the
         argument), a mass matrix that is not symmetric positive definite at q, or redundant
         constraints (phi_q of rank < m: the multipliers are not unique).
     """
     from . import _checks as checks
 
-    solve = formulation(method)
+    solve = formulation_object(method)
     q = jnp.asarray(q)
     concrete = checks.is_concrete(q) and checks.is_concrete(qd)
     if concrete:  # eager call: shapes, finiteness, M(q) symmetric positive definite

@@ -11,7 +11,8 @@ so that g'' = g_q q'' + gamma.  No hand-written Jacobians, no finite differences
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+import dataclasses
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -30,8 +31,11 @@ __all__ = [
 Array = jax.Array
 
 
-class Levels(NamedTuple):
-    """A constraint g(q, t) = 0 at position, velocity and acceleration level at one state.
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Levels:
+    """A constraint g(q, t) = 0 at position, velocity and acceleration level at one state (a
+    frozen dataclass pytree).
 
     Fields:
         value: g(q, t), (k,).

@@ -8,20 +8,21 @@ of arrays: `simulate` jits, vmaps over initial states and `model.params`, and di
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple, Union
+from typing import Any, Callable, Union
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import _config
 from ._controller import Controller
-from ._dynamics import Formulation, dynamics_terms, forward_dynamics, formulation, mass_inverse
+from ._dynamics import Formulation, HyperMatrix, dynamics_terms, forward_dynamics, formulation_object, mass_inverse
 from ._kinematics import constraint_levels
-from ._model import Model
+from ._model import Model, ServoConstraint, validate_servo
 from ._numerics.newton import _value_and_jacfwd
 from ._status import Status, raise_on_failure
 from ._structure import warn_if_non_minimum_phase
+from ._trajectory import Trajectory
+from ._options import LoopOptions
 from ._stepping import DEFAULT_DIVERGENCE, Divergence, Sample, amax_over, divergence_test, time_loop
 from ._numerics import small as _small
 from . import _checks as checks
@@ -34,7 +35,6 @@ __all__ = [
     "DEFAULT_ALPHA",
     "DEFAULT_BETA",
     "Plant",
-    "Rollout",
     "closed_loop",
 ]
 
@@ -48,34 +48,7 @@ DEFAULT_BETA = 10.0
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class Trajectory:
-    """A time history on the grid t (N,).
-
-    Fields:
-        t: (N,) times.
-        q, qd: (N, n) coordinates and velocities at t[k].
-        u: (N, l) input acting at t[k] (for zero-order hold: on [t[k], t[k+1])).
-        lam: (N, m) Lagrange multipliers at t[k].
-        status: (N,) int `jaxctc.Status` codes per step (0 = success).
-        stats: dict of per-step diagnostics of the method that produced it (Newton iterations,
-            condition estimates, ...; empty for `simulate`).
-    """
-
-    t: Array
-    q: Array
-    qd: Array
-    u: Array
-    lam: Array
-    status: Array
-    stats: dict = dataclasses.field(default_factory=dict)
-
-    @property
-    def ok(self) -> Array:
-        """True where every step so far succeeded."""
-        return jnp.all(self.status == 0, axis=-1)
-
-
-class ProjectedState(NamedTuple):
+class ProjectedState:
     """Result of `consistent_initial_conditions`: projected (q, qd), residual norms, status."""
 
     q: Array
@@ -166,7 +139,7 @@ def plant_field(model: Model, q0: Array, alpha, beta, method) -> Callable:
     lam = P^-1 (A M^-1 f - b), q'' = M^-1 (f - A^T lam), unrolled for small m and differentiated
     implicitly (`_small.schur_solve`; docs/theory.md, section 6); otherwise `forward_dynamics`.
     """
-    form = formulation(method)
+    form = formulation_object(method)
     Minv = None
     if form.schur and model.constant_mass:
         m = jax.eval_shape(lambda q_: model.phi(q_, jnp.zeros((), q_.dtype)), q0).shape[0]
@@ -194,9 +167,10 @@ def simulate(
     *,
     alpha=DEFAULT_ALPHA,
     beta=DEFAULT_BETA,
-    method: Union[str, Formulation] = "hypermatrix",
+    method: Formulation = HyperMatrix(),
     substeps: int = 1,
     divergence: Divergence | None = DEFAULT_DIVERGENCE,
+    servo: ServoConstraint | None = None,
     throw: bool = True,
 ) -> Trajectory:
     """Integrate the plant (3.28) with RK4 inside `lax.scan` for a given input history.
@@ -209,20 +183,26 @@ def simulate(
             constant, or a callable u(t) -> (l,) evaluated at every RK stage.
         alpha, beta: Baumgarte gains (3.27); alpha = beta = 0 integrates the unstabilised
             index-1 form, whose constraint drift grows with time.
-        method: forward-dynamics formulation (a `Formulation` or its name), see `forward_dynamics`.
+        method: forward-dynamics formulation, a `Formulation` object, see `forward_dynamics`.
         substeps: RK4 steps per grid interval.
         divergence: the `Divergence` bounds on the state and the constraint drift (default: derived
             from q0, see `Divergence`); a step beyond them is DIVERGED.  None: no test.
+        servo: optional task (`ServoConstraint`) whose sigma(q[k], t[k]) along the simulated
+            states is recorded as `Trajectory.servo_error` (e.g. to see how well an open-loop
+            input from `inverse_dynamics` realises it); None: servo_error has shape (N, 0).
         throw: raise `SolverError` if a state diverged or became non-finite (`jaxctc.jit` under jit).
 
     Returns:
-        `Trajectory` with q, qd, u, lam on the grid and a per-step status (DIVERGED beyond the
-        divergence bounds, NONFINITE once the state stops being finite).
+        `Trajectory` with q, qd, u, lam on the grid, servo_error (see `servo`), constraint_error
+        phi(q[k], t[k]), a per-step status (DIVERGED beyond the divergence bounds, NONFINITE once
+        the state stops being finite) and empty stats.
     """
-    method = formulation(method, "simulate")
+    method = formulation_object(method, "simulate")
     q0, qd0 = checks.state(model, q0, qd0, "simulate")
     ts = checks.time_grid(ts, "simulate", dtype=q0.dtype)
     dims = model.dims(q0)
+    if servo is not None:
+        validate_servo(servo, q0, dims)
     N = ts.shape[0]
     if callable(u):
         u_of, us = u, None
@@ -246,14 +226,15 @@ def simulate(
 
     def sample(k, t, dt, q, qd, carry):
         uk = u_of(t) if us is None else us[k]
-        return Sample(q, qd, uk if us is not None else (), carry, ok, uk)
+        sigma = jnp.zeros((0,), q.dtype) if servo is None else servo(q, t)
+        return Sample(q, qd, uk if us is not None else (), carry, ok, (uk, sigma, model.phi(q, t)))
 
     def accel(q, qd, t, hold):
         return plant(q, qd, t, u_of(t) if us is None else hold)
 
-    diverged = None if test is None else (lambda t, dt, q, qd, rec: test(dt, q, qd, phi=model.phi(q, t)))
-    q, qd, uu, lam, st = time_loop(ts, q0, qd0, (), sample, accel, substeps=substeps, diverged=diverged)
-    traj = Trajectory(ts, q, qd, uu, lam, st)
+    diverged = None if test is None else (lambda t, dt, q, qd, rec: test(dt, q, qd, phi=rec[2]))
+    q, qd, (uu, se, ce), lam, st = time_loop(ts, q0, qd0, (), sample, accel, substeps=substeps, diverged=diverged)
+    traj = Trajectory(t=ts, q=q, qd=qd, u=uu, lam=lam, status=st, servo_error=se, constraint_error=ce)
     if throw:
         raise_on_failure(st, "simulate")
     return traj
@@ -272,13 +253,16 @@ class Plant:
     Arguments:
         model: the plant `Model` (e.g. ``controller_model.replace(params=mismatched)``).
         alpha, beta: Baumgarte gains of the plant's stabilised index-1 form (3.28).
-        method: forward-dynamics formulation, a `Formulation` or its name (static).
+        method: forward-dynamics formulation, a `Formulation` object (static; a name: TypeError).
     """
 
     model: Model
     alpha: Any = DEFAULT_ALPHA
     beta: Any = DEFAULT_BETA
-    method: Union[str, Formulation] = dataclasses.field(default="hypermatrix", metadata=dict(static=True))
+    method: Formulation = dataclasses.field(default=HyperMatrix(), metadata=dict(static=True))
+
+    def __post_init__(self):
+        formulation_object(self.method, "Plant")
 
     @classmethod
     def of(cls, plant: Union["Plant", Model], where: str) -> "Plant":
@@ -290,29 +274,6 @@ class Plant:
         return plant
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class Rollout:
-    """A closed-loop time history on the control grid t (N,).
-
-    Fields:
-        t: (N,); q, qd: (N, n) true plant state at t[k]; u: (N, l) input applied on
-        [t[k], t[k+1]) (zero-order hold); lam: (N, m) plant multipliers at t[k];
-        servo_error: (N, l) sigma(q[k], t[k]) of the controller's task at the true state;
-        constraint_error: (N, m) phi(q[k], t[k]) of the plant; status: (N,) controller or plant
-        `Status` per step.
-    """
-
-    t: Array
-    q: Array
-    qd: Array
-    u: Array
-    lam: Array
-    servo_error: Array
-    constraint_error: Array
-    status: Array
-
-
 def closed_loop(
     plant: Union[Plant, Model],
     controller: Controller,
@@ -321,17 +282,10 @@ def closed_loop(
     ts: Array,
     *,
     substeps: int = 1,
-    disturbance: Callable | None = None,
-    disturbance_std=0.0,
-    noise_std=0.0,
+    options: LoopOptions | None = None,
     key: Array | None = None,
-    divergence: Divergence | None = DEFAULT_DIVERGENCE,
     throw: bool = True,
-    checkpoint: bool = False,
-    unroll: int = 1,
-    delay: int = 0,
-    save: str = "all",
-) -> Rollout:
+) -> Trajectory:
     """Run a controller against a plant as one `lax.scan` (jit-, vmap- and grad-able).
 
     At each control time t[k] the controller sees the (optionally noisy) plant state and returns
@@ -345,41 +299,26 @@ def closed_loop(
         q0, qd0: (n,) initial plant state (consistent with the plant's constraints).
         ts: (N,) increasing control sample times.
         substeps: plant RK4 steps per control interval.
-        disturbance: optional deterministic generalised force d(t) -> (n,) on the plant.
-        disturbance_std: standard deviation of a random generalised force, drawn per sample and
-            held (seeded by `key`); scalar or (n,).
-        noise_std: standard deviation of measurement noise on q and qd (seeded by `key`).
+        options: the `LoopOptions` (disturbance, noise, divergence bounds, computational delay,
+            unroll, rematerialisation, save="final"); default `LoopOptions()`.
         key: `jax.random` key for the random disturbance and noise (required if either is nonzero).
-        divergence: the `Divergence` bounds on the state, the servo error and the constraint
-            drift (default: derived from q0, the reference over ts and phi(q0, t0), see
-            `Divergence`); a step beyond them is DIVERGED.  None: no test.
-        throw: raise `SolverError` if any step failed (`jaxctc.jit` under jit; batch paths such
-            as `evaluate` and `tune` pass False and read the status).
-        checkpoint: wrap the scan body in `jax.checkpoint` (rematerialisation): reverse-mode
-            gradients then store only the carry (q, qd, controller state) per step and recompute
-            each step's internals, so gradient memory grows with the horizon by the carry size
-            only.  Results are identical; forward cost is unchanged, the backward pass recomputes.
-        unroll: control steps per iteration of the scan's loop (`jax.lax.scan(unroll=...)`):
-            more lets XLA fuse across steps at a longer compile time (bench/RESULTS.md); same
-            results.
-        delay: computational delay in samples, 0 or 1 (docs/theory.md, section 8): with 1 the
-            input computed from the measurement at t[k] acts on [t[k+1], t[k+2]) (a digital
-            controller that needs one sample to compute); on [t[0], t[1]) acts the controller's
-            output at the initial state.  `Rollout.u` is always the input applied on
-            [t[k], t[k+1]); status[k] is that of the controller's step at t[k].
-        save: "all" (default): the Rollout holds every sample.  "final": it holds only the
-            last sample t[N-1] (arrays with a leading axis of length 1), and its status is the
-            worst status of all steps (`Status`: larger is worse).  Nothing is stored per step,
-            so a batch of long runs needs no (B, N, ...) output memory (bench/NOTES.md,
-            round 12); the values are those of the last row of save="all" (to round-off:
-            the same arithmetic in another compiled program).
+        throw: raise `SolverError` if any step failed (eagerly; under a `jax.jit` of yours the
+            message arrives in JAX's runtime error when the result is read).  Batch paths such as
+            `evaluate` and `tune` pass False and read the status.
+
+    The input u[k] is the one applied on [t[k], t[k+1]); status[k] is that of the controller's
+    step at t[k].  With ``options.save == "final"`` the history holds only the last sample
+    (arrays with a leading axis of length 1) and its status is the worst of all steps.
 
     A start that violates phi = 0, phi' = 0 by more than `jaxctc._checks.CONSISTENCY_TOL` raises
     ValueError when q0, qd0 are concrete; traced (under `evaluate` / `tune`'s vmap) it makes
     step 0 INCONSISTENT instead, so a batch runs on and only that task is flagged.
 
     Returns:
-        `Rollout`.
+        `Trajectory` on the control grid: q, qd the true plant state at t[k], u the input applied
+        on [t[k], t[k+1]), lam the plant's multipliers, servo_error sigma(q[k], t[k]) of the
+        controller's task at the true state, constraint_error phi(q[k], t[k]) of the plant,
+        status[k] the controller's or the plant's `Status`, stats empty.
     """
     plant = Plant.of(plant, "closed_loop")
     if not isinstance(controller, Controller):
@@ -393,12 +332,9 @@ def closed_loop(
     checks.consistent(model, q0, qd0, ts[0], "closed_loop")
     substeps = checks.positive_int(substeps, "substeps", "closed_loop")
     checks.controller_gains(plant, "closed_loop: plant")
-    unroll = checks.positive_int(unroll, "unroll", "closed_loop")
-    delay = checks_delay(delay, "closed_loop")
-    if save not in ("all", "final"):
-        raise ValueError(f"closed_loop: argument 'save' must be 'all' or 'final', got {save!r}")
-    divergence = Divergence.of(divergence, "closed_loop")
-    random = not (_is_zero(disturbance_std) and _is_zero(noise_std))
+    opts = LoopOptions.of(options, "closed_loop")
+    disturbance, disturbance_std, noise_std = opts.disturbance, opts.disturbance_std, opts.noise_std
+    save, random = opts.save, opts.random
     if random and key is None:
         raise ValueError("closed_loop: a nonzero 'disturbance_std' or 'noise_std' needs a jax.random 'key'")
     dt0 = ts[1] - ts[0]
@@ -408,8 +344,9 @@ def closed_loop(
     keys = jax.random.split(key, ts.shape[0]) if random else jnp.zeros((ts.shape[0], 2), jnp.uint32)
     c0 = controller.init(q0, qd0, ts[0])  # outside the jit: an init may read the concrete start
     roll = _closed_loop(plant, controller, c0, q0, qd0, ts, keys, disturbance_std, noise_std, substeps=substeps,
-                        disturbance=None if disturbance is None else _Same(disturbance), divergence=divergence, checkpoint=checkpoint, unroll=unroll,
-                        delay=delay, random=random, final_only=save == "final")
+                        disturbance=None if disturbance is None else _Same(disturbance), divergence=opts.divergence,
+                        checkpoint=opts.remat, unroll=opts.unroll, delay=opts.delay, random=random,
+                        final_only=save == "final")
     if throw:
         if save == "final":
             raise_on_failure(roll.status, "closed_loop (save='final': the worst status of the run)", ("row",))
@@ -437,7 +374,7 @@ class _Same:
 @_config.jit(static_argnames=("substeps", "disturbance", "divergence", "checkpoint", "unroll", "delay",
                                              "random", "final_only"))
 def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, disturbance_std, noise_std, *, substeps,
-                 disturbance, divergence, checkpoint, unroll, delay, random, final_only) -> Rollout:
+                 disturbance, divergence, checkpoint, unroll, delay, random, final_only) -> Trajectory:
     """The loop of `closed_loop` after its eager checks, one `jax.jit` per configuration (the
     static arguments, the model's and the controller's callables and static fields, the
     shapes, the controller state's structure): a second call with other gains, states, grid
@@ -489,15 +426,5 @@ def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, di
     # a traced start is not checked above (no Python branch on values): its step 0 (with
     # final_only, the run's worst status) says so
     st = st.at[0].max(checks.consistency_status(model, q0, qd0, ts[0]))
-    return Rollout(ts[-1:] if final_only else ts, q, qd, u, lam, se, ce, st)
-
-
-def checks_delay(delay, where: str) -> int:
-    """The computational delay in samples: 0 or 1 (ValueError naming the argument otherwise)."""
-    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or int(delay) not in (0, 1):
-        raise ValueError(f"{where}: argument 'delay' must be 0 or 1 (samples), got {delay!r}")
-    return int(delay)
-
-
-def _is_zero(x) -> bool:
-    return checks.is_concrete(x) and bool(np.all(np.asarray(x) == 0))
+    return Trajectory(t=ts[-1:] if final_only else ts, q=q, qd=qd, u=u, lam=lam, status=st, servo_error=se,
+                      constraint_error=ce)

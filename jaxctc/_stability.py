@@ -27,7 +27,8 @@ import numpy as np
 
 from . import _config, _checks as checks
 from ._controller import Controller
-from ._simulate import Plant, checks_delay, plant_field
+from ._options import LoopOptions
+from ._simulate import Plant, plant_field
 from ._stepping import rk4
 
 __all__ = ["SampledStability", "sampled_stability", "StabilityChart", "stability_chart"]
@@ -148,8 +149,8 @@ def sampled_stability(
     t0,
     dt,
     *,
-    delay: int = 0,
     substeps: int = 1,
+    options: LoopOptions | None = None,
 ) -> SampledStability:
     """Multipliers of the sampled closed loop linearised at the equilibrium (q0, qd0)
     (docs/theory.md, section 8).
@@ -164,8 +165,9 @@ def sampled_stability(
     Arguments:
         plant: a `Plant` or a `Model`; controller: any `jaxctc.Controller`.
         q0, qd0: (n,) state, consistent with the plant's constraints; t0: time of the sample.
-        dt: sample time (s); delay: computational delay in samples (0 or 1), as in
-            `closed_loop`; substeps: plant RK4 steps per sample.
+        dt: sample time (s); substeps: plant RK4 steps per sample.
+        options: the `LoopOptions` of the loop; only ``delay`` (0 or 1 samples of computational
+            delay) is used here, the other fields must keep their defaults.
 
     Returns:
         `SampledStability` (multipliers, spectral_radius, stable).
@@ -175,7 +177,7 @@ def sampled_stability(
     if not isinstance(controller, Controller):
         raise TypeError(f"{where}: argument 'controller' must be a jaxctc.Controller, got {type(controller).__name__}")
     _positive(dt, "dt", where)
-    delay = checks_delay(delay, where)
+    delay = LoopOptions.of(options, where).only(("delay",), where).delay
     substeps = checks.positive_int(substeps, "substeps", where)
     ev = np.asarray(_multipliers(plant, controller, q0, qd0, t0, jnp.asarray(dt, q0.dtype), delay, substeps))
     ev = ev[np.argsort(-np.abs(ev), kind="stable")]
@@ -235,8 +237,8 @@ def stability_chart(
     dt,
     grid: dict,
     *,
-    delay: int = 0,
     substeps: int = 1,
+    options: LoopOptions | None = None,
     batch_size: int = 1024,
 ) -> StabilityChart:
     """Spectral radius of the sampled closed loop (`sampled_stability`) on a 2-D grid, in one
@@ -250,7 +252,7 @@ def stability_chart(
             one kept in a variable) reuses the compiled chart between calls.
         dt: sample time (s); ignored (may be None) when "dt" is one of the grid names.
         grid: a dict of exactly two names -> 1-D arrays (gain names of make_controller, or "dt").
-        delay: computational delay in samples (0 or 1).
+        options: as in `sampled_stability` (only ``delay`` is used).
         batch_size: grid points per vmapped batch (`jax.lax.map`): bounds memory.
 
     Returns:
@@ -274,7 +276,7 @@ def stability_chart(
     if "dt" not in names:
         _positive(dt, "dt", where)
     plant, q0, qd0, t0 = _inputs(plant, q0, qd0, t0, dt, where)
-    delay = checks_delay(delay, where)
+    delay = LoopOptions.of(options, where).only(("delay",), where).delay
     substeps = checks.positive_int(substeps, "substeps", where)
     batch_size = checks.positive_int(batch_size, "batch_size", where)
     dt_arr = jnp.asarray(1.0 if dt is None else dt, q0.dtype)

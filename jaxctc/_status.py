@@ -55,8 +55,9 @@ _EXPLANATIONS = {
     ),
     Status.TANGENTIAL: (
         "the coupling matrix sigma_q N H is singular (tangential realisation): the "
-        "acceleration-level method cannot produce the input; use method='derivative_array' "
-        "(DerivativeArrayCTC) or method='discretization' (DiscretizationCTC)"
+        "acceleration-level method cannot produce the input; use method=jaxctc.DerivativeArray() "
+        "(controller jaxctc.DerivativeArrayCTC) or method=jaxctc.Discretization() (controller "
+        "jaxctc.DiscretizationCTC)"
     ),
     Status.INCONSISTENT: (
         "the initial state violates the geometric constraints phi = 0, phi' = 0 (a batch task's start "
@@ -67,12 +68,13 @@ _EXPLANATIONS = {
     Status.ACCURACY_LOST: (
         "the estimated error of the inputs caused by round-off in the sampled task (amplified "
         "about 2^r / h^r by the discretisation, docs/theory.md section 4B) exceeds rtol; use a "
-        "larger step, a smoother task function, or method='derivative_array'"
+        "larger step, a smoother task function, or method=jaxctc.DerivativeArray() (controller "
+        "jaxctc.DerivativeArrayCTC)"
     ),
     Status.DIVERGED: (
         "the run diverged: the state, the servo error or the geometric constraint drift left the "
         "bound derived from the task's scale (jaxctc.Divergence, docs/theory.md section 5); use a "
-        "smaller sample time or more substeps, gentler gains, or pass divergence=Divergence(...) "
+        "smaller sample time or more substeps, gentler gains, or pass options=LoopOptions(divergence=Divergence(...)) "
         "with other bounds (None disables the check)"
     ),
 }

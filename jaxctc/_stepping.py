@@ -53,7 +53,7 @@ def rk4(accel: Callable, q: Array, qd: Array, t, dt) -> tuple[Array, Array, Any]
     The four stages are one `lax.scan` over the nodes c = (0, 1/2, 1/2, 1) with the weights
     (1, 2, 2, 1), so `accel` is traced and compiled once instead of four times: a closed loop's
     program is about a third smaller (trace and XLA compile -25 %) and a single trajectory runs
-    about twice as fast (bench/NOTES.md, round 7).  The arithmetic is that of the unrolled
+    about twice as fast (bench/NOTES.md).  The arithmetic is that of the unrolled
     formula, in the same order.
 
     Arguments:
@@ -283,7 +283,7 @@ def time_loop(
     # the step's outputs are carried (each step overwrites the last one's), the status as the
     # running worst (`Status`: larger is worse).  Their shapes cost one abstract trace of the
     # step (about +15 % trace time); stacking them and keeping the last row instead is not
-    # removed by XLA (398 MB against 4.9 MB for a 4096 x 2000-step batch, bench/NOTES.md round 12)
+    # removed by XLA (hundreds of MB for a 4096 x 2000-step batch against a few; bench/NOTES.md)
     out_shape = jax.eval_shape(body, init, jnp.asarray(0))[1]
     out0 = entangle(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), out_shape), q0, qd0)
 

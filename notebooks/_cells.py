@@ -129,8 +129,8 @@ All three forms are of full rank 4: the task is realisable at acceleration level
 
 Before closing the loop, the feed-forward inputs: `inverse_dynamics` solves the DAE (3.1)-(3.3) for $q(t)$,
 $\lambda(t)$ and $u(t)$. Here with the derivative array (exact time derivatives of the task by Taylor-mode autodiff,
-docs/theory.md section 4D; the two uncontrolled directions are integrated by RK4); `method="multipliers"` (the
-hyper-matrix of section 4A) and `method="discretization"` (backward Euler, section 4B) give the same inputs up to
+docs/theory.md section 4D; the two uncontrolled directions are integrated by RK4); `method=jaxctc.Multipliers()` (the
+hyper-matrix of section 4A) and `method=jaxctc.Discretization()` (backward Euler, section 4B) give the same inputs up to
 their discretisation error.
 The plot is labelled with the model's names: $F_{12}$ carries the weight of the whole crane,
 $F_{23} \approx F_{24}$ hold the payload, the thrust $F_T$ accelerates it sideways.
@@ -139,7 +139,7 @@ $F_{23} \approx F_{24}$ hold the payload, the thrust $F_T$ accelerates it sidewa
 N_id = 201 if SMALL else 801
 ts = jnp.linspace(0.0, crane.t_final, N_id)
 t0 = time.perf_counter()
-traj = jaxctc.inverse_dynamics(model, servo, ts, q0, crane.qd0, method="derivative_array")
+traj = jaxctc.inverse_dynamics(model, servo, ts, q0, crane.qd0, method=jaxctc.DerivativeArray())
 print(f"inverse dynamics, {N_id} steps: {time.perf_counter() - t0:.1f} s (compilation included); status max = {int(traj.status.max())}")
 print("max |sigma| along the solution:", float(jnp.max(jnp.abs(jax.vmap(servo)(traj.q, traj.t)))))
 plot.plot_trajectory(traj, model, which=("q", "u", "lam"), title="crane: inverse dynamics (derivative array)")
@@ -262,11 +262,11 @@ report `NONFINITE`); with `throw=True` a `SolverError` points to the derivative 
 ("code", r'''
 ts = jnp.linspace(0.0, cp.t_final, 151 if SMALL else 301)
 tr_bad = jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], ts[:5] if SMALL else ts, cp.q0, cp.qd0,
-                                 method="multipliers", throw=False)   # SMALL: the grid of the call below, one compilation
+                                 method=jaxctc.Multipliers(), throw=False)   # SMALL: the grid of the call below, one compilation
 st = np.asarray(tr_bad.status)
 print("status of the first steps:", [jaxctc.Status(int(s)).name for s in st[:3]])
 try:
-    jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], ts[:5], cp.q0, cp.qd0, method="multipliers")
+    jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], ts[:5], cp.q0, cp.qd0, method=jaxctc.Multipliers())
 except jaxctc.SolverError as e:
     print("\nSolverError:", str(e)[:400])
 '''),
@@ -294,8 +294,8 @@ which determines $u$ at every sample: SUCCESS throughout.
 trs = {}
 for name, task in cp.tasks.items():
     t0 = time.perf_counter()
-    trs[name] = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="derivative_array", throw=False)
-    be = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method="discretization", throw=False)
+    trs[name] = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method=jaxctc.DerivativeArray(), throw=False)
+    be = jaxctc.inverse_dynamics(cp.model, task, ts, cp.q0, cp.qd0, method=jaxctc.Discretization(), throw=False)
     counts = {jaxctc.Status(int(c)).name: int(n) for c, n in zip(*np.unique(np.asarray(trs[name].status), return_counts=True))}
     print(f"{name:14s} derivative array status {counts}")
     print(f"{name:14s} {time.perf_counter() - t0:4.1f} s | max |F| = {float(jnp.max(jnp.abs(trs[name].u))):.3f} N | "
@@ -467,7 +467,7 @@ script = textwrap.dedent(f"""
     ts = jnp.asarray(np.arange(0, {int(t32 / h32)} + 1) * {h32}, jnp.float32)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        tr = jaxctc.inverse_dynamics(tc.model, tc.servo, ts, tc.q0, tc.qd0, method="discretization", throw=False)
+        tr = jaxctc.inverse_dynamics(tc.model, tc.servo, ts, tc.q0, tc.qd0, method=jaxctc.Discretization(), throw=False)
     print(json.dumps(dict(x64=bool(jax.config.jax_enable_x64), dtype=str(tr.u.dtype), u=np.asarray(tr.u, np.float64).tolist(),
                           status=np.asarray(tr.status).tolist(), warnings=[str(x.message) for x in w])))
 """)
@@ -478,7 +478,7 @@ print("float32 run: x64 =", r32["x64"], "| dtype", r32["dtype"], "| warnings:", 
 ts32 = np.arange(0, int(t32 / h32) + 1) * h32
 u32 = np.asarray(r32["u"])
 tc6 = models.get("trolley_crane")  # the default 6 s move, as in the float32 process
-tr64 = jaxctc.inverse_dynamics(tc6.model, tc6.servo, jnp.asarray(ts32), tc6.q0, tc6.qd0, method="discretization", throw=False)
+tr64 = jaxctc.inverse_dynamics(tc6.model, tc6.servo, jnp.asarray(ts32), tc6.q0, tc6.qd0, method=jaxctc.Discretization(), throw=False)
 ue = np.asarray(exact(jnp.asarray(ts32), tc6.model.params, tc6.servo.params))
 print(f"max |F - F_exact|: float64 {np.abs(np.asarray(tr64.u)[:, 0] - ue[:, 0]).max():.3e} N, "
       f"float32 {np.abs(u32[:, 0] - ue[:, 0]).max():.3e} N")
@@ -494,7 +494,7 @@ fig
 ("md", r'''
 **Summary.** A non-collocated output of relative degree 4 makes the coupling matrix $\sigma_q N H$ singular:
 acceleration-level CTC reports `TANGENTIAL`. The derivative array realises it exactly at any step, open loop
-(`method="derivative_array"`) and in closed loop (`DerivativeArrayCTC`). Direct discretization realises it too,
+(`method=jaxctc.DerivativeArray()`) and in closed loop (`DerivativeArrayCTC`). Direct discretization realises it too,
 with an input error that falls like $h$ (BE) or $h^2$ (BDF2) down to about a millisecond; below that, and at any
 step in float32, round-off dominates, and its accuracy monitor reports `ACCURACY_LOST` instead of `SUCCESS`.
 Keep float64 (jaxctc's default).

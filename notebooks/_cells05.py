@@ -88,7 +88,7 @@ cp = models.get("cartpole", m_bar=0.2)
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always", jaxctc.NonMinimumPhaseWarning)
     tr = jaxctc.inverse_dynamics(cp.model, cp.tasks["noncollocated"], jnp.linspace(0.0, 0.6, 61), cp.q0, cp.qd0,
-                                 method="multipliers", throw=False)
+                                 method=jaxctc.Multipliers(), throw=False)
 for w in caught:
     print(type(w.message).__name__, ":", w.message)
 x_tip_angle = np.arctan2(np.asarray(tr.q[:, 2] - tr.q[:, 0]), -np.asarray(tr.q[:, 3] - tr.q[:, 1]))

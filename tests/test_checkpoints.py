@@ -27,7 +27,7 @@ import jaxctc
 import jaxctc.models
 from jaxctc import ResultFileError
 from jaxctc._cli import main
-from jaxctc._batch.evaluate import evaluate, load, trace_count
+from jaxctc._batch.evaluate import _chunk_jit, evaluate, load
 from jaxctc._batch.tasks import TaskSet
 
 N_TASKS, CHUNK, DT, HORIZON, SEED = 10, 2, 0.01, 0.2, 0  # 5 chunks of 2 tasks, 21 samples
@@ -78,8 +78,8 @@ def cfg(ex, tasks):
     plant, ctrl = jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, ex.servo)
 
     def run(**kw):
-        return evaluate(plant, ctrl, tasks, ts, substeps=1, disturbance_std=0.2, noise_std=0.0, chunk_size=CHUNK,
-                        settle_tol=0.01, keep=[0], progress=False, **kw)
+        return evaluate(plant, ctrl, tasks, ts, substeps=1, chunk_size=CHUNK,
+                        settle_tol=0.01, keep=[0], progress=False, **kw, options=jaxctc.LoopOptions(disturbance_std=0.2, noise_std=0.0))
 
     return run
 
@@ -379,7 +379,7 @@ def test_overwrite_refused_unless_asked(cfg, clean, cli, tmp_path, capsys):
     out = str(tmp_path / "out")
     os.makedirs(out)
     clean.save(os.path.join(out, "result.npz"))
-    before = trace_count()
+    before = _chunk_jit._cache_size()
     assert cli([*CLI, "--out", out]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith(f"jaxctc evaluate: error: {out}/result.npz: holds the result of another run")
@@ -389,7 +389,7 @@ def test_overwrite_refused_unless_asked(cfg, clean, cli, tmp_path, capsys):
     assert not os.path.exists(os.path.join(out, "checkpoint"))  # removed once result.npz is written
     assert res.meta["run_id"] != clean.meta["run_id"]
     assert_bitwise(res, clean)
-    assert trace_count() == before  # the command line ran the evaluation compiled for `clean`
+    assert _chunk_jit._cache_size() == before  # the command line ran the evaluation compiled for `clean`
 
 
 def test_tune_out_checked_before_tuning(tmp_path, capsys, monkeypatch):

@@ -153,12 +153,12 @@ def test_closed_loop_unroll_same_results(crane, crane_loop):
     ts = jnp.linspace(0.0, 2.0, 1001)
     p = jaxctc.consistent_initial_conditions(crane.model, crane.q0 + jnp.array([0.02, 0, 0.01, 0.0, 0.01, 0.0]), crane.qd0)
     ref = crane_loop(crane.model, p.q, p.qd)
-    r = jax.jit(lambda q0, qd0: jaxctc.closed_loop(crane.model, ctrl, q0, qd0, ts, substeps=2, unroll=2))(p.q, p.qd)
+    r = jax.jit(lambda q0, qd0: jaxctc.closed_loop(crane.model, ctrl, q0, qd0, ts, substeps=2, options=jaxctc.LoopOptions(unroll=2)))(p.q, p.qd)
     for a, b in ((r.q, ref.q), (r.qd, ref.qd), (r.u, ref.u), (r.servo_error, ref.servo_error)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(r.status, ref.status)
-    with pytest.raises(ValueError, match="'unroll' must be a positive integer, got 0"):
-        jaxctc.closed_loop(crane.model, ctrl, p.q, p.qd, ts, unroll=0)
+    with pytest.raises(ValueError, match="LoopOptions: 'unroll' must be a positive integer, got 0"):
+        jaxctc.closed_loop(crane.model, ctrl, p.q, p.qd, ts, options=jaxctc.LoopOptions(unroll=0))
 
 
 def test_closed_loop_save_final(crane, crane_loop):
@@ -171,13 +171,13 @@ def test_closed_loop_save_final(crane, crane_loop):
     ts = jnp.linspace(0.0, 2.0, 1001)
     p = jaxctc.consistent_initial_conditions(crane.model, crane.q0 + jnp.array([0.02, 0, 0.01, 0.0, 0.01, 0.0]), crane.qd0)
     ref = crane_loop(crane.model, p.q, p.qd)
-    r = jax.jit(lambda q0, qd0: jaxctc.closed_loop(crane.model, ctrl, q0, qd0, ts, substeps=2, save="final"))(p.q, p.qd)
+    r = jax.jit(lambda q0, qd0: jaxctc.closed_loop(crane.model, ctrl, q0, qd0, ts, substeps=2, options=jaxctc.LoopOptions(save="final")))(p.q, p.qd)
     np.testing.assert_array_equal(r.t, ts[-1:])
     for f in ("q", "qd", "u", "lam", "servo_error", "constraint_error"):
         np.testing.assert_allclose(getattr(r, f), getattr(ref, f)[-1:], rtol=1e-13, atol=1e-13, err_msg=f)
     np.testing.assert_array_equal(r.status, jnp.max(ref.status, keepdims=True))
-    with pytest.raises(ValueError, match="argument 'save' must be 'all' or 'final', got 'last'"):
-        jaxctc.closed_loop(crane.model, ctrl, p.q, p.qd, ts, save="last")
+    with pytest.raises(ValueError, match="LoopOptions: 'save' must be 'all' or 'final', got 'last'"):
+        jaxctc.closed_loop(crane.model, ctrl, p.q, p.qd, ts, options=jaxctc.LoopOptions(save="last"))
 
 
 # --- tangential problem: the trolley crane (relative degree 4, exact inputs by flatness) --------
@@ -215,8 +215,8 @@ def test_trolley_is_tangential(trolley, invdyn):
     st = np.asarray(tr.status)
     assert st[0] == jaxctc.Status.TANGENTIAL  # the cause, at the first step
     assert np.all(st[1:] == jaxctc.Status.NONFINITE)  # then the state it could not compute
-    with pytest.raises(jaxctc.SolverError, match="TANGENTIAL.*method='discretization'"):
-        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="multipliers")
+    with pytest.raises(jaxctc.SolverError, match=r"TANGENTIAL.*method=jaxctc\.Discretization\(\)"):
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=jaxctc.Multipliers())
     with pytest.raises(ValueError, match="sigma_q N H is singular.*DiscretizationCTC"):
         jaxctc.closed_loop(trolley.model, jaxctc.LagrangeCTC(trolley.model, trolley.servo), trolley.q0, trolley.qd0, ts)
 
@@ -287,7 +287,7 @@ def test_cartpole_mismatch_stable(cartpole_runs, case):
 
 
 def test_fully_actuated_newton_matches_multipliers(invdyn):
-    """planar_arm (n = m + l): method='newton' (docs/theory.md, section 4C) and the hyper-matrix method agree."""
+    """planar_arm (n = m + l): FullyActuated (docs/theory.md, section 4C) and the hyper-matrix method agree."""
     arm = models.get("planar_arm")
     ts = jnp.linspace(0.0, 1.0, 101)
     a = invdyn["newton"](arm.model, arm.servo, ts, arm.q0, arm.qd0)
@@ -298,8 +298,9 @@ def test_fully_actuated_newton_matches_multipliers(invdyn):
 
 
 def test_newton_rejects_underactuated(crane):
-    with pytest.raises(ValueError, match="method='newton' needs a fully actuated model"):
-        jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.linspace(0, 0.1, 3), crane.q0, crane.qd0, method="newton")
+    with pytest.raises(ValueError, match=r"method=jaxctc\.FullyActuated\(\) needs a fully actuated model"):
+        jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.linspace(0, 0.1, 3), crane.q0, crane.qd0,
+                                method=jaxctc.FullyActuated())
 
 
 def test_servo_count_must_match_inputs(crane):
@@ -329,6 +330,5 @@ def test_eager_closed_loop_compiles_once_per_configuration(crane):
         def __call__(self, t):
             return jnp.full((6,), 0.1) * jnp.sin(t)
 
-    jaxctc.closed_loop(crane.model, jaxctc.LagrangeCTC(crane.model, crane.servo), crane.q0, crane.qd0, ts, substeps=2,
-                       disturbance=Push())
+    jaxctc.closed_loop(crane.model, jaxctc.LagrangeCTC(crane.model, crane.servo), crane.q0, crane.qd0, ts, substeps=2, options=jaxctc.LoopOptions(disturbance=Push()))
     assert _closed_loop._cache_size() - before == 2

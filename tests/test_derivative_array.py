@@ -4,7 +4,7 @@ inverse dynamics independent of the step, DerivativeArrayCTC, implicit derivativ
 Expected values come from independent derivations, named in each test: closed-form flat inputs
 (trolley crane: `extras["exact_inputs"]`; the mass chain of `models_for_tests.mass_chain`: by
 hand, evaluated with numpy polynomials), the acceleration-level methods (`LagrangeCTC`,
-`inverse_dynamics(method="multipliers")`) and central finite differences.
+`inverse_dynamics(method=Multipliers())`) and central finite differences.
 """
 
 import jax
@@ -238,7 +238,7 @@ def test_chain_inputs_exact_at_every_step(chain):
 
 def _acceleration_level_reference(model, servo, ts, q0, qd0, substeps):
     """Inverse dynamics of an orthogonal task by the acceleration-level hyper-matrix (the
-    equations of method="multipliers": (3.1), (3.27), (3.31), here with exact constraints and a
+    equations of method=Multipliers(): (3.1), (3.27), (3.31), here with exact constraints and a
     LAPACK solve) integrated by RK4 with `substeps` steps per interval: independent of the
     derivative array."""
     n = q0.shape[0]
@@ -321,7 +321,8 @@ def test_ctc_equals_lagrange_ctc_on_crane(examples):
     def both(q, qd, t):
         ps = jaxctc.consistent_initial_conditions(ex.model, q, qd, t, throw=False)
         ul = lag.step((), ps.q, ps.qd, t, 1e-3).u
-        ud, _, status = ctrl.step(ctrl.init(ps.q, ps.qd, t), ps.q, ps.qd, t, 1e-3)
+        out = ctrl.step(ctrl.init(ps.q, ps.qd, t), ps.q, ps.qd, t, 1e-3)
+        ud, status = out.u, out.status
         return ul, ud, status, ps.status
 
     ul, ud, status, ps_status = jax.tree_util.tree_map(np.asarray, jax.vmap(both)(q_off, qd_off, t))

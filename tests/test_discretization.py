@@ -127,7 +127,7 @@ def test_no_success_with_error_above_rtol_on_a_wild_task():
     q0, qd0 = jnp.asarray(e0["q"]), jnp.asarray(e0["qd"])
     assert input_relative_degree(model, servo, q0, qd0, 0.0).tolist() == [6]
     assert np.asarray(input_shifts(model, servo, q0, qd0, 0.0)).tolist() == [3]
-    f = jax.jit(lambda ts: jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method="discretization", throw=False))
+    f = jax.jit(lambda ts: jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=jaxctc.Discretization(), throw=False))
     for h in (16e-3, 4e-3):
         ts = jnp.arange(int(round(5.0 / h)) + 1, dtype=float) * h
         tr = f(ts)
@@ -152,8 +152,8 @@ def test_monitor_off_and_success_band(runs):
 
 def test_throw_names_accuracy_lost(trolley):
     ts = jnp.arange(4801, dtype=float) * 2.5e-4
-    with pytest.raises(jaxctc.SolverError, match="ACCURACY_LOST.*derivative_array"):
-        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="discretization")
+    with pytest.raises(jaxctc.SolverError, match=r"ACCURACY_LOST.*method=jaxctc\.DerivativeArray\(\)"):
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=jaxctc.Discretization())
 
 
 def test_bad_scheme_and_tol(trolley):
@@ -161,9 +161,9 @@ def test_bad_scheme_and_tol(trolley):
     with pytest.raises(ValueError, match="'scheme' must be one of"):
         jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=jaxctc.Discretization(scheme="rk4"))
     with pytest.raises(ValueError, match="'tol' must be a positive finite number, got nan"):
-        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="discretization", tol=float("nan"))
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=jaxctc.Discretization(tol=float("nan")))
     with pytest.raises(ValueError, match="'max_iter' must be a positive integer, got 0"):
-        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method="discretization", max_iter=0)
+        jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, trolley.q0, trolley.qd0, method=jaxctc.Discretization(max_iter=0))
 
 
 def test_ctc_uses_the_sample_time(trolley):
@@ -196,7 +196,7 @@ def test_newton_solves_in_the_program(trolley, method, solves):
     """The size of the compiled program, which its compile time follows: each Newton solve is one
     while loop (`_newton`).  BDF2's three starting solves are one scan, its one-step solve is also
     BE's first step, and the BE and BDF2 time loops are one scan with the two schemes' steps
-    vmapped, so the default method holds 2 Newton solves (it held 5: bench/NOTES.md, round 9).
+    vmapped, so the default method holds 2 Newton solves.
     Traced only (input_degrees given, so nothing needs concrete values; they do not change the
     loops)."""
     ts = jnp.linspace(0.0, 0.05, 6)

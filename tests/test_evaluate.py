@@ -13,7 +13,7 @@ import pytest
 
 import jaxctc
 import jaxctc.models
-from jaxctc._batch.evaluate import BatchResult, configure, evaluate, load, trace_count
+from jaxctc._batch.evaluate import BatchResult, _chunk_jit, configure, evaluate, load
 from jaxctc._batch.tasks import TaskSet
 
 MODEL = "planar_arm"
@@ -38,14 +38,14 @@ def run(setup, tasks, **kw):
     ex, plant, ctrl, _ = setup
     kw.setdefault("chunk_size", CHUNK)
     kw.setdefault("keep", KEEP)
-    return evaluate(plant, ctrl, tasks, TS, substeps=SUB, disturbance_std=DIST, progress=False, **kw)
+    return evaluate(plant, ctrl, tasks, TS, substeps=SUB, progress=False, **kw, options=jaxctc.LoopOptions(disturbance_std=DIST))
 
 
 @pytest.fixture(scope="module")
 def clean(setup):
-    before = trace_count()
+    before = _chunk_jit._cache_size()  # compiled chunk programs (traces) so far
     res = run(setup, setup[3])
-    return res, trace_count() - before
+    return res, _chunk_jit._cache_size() - before
 
 
 def test_sample_consistent(setup):
@@ -78,7 +78,7 @@ def test_equals_separate_closed_loops(setup, clean):
     @jax.jit
     def single(pp, sp, q0, qd0, key):
         pl, ct = configure(plant, ctrl, sp, pp)
-        return jaxctc.closed_loop(pl, ct, q0, qd0, TS, substeps=SUB, disturbance_std=DIST, key=key)
+        return jaxctc.closed_loop(pl, ct, q0, qd0, TS, substeps=SUB, key=key, options=jaxctc.LoopOptions(disturbance_std=DIST))
 
     for i in range(0, 100, 9):
         d = tasks.task(i)
@@ -179,7 +179,7 @@ def test_bad_arguments(setup):
     with pytest.raises(ValueError, match="metric"):
         evaluate(plant, ctrl, tasks, TS, metrics=["nope"], progress=False)
     with pytest.raises(ValueError, match="keys"):
-        evaluate(plant, ctrl, tasks.replace(keys=None), TS, disturbance_std=1.0, progress=False)
+        evaluate(plant, ctrl, tasks.replace(keys=None), TS, progress=False, options=jaxctc.LoopOptions(disturbance_std=1.0))
     with pytest.raises(ValueError, match="keep"):
         evaluate(plant, ctrl, tasks, TS, keep=[100], progress=False)
     with pytest.raises(ValueError, match="positive integer"):
@@ -198,7 +198,8 @@ SHARDED = textwrap.dedent(
     ex = jaxctc.models.get("{model}")
     tasks = TaskSet.sample(ex, 100, seed=3, target_radius=0.05, param_spread=0.1)[:20]
     res = evaluate(jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, ex.servo), tasks, np.arange(21) * {dt},
-                   substeps={sub}, disturbance_std={dist}, chunk_size={chunk}, keep={keep}, progress=False)
+                   substeps={sub}, options=jaxctc.LoopOptions(disturbance_std={dist}), chunk_size={chunk}, keep={keep},
+                   progress=False)
     # inspect the sharding of one chunk's input and output
     from jaxctc._batch.evaluate import _put
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("tasks",))

@@ -70,11 +70,11 @@ def test_save_final_keeps_the_worst_status(crane_divergent):
     crane, r = crane_divergent
     ctrl = jaxctc.LagrangeCTC(crane.model, crane.servo)
     ts = jnp.arange(21.0) * 0.2
-    f = jaxctc.closed_loop(crane.model, ctrl, crane.q0, crane.qd0, ts, throw=False, save="final")
+    f = jaxctc.closed_loop(crane.model, ctrl, crane.q0, crane.qd0, ts, throw=False, options=jaxctc.LoopOptions(save="final"))
     np.testing.assert_array_equal(f.status, [int(np.max(np.asarray(r.status)))])
     assert f.q.shape == (1, 6) and f.u.shape == (1, 4) and float(f.t[0]) == 4.0
     with pytest.raises(jaxctc.SolverError, match=r"worst status of the run\) failed at row 0: DIVERGED"):
-        jaxctc.closed_loop(crane.model, ctrl, crane.q0, crane.qd0, ts, save="final")
+        jaxctc.closed_loop(crane.model, ctrl, crane.q0, crane.qd0, ts, options=jaxctc.LoopOptions(save="final"))
 
 
 @pytest.fixture(scope="module")
@@ -192,7 +192,7 @@ def hoist():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         tr = jaxctc.inverse_dynamics(model, servo, ts, jnp.array([0.0, -1.0], jnp.float32), jnp.zeros(2, jnp.float32),
-                                     method="multipliers")
+                                     method=jaxctc.Multipliers())
     return tr, [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
 
 
@@ -278,8 +278,13 @@ BAD_ARGUMENTS = {
                              ValueError, r"closed_loop: plant: gain 'alpha' must be >= 0, got -1.0"),
     "divergence_bound": (lambda: jaxctc.Divergence(state=-1.0), ValueError,
                          r"Divergence: 'state' must be a positive finite number or None, got -1.0"),
-    "divergence_type": (_cl(_lagrange(), divergence=1e3), TypeError,
-                        r"closed_loop: argument 'divergence' must be a jaxctc.Divergence or None .* got float"),
+    "divergence_type": (lambda: jaxctc.LoopOptions(divergence=1e3), TypeError,
+                        r"LoopOptions: argument 'divergence' must be a jaxctc.Divergence or None .* got float"),
+    "options_type": (_cl(_lagrange(), options=dict(delay=1)), TypeError,
+                     r"closed_loop: argument 'options' must be a jaxctc.LoopOptions, got dict"),
+    "options_unused": (lambda: jaxctc.sampled_stability(pendulum(), _lagrange(), _start(X0), jnp.zeros(2), 0.0, 0.01,
+                                                        options=jaxctc.LoopOptions(noise_std=0.1)), ValueError,
+                       r"sampled_stability: LoopOptions.noise_std is not used here \(it takes only delay\)"),
     "mass_asymmetric": (_fd(_mass_model([[1.0, 0.5], [0.0, 1.0]]), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2)),
                         ValueError, r"forward_dynamics: the mass matrix mass\(q0, params\) must be symmetric"),
     "mass_indefinite": (_fd(_mass_model([[1.0, 0.0], [0.0, -1.0]]), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2)),

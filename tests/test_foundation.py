@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 import jaxctc
-from jaxctc._dynamics import METHODS
 from models_for_tests import double_pendulum, free_masses, pendulum
 
 
@@ -30,6 +29,9 @@ def random_consistent_states(model, n_states, seed, t=0.0):
 
 
 MODELS = {"pendulum": pendulum(), "double_pendulum": double_pendulum(), "free_masses": free_masses()}
+#: the four forward-dynamics formulations, by class name
+FORMULATIONS = {type(f).__name__: f for f in (jaxctc.HyperMatrix(), jaxctc.ClosedFormMultipliers(),
+                                              jaxctc.Projection(), jaxctc.WeightedProjection())}
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,8 @@ def fd_all():
 
     @jax.jit
     def run(model, q, qd, t, u):
-        return {m: jaxctc.forward_dynamics(model, q, qd, t, u, alpha=3.0, beta=4.0, method=m) for m in METHODS}
+        return {name: jaxctc.forward_dynamics(model, q, qd, t, u, alpha=3.0, beta=4.0, method=f)
+                for name, f in FORMULATIONS.items()}
 
     return run
 
@@ -49,8 +52,8 @@ def test_four_methods_agree(fd_all, name):
     model = MODELS[name]
     for q, qd, u in random_consistent_states(model, 8, seed=1):
         res = fd_all(model, q, qd, 0.3, u)
-        qdd0, lam0 = res["hypermatrix"]
-        for m in METHODS:
+        qdd0, lam0 = res["HyperMatrix"]
+        for m in FORMULATIONS:
             qdd, lam = res[m]
             np.testing.assert_allclose(qdd, qdd0, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(qdd0))))
             np.testing.assert_allclose(lam, lam0, rtol=1e-9, atol=1e-9 * (1 + float(jnp.max(jnp.abs(lam0), initial=0))))
@@ -100,8 +103,9 @@ def test_servo_levels_three_forms_consistent():
     q, qd = jnp.array([0.1, -1.0, 0.3, -1.7]), jnp.array([0.4, 0.2, -0.3, 0.5])
     l0 = jaxctc.servo_levels(general, q, qd, 0.4)
     for s in (output, coords):
-        for x, y in zip(jaxctc.servo_levels(s, q, qd, 0.4), l0):
-            np.testing.assert_allclose(x, y, atol=1e-14)
+        ls = jaxctc.servo_levels(s, q, qd, 0.4)
+        for name in ("value", "jac", "vel", "gamma"):
+            np.testing.assert_allclose(getattr(ls, name), getattr(l0, name), atol=1e-14)
 
 
 @pytest.fixture(scope="module")
@@ -224,7 +228,7 @@ def test_bad_u_and_ts():
         jaxctc.simulate(m, jnp.array([0.6, -0.8]), jnp.zeros(2), jnp.linspace(0, 1, 3), jnp.zeros((3, 2)))
     with pytest.raises(ValueError, match="strictly increasing"):
         jaxctc.simulate(m, jnp.array([0.6, -0.8]), jnp.zeros(2), jnp.array([0.0, 0.2, 0.1]), jnp.zeros(1))
-    with pytest.raises(ValueError, match="method must be one of"):
+    with pytest.raises(TypeError, match="argument 'method' must be a Formulation object .*got the string 'nope'"):
         jaxctc.forward_dynamics(m, jnp.array([0.6, -0.8]), jnp.zeros(2), 0.0, jnp.zeros(1), method="nope")
 
 

@@ -1,6 +1,6 @@
-"""The per-task metrics of `jaxctc.evaluate` (jaxctc/_evaluate.py, METRICS) on hand-made Rollouts.
+"""The per-task metrics of `jaxctc.evaluate` (jaxctc/_evaluate.py, METRICS) on hand-made Trajectories.
 
-Each Rollout below is built by hand with a servo error whose norm is known in closed form at
+Each Trajectory below is built by hand with a servo error whose norm is known in closed form at
 every sample, so the expected metric values are written down directly (no simulation, no jit:
 the metric functions run eagerly on a few samples).
 """
@@ -14,23 +14,23 @@ import pytest
 import jaxctc
 import jaxctc.models
 from jaxctc._batch.evaluate import DEFAULT_SETTLE_TOL, METRICS, motion_end
-from jaxctc._simulate import Rollout
+from jaxctc import Trajectory
 
 DT = 0.1
 N = 11  # t = 0, 0.1, ..., 1.0
 
 
 def rollout(servo_error, *, u=None, status=None, constraint_error=None):
-    """A Rollout on t = k DT with the given (N, l) servo error (the other fields: zeros)."""
+    """A Trajectory on t = k DT with the given (N, l) servo error (the other fields: zeros)."""
     e = jnp.asarray(servo_error, jnp.float64)
     n = e.shape[0]
     t = jnp.arange(n, dtype=jnp.float64) * DT
     z = jnp.zeros((n, 2), jnp.float64)
-    return Rollout(t=t, q=z, qd=z, u=z if u is None else jnp.asarray(u, jnp.float64),
-                   lam=jnp.zeros((n, 1), jnp.float64), servo_error=e,
-                   constraint_error=(jnp.zeros((n, 1), jnp.float64) if constraint_error is None
-                                     else jnp.asarray(constraint_error, jnp.float64)),
-                   status=jnp.zeros((n,), jnp.int32) if status is None else jnp.asarray(status, jnp.int32))
+    return Trajectory(t=t, q=z, qd=z, u=z if u is None else jnp.asarray(u, jnp.float64),
+                      lam=jnp.zeros((n, 1), jnp.float64), servo_error=e,
+                      constraint_error=(jnp.zeros((n, 1), jnp.float64) if constraint_error is None
+                                        else jnp.asarray(constraint_error, jnp.float64)),
+                      status=jnp.zeros((n,), jnp.int32) if status is None else jnp.asarray(status, jnp.int32))
 
 
 def metric(name, r, tol=DEFAULT_SETTLE_TOL, t_end=None):

@@ -31,7 +31,7 @@ def rollout(crane):
 def traj(crane):
     ts = jnp.linspace(0.0, 0.3, 16)
     # 16 samples at 20 ms: the accuracy monitor flags the tiny fan thrust (labels are tested here)
-    return jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method="discretization", throw=False)
+    return jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method=jaxctc.Discretization(), throw=False)
 
 
 def _legend_texts(fig):

@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 
 import jaxctc
 from jaxctc import models
-from jaxctc._dynamics import METHODS
 from jaxctc.models.planar_arm import inverse_kinematics
 
 
@@ -109,12 +108,12 @@ def test_redundant_constraints_singular():
     ts = jnp.linspace(0, 0.05, 6)
     from jaxctc._numerics.taylor import _input_sensitivity
 
-    for method in ("multipliers", "discretization"):
+    for method in (jaxctc.Multipliers(), jaxctc.Discretization()):
         built = _input_sensitivity._cache_size()
         tr = jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method, throw=False)
         # the input's relative degree (Discretization's lag): the Taylor series of the motion is
         # NaN from its first solve, so the search stops at the first truncation (not 2, 4, 6, 8)
-        assert _input_sensitivity._cache_size() - built == (method == "discretization")
+        assert _input_sensitivity._cache_size() - built == isinstance(method, jaxctc.Discretization)
         # the first failing step says why (multipliers: at t0 already; discretization: at the
         # first Newton solve), later steps may be NONFINITE after a failed step
         first = int(np.flatnonzero(np.asarray(tr.status))[0])
@@ -129,7 +128,7 @@ def test_unreachable_target_flagged(arm):
     reference leaves the workspace; throw names it; no NaN appears without a status."""
     servo = arm.servo.replace(params=dict(arm.servo.params, target=jnp.array([1.2, 0.5])))
     ts = jnp.linspace(0, 2.0, 101)
-    tr = jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method="newton", throw=False)
+    tr = jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method=jaxctc.FullyActuated(), throw=False)
     bad = np.asarray(tr.status) != 0
     assert bad.any() and not bad[:10].any()
     assert np.all(np.asarray(tr.status)[bad] == jaxctc.Status.NOT_CONVERGED)
@@ -137,17 +136,19 @@ def test_unreachable_target_flagged(arm):
     assert np.all(bad[nonfinite])  # every NaN carries a status
     first = int(np.flatnonzero(bad)[0])
     with pytest.raises(jaxctc.SolverError, match=rf"failed at step {first}: NOT_CONVERGED"):
-        jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method="newton")
+        jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method=jaxctc.FullyActuated())
 
 
 def test_newton_not_converging_reported(crane):
     ts = jnp.linspace(0, 0.05, 6)
-    tr = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, max_iter=1, tol=1e-15, throw=False)
+    tr = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0,
+                                 method=jaxctc.Discretization(max_iter=1, tol=1e-15), throw=False)
     assert np.all(np.asarray(tr.status[1:]) == jaxctc.Status.NOT_CONVERGED)
     # step 0's input is backward Euler's aligned output of the first solve (step 1), so the accuracy
     # monitor gives it that solve's status too
     with pytest.raises(jaxctc.SolverError, match=r"failed at step [01]: NOT_CONVERGED.*max_iter"):
-        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, max_iter=1, tol=1e-15)
+        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0,
+                                method=jaxctc.Discretization(max_iter=1, tol=1e-15))
 
 
 def test_batch_failure_names_task_index(arm):
@@ -157,7 +158,8 @@ def test_batch_failure_names_task_index(arm):
 
     def one(target):
         servo = arm.servo.replace(params=dict(arm.servo.params, target=target))
-        return jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method="newton", throw=False).status
+        return jaxctc.inverse_dynamics(arm.model, servo, ts, arm.q0, arm.qd0, method=jaxctc.FullyActuated(),
+                                       throw=False).status
 
     status = jax.jit(jax.vmap(one))(targets)
     assert not np.any(np.asarray(status[0])) and not np.any(np.asarray(status[2])) and np.any(np.asarray(status[1]))
@@ -295,7 +297,9 @@ def arm_fns(arm):
 
     @jax.jit
     def four(model, q, qd, u):
-        return [jaxctc.forward_dynamics(model, q, qd, 0.2, u, alpha=5.0, beta=5.0, method=m) for m in METHODS]
+        return [jaxctc.forward_dynamics(model, q, qd, 0.2, u, alpha=5.0, beta=5.0, method=m)
+                for m in (jaxctc.HyperMatrix(), jaxctc.ClosedFormMultipliers(), jaxctc.Projection(),
+                          jaxctc.WeightedProjection())]
 
     @jax.jit
     def ctc_residual(model, q, qd, ka, kb):
@@ -401,7 +405,7 @@ def test_same_seed_bitwise_identical(arm, tmp_path):
 
     def once():
         tasks = TaskSet.sample(arm, 12, seed=7, target_radius=0.05, param_spread=0.1)
-        return evaluate(jaxctc.Plant(arm.model), ctrl, tasks, ts, chunk_size=6, noise_std=1e-4, progress=False)
+        return evaluate(jaxctc.Plant(arm.model), ctrl, tasks, ts, chunk_size=6, progress=False, options=jaxctc.LoopOptions(noise_std=1e-4))
 
     a, b = once(), once()
     for name in a.metrics:
@@ -410,3 +414,74 @@ def test_same_seed_bitwise_identical(arm, tmp_path):
     meta = load(tmp_path / "r.npz").meta
     assert meta["jaxctc_version"] == jaxctc.__version__
     assert "controller" in meta and "ts" in meta
+
+
+# --- errors under a plain jax.jit / jax.vmap of the user's (no jaxctc wrapper) -------------------
+
+
+@pytest.fixture(scope="module")
+def user_batch():
+    """A jitted, vmapped closed loop over 4 crane starts, as a user writes it, for both throw
+    settings, and the starts (task 2 gets a NaN velocity in the failing batch)."""
+    ex = models.get("crane")
+    plant, ctrl = jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, ex.servo)
+    ts = jnp.linspace(0.0, 0.05, 11)
+
+    def make(throw):
+        return jax.jit(jax.vmap(lambda q0, qd0: jaxctc.closed_loop(plant, ctrl, q0, qd0, ts, throw=throw)))
+
+    q0 = jnp.broadcast_to(ex.q0, (4,) + ex.q0.shape)
+    qd0 = jnp.zeros_like(q0)
+    return make(True), make(False), q0, qd0, qd0.at[2, 0].set(jnp.nan)
+
+
+def test_throw_under_plain_jit_and_vmap_names_status_and_task(user_batch):
+    """throw=True inside jax.jit(jax.vmap(...)): JAX's runtime error carries jaxctc's message
+    (the status, the failing task's index and its first failing step); no failure, no error."""
+    raising, _, q0, qd0, bad = user_batch
+    r = raising(q0, qd0)
+    assert np.all(np.asarray(r.status) == 0)
+    with pytest.raises(jax.errors.JaxRuntimeError, match=r"closed_loop failed at task 2, step 0: NONFINITE"):
+        jax.block_until_ready(raising(q0, bad))
+
+
+def test_eager_call_raises_solver_error():
+    """The same entry point called eagerly raises jaxctc.SolverError with the status and step: a
+    disturbance that turns NaN from t = 0.02 s on makes the plant state non-finite at step 3."""
+    ex = models.get("crane")
+    push = jaxctc.LoopOptions(disturbance=lambda t: jnp.where(t > 0.015, jnp.nan, 0.0) * jnp.ones(6))
+    with pytest.raises(jaxctc.SolverError, match=r"closed_loop failed at step \d+: NONFINITE") as e:
+        jaxctc.closed_loop(ex.model, jaxctc.LagrangeCTC(ex.model, ex.servo), ex.q0, ex.qd0, jnp.linspace(0.0, 0.05, 11),
+                           options=push)
+    assert e.value.status == jaxctc.Status.NONFINITE and e.value.index[0] in (3, 4)
+
+
+def test_throw_false_per_task_status_others_bitwise(user_batch):
+    """throw=False: the failing task's status says so, the other tasks' histories are bitwise those
+    of the batch without the failure."""
+    _, quiet, q0, qd0, bad = user_batch
+    good, mixed = quiet(q0, qd0), quiet(q0, bad)
+    assert int(np.max(np.asarray(mixed.status[2]))) == int(jaxctc.Status.NONFINITE)
+    for i in (0, 1, 3):
+        assert np.all(np.asarray(mixed.status[i]) == 0)
+        for f in ("q", "qd", "u", "lam", "servo_error", "constraint_error", "status"):
+            np.testing.assert_array_equal(np.asarray(getattr(mixed, f)[i]), np.asarray(getattr(good, f)[i]), err_msg=f)
+
+
+def test_jit_dispatch_stays_asynchronous():
+    """jaxctc adds no blocking call: a jitted closed loop with throw=False holds no host callback
+    and returns before its result is ready (asynchronous dispatch).  With throw=True the program
+    holds one host callback (the status check), and JAX's CPU runtime runs any program holding a
+    host callback synchronously (equinox's error_if alike), so there the call returns when done."""
+    ex = models.get("crane")
+    plant, ctrl = jaxctc.Plant(ex.model), jaxctc.LagrangeCTC(ex.model, ex.servo)
+    ts = jnp.arange(20001.0) * 0.005  # ~0.2 s of work for 16 starts: far more than a dispatch
+    q0 = jnp.broadcast_to(ex.q0, (16,) + ex.q0.shape)
+    f = jax.jit(jax.vmap(lambda a, b: jaxctc.closed_loop(plant, ctrl, a, b, ts, throw=False,
+                                                         options=jaxctc.LoopOptions(save="final")).status))
+    hlo = f.lower(q0, jnp.zeros_like(q0)).compile().as_text()
+    assert "callback" not in hlo
+    jax.block_until_ready(f(q0, jnp.zeros_like(q0)))  # compiled
+    out = f(q0, jnp.zeros_like(q0))
+    assert not out.is_ready()  # returned while the loop still runs
+    assert np.all(np.asarray(out) == 0)

@@ -138,7 +138,8 @@ class Rest(jaxctc.InverseDynamicsMethod):
         N, l = ts.shape[0], servo(q0, ts[0]).shape[0]
         rep = lambda x: jnp.broadcast_to(x, (N,) + x.shape)  # noqa: E731
         m = model.phi(q0, ts[0]).shape[0]
-        return jaxctc.Trajectory(ts, rep(q0), rep(qd0), jnp.zeros((N, l)), jnp.zeros((N, m)), jnp.zeros(N, jnp.int32)), {}
+        return jaxctc.Trajectory(t=ts, q=rep(q0), qd=rep(qd0), u=jnp.zeros((N, l)), lam=jnp.zeros((N, m)),
+                                 status=jnp.zeros(N, jnp.int32)), {}
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +194,7 @@ def test_double_integrator_multipliers(unit_mass, delay):
     flags = []
     for ka, kb in GAINS:
         s = jaxctc.sampled_stability(model, jaxctc.LagrangeCTC(model, servo, k_alpha=ka, k_beta=kb),
-                                     jnp.zeros(1), jnp.zeros(1), 0.0, dt, delay=delay)
+                                     jnp.zeros(1), jnp.zeros(1), 0.0, dt, options=jaxctc.LoopOptions(delay=delay))
         want = di_radius(ka * dt, kb * dt**2, delay)
         assert abs(s.spectral_radius - want) < 1e-10, (ka, kb, s.spectral_radius, want)
         assert s.stable == (want < 1.0)
@@ -213,7 +214,7 @@ def test_double_integrator_chart(unit_mass):
     ka, kb = np.linspace(1.0, 40.0, 7), np.linspace(1.0, 600.0, 5)
     for delay in (0, 1):
         ch = jaxctc.stability_chart(model, make, jnp.zeros(1), jnp.zeros(1), 0.0, 0.1,
-                                    {"k_alpha": ka, "k_beta": kb}, delay=delay, batch_size=8)
+                                    {"k_alpha": ka, "k_beta": kb}, batch_size=8, options=jaxctc.LoopOptions(delay=delay))
         want = np.array([[di_radius(a * 0.1, b * 0.01, delay) for b in kb] for a in ka])
         assert ch.spectral_radius.shape == (7, 5) and ch.names == ("k_alpha", "k_beta")
         np.testing.assert_allclose(ch.spectral_radius, want, rtol=0, atol=1e-10)
@@ -226,8 +227,8 @@ def test_double_integrator_chart(unit_mass):
     np.testing.assert_allclose(ch.spectral_radius, want, rtol=0, atol=1e-10)
     with pytest.raises(ValueError, match="'grid' must be a dict of two names"):
         jaxctc.stability_chart(model, make, jnp.zeros(1), jnp.zeros(1), 0.0, 0.1, {"k_alpha": ka})
-    with pytest.raises(ValueError, match="argument 'delay' must be 0 or 1"):
-        jaxctc.sampled_stability(model, make(1.0, 1.0), jnp.zeros(1), jnp.zeros(1), 0.0, 0.1, delay=2)
+    with pytest.raises(ValueError, match="LoopOptions: 'delay' must be 0 or 1"):
+        jaxctc.sampled_stability(model, make(1.0, 1.0), jnp.zeros(1), jnp.zeros(1), 0.0, 0.1, options=jaxctc.LoopOptions(delay=2))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -282,7 +283,7 @@ def pendulum_rollouts(pendulum_loop):
     model, ctrl, ts, q0, qd0 = pendulum_loop
     with warnings.catch_warnings():  # no zero dynamics here (internal dimension 0): no warning
         warnings.simplefilter("error", jaxctc.NonMinimumPhaseWarning)
-        return {1: jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=1)}
+        return {1: jaxctc.closed_loop(model, ctrl, q0, qd0, ts, options=jaxctc.LoopOptions(delay=1))}
 
 
 def test_closed_loop_delay_is_a_one_sample_shift(pendulum_loop, pendulum_rollouts):
@@ -300,15 +301,15 @@ def test_closed_loop_delay_is_a_one_sample_shift(pendulum_loop, pendulum_rollout
     np.testing.assert_allclose(np.asarray(sim.q), np.asarray(roll.q), rtol=0, atol=1e-12)
     # the shift is not vacuous: the input changes from sample to sample (time-varying task)
     assert np.min(np.abs(np.diff(computed[:, 0]))) > 1e-6
-    with pytest.raises(ValueError, match="argument 'delay' must be 0 or 1"):
-        jaxctc.closed_loop(model, ctrl, q0, qd0, ts, delay=2)
+    with pytest.raises(ValueError, match="LoopOptions: 'delay' must be 0 or 1"):
+        jaxctc.closed_loop(model, ctrl, q0, qd0, ts, options=jaxctc.LoopOptions(delay=2))
 
 
 def test_evaluate_passes_delay_through(pendulum_loop, pendulum_rollouts):
     """evaluate(delay=1) runs closed_loop(delay=1) per task (same inputs as the single run)."""
     model, ctrl, ts, q0, qd0 = pendulum_loop
     tasks = jaxctc.TaskSet(q0=jnp.stack([q0, q0]), qd0=jnp.stack([qd0, qd0]))
-    res = jaxctc.evaluate(model, ctrl, tasks, ts, delay=1, keep=[0], progress=False)
+    res = jaxctc.evaluate(model, ctrl, tasks, ts, keep=[0], progress=False, options=jaxctc.LoopOptions(delay=1))
     single = pendulum_rollouts[1]
     np.testing.assert_allclose(np.asarray(res.trajectory(0).u), np.asarray(single.u), rtol=0, atol=1e-12)
 
@@ -323,7 +324,7 @@ def test_tune_passes_delay_through(pendulum_loop, pendulum_rollouts):
     tasks = jaxctc.TaskSet(q0=q0[None], qd0=qd0[None])
     want = float(jaxctc.tracking_loss(pendulum_rollouts[1]))
     _, theta0, _, batch_loss, data = tuning_objective(jaxctc.Plant(model), ctrl, tasks, ts,
-                                                      params_to_tune=["controller.k_beta"], delay=1)
+                                                      params_to_tune=["controller.k_beta"], options=jaxctc.LoopOptions(delay=1))
     got = float(batch_loss(theta0, data)[0])
     assert abs(got - want) <= 1e-12 * want
 

@@ -35,7 +35,8 @@ class HoldStill(jaxctc.InverseDynamicsMethod):
         y = jnp.linalg.lstsq(K, -model.C(q0, qd0, ts[0]))[0]
         N, m = ts.shape[0], A.shape[0]
         rep = lambda x: jnp.broadcast_to(x, (N,) + x.shape)  # noqa: E731
-        traj = jaxctc.Trajectory(ts, rep(q0), rep(qd0), self.scale * rep(y[m:]), rep(y[:m]), jnp.zeros(N, jnp.int32))
+        traj = jaxctc.Trajectory(t=ts, q=rep(q0), qd=rep(qd0), u=self.scale * rep(y[m:]), lam=rep(y[:m]),
+                                 status=jnp.zeros(N, jnp.int32))
         return traj, {"calls": jnp.ones(N)}
 
 
@@ -48,7 +49,7 @@ def test_toy_method_plugs_in(crane):
     resid = A.T @ tr.lam[0] - crane.model.H(crane.q0) @ (tr.u[0] / 2.0) + crane.model.C(crane.q0, crane.qd0, 0.0)
     assert float(jnp.max(jnp.abs(resid))) < 1e-9
     assert tr.stats["calls"].shape == (5,)
-    with pytest.raises(TypeError, match="given both as keywords and through the method object"):
+    with pytest.raises(TypeError, match="unexpected keyword argument 'tol'"):  # options live on the object
         jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method=HoldStill(), tol=1.0)
 
 
@@ -105,16 +106,22 @@ def test_discretization_prepare_finds_input_degrees(crane):
                                 method=jaxctc.Discretization(input_degrees=(2, 2)))
 
 
-def test_method_strings_are_shorthands(crane):
-    """'multipliers' with keyword options is the same as the Multipliers object."""
+def test_method_strings_refused(crane):
+    """inverse_dynamics takes only method objects: a name, the class or a keyword option is a
+    TypeError naming the argument and the four method classes; the default is Discretization()."""
     ts = jnp.linspace(0.0, 0.05, 6)
-    a = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method="multipliers", k_alpha=5.0, substeps=2)
-    b = jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method=jaxctc.Multipliers(k_alpha=5.0, substeps=2))
+    args = (crane.model, crane.servo, ts, crane.q0, crane.qd0)
+    classes = r"\(jaxctc\.Multipliers\(\), jaxctc\.Discretization\(\), jaxctc\.DerivativeArray\(\), jaxctc\.FullyActuated\(\)\)"
+    with pytest.raises(TypeError, match=r"inverse_dynamics: argument 'method' must be an InverseDynamicsMethod object "
+                                        + classes + r", got the string 'multipliers'"):
+        jaxctc.inverse_dynamics(*args, method="multipliers")
+    with pytest.raises(TypeError, match=r"got the class Multipliers \(call it: Multipliers\(\)\)"):
+        jaxctc.inverse_dynamics(*args, method=jaxctc.Multipliers)
+    with pytest.raises(TypeError, match="k_alpha"):  # no **options any more
+        jaxctc.inverse_dynamics(*args, method=jaxctc.Multipliers(), k_alpha=5.0)
+    a = jaxctc.inverse_dynamics(*args, throw=False)
+    b = jaxctc.inverse_dynamics(*args, jaxctc.Discretization(), throw=False)  # method may be positional
     np.testing.assert_array_equal(np.asarray(a.u), np.asarray(b.u))
-    with pytest.raises(TypeError, match="method='multipliers' takes no option\\(s\\) \\['align'\\]"):
-        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method="multipliers", align=True)
-    with pytest.raises(ValueError, match="method must be one of"):
-        jaxctc.inverse_dynamics(crane.model, crane.servo, ts, crane.q0, crane.qd0, method="euler")
 
 
 @jax.tree_util.register_dataclass
@@ -158,7 +165,7 @@ def test_solver_error_from_jit(crane):
     ts = jnp.linspace(0.0, 0.05, 6)
 
     def run(q0):
-        return jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, q0, trolley.qd0, method="multipliers").u
+        return jaxctc.inverse_dynamics(trolley.model, trolley.servo, ts, q0, trolley.qd0, method=jaxctc.Multipliers()).u
 
     with pytest.raises(jaxctc.SolverError) as eager:
         run(trolley.q0)
@@ -168,14 +175,28 @@ def test_solver_error_from_jit(crane):
 
 
 def test_formulation_objects(crane):
-    """Forward-dynamics formulations as objects or names give the same q''."""
+    """Forward-dynamics formulations are objects (the four give the same q''); a name, the class or
+    anything else is a TypeError naming the argument and the classes, in forward_dynamics, simulate
+    and Plant."""
     q, qd = crane.q0, crane.qd0 + 0.1
     u = jnp.ones(4)
-    for name, obj in [("hypermatrix", jaxctc.HyperMatrix()), ("projection", jaxctc.Projection()),
-                      ("weighted_projection", jaxctc.WeightedProjection()), ("multipliers", jaxctc.ClosedFormMultipliers())]:
-        a = jaxctc.forward_dynamics(crane.model, q, qd, 0.0, u, method=name)[0]
-        b = jaxctc.forward_dynamics(crane.model, q, qd, 0.0, u, method=obj)[0]
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ref = jaxctc.forward_dynamics(crane.model, q, qd, 0.0, u)[0]  # default HyperMatrix()
+    for obj in (jaxctc.HyperMatrix(), jaxctc.Projection(), jaxctc.WeightedProjection(), jaxctc.ClosedFormMultipliers()):
+        a = jaxctc.forward_dynamics(crane.model, q, qd, 0.0, u, method=obj)[0]
+        np.testing.assert_allclose(np.asarray(a), np.asarray(ref), rtol=1e-9, atol=1e-9)
+    assert jaxctc.Plant(crane.model).method == jaxctc.HyperMatrix()
+    classes = (r"\(jaxctc\.HyperMatrix\(\), jaxctc\.ClosedFormMultipliers\(\), jaxctc\.Projection\(\), "
+               r"jaxctc\.WeightedProjection\(\)\)")
+    for where, call in [
+        ("forward_dynamics", lambda m: jaxctc.forward_dynamics(crane.model, q, qd, 0.0, u, method=m)),
+        ("simulate", lambda m: jaxctc.simulate(crane.model, crane.q0, crane.qd0, jnp.linspace(0.0, 0.01, 3), u, method=m)),
+        ("Plant", lambda m: jaxctc.Plant(crane.model, method=m)),
+    ]:
+        with pytest.raises(TypeError, match=rf"{where}: argument 'method' must be a Formulation object {classes}, "
+                                            r"got the string 'hypermatrix'"):
+            call("hypermatrix")
+        with pytest.raises(TypeError, match=r"got the class Projection \(call it: Projection\(\)\)"):
+            call(jaxctc.Projection)
 
 
 def test_public_modules_not_shadowed():

@@ -153,19 +153,25 @@ def test_masking_one_nonfinite_task(crane):
 
 
 def test_one_gradient_evaluation_per_step(crane):
-    """tune(steps=K) evaluates the loss and gradient exactly K times; the validation losses (at
-    steps 0, 1, ..., K) and the final train loss are forward passes only (`evaluation_counts`).
+    """tune(steps=K) evaluates the loss exactly K times with its gradient plus once per
+    validation (steps 0, 1, ..., K) and once for the final train loss, per task: counted by a
+    host callback inside the loss (its primal runs once per evaluation in either gradient mode).
     With the train set as validation set, the forward pass at step k equals the step's own loss
     value and the last one is `final_loss`: the loss at the final gains."""
     tasks = _tasks(crane, 2)
     ts = jnp.arange(0.0, 0.04 + 1e-9, 0.01)
-    before = T.evaluation_counts()
+    calls = []
+    base = weighted((1e4, tracking_loss))
+
+    def counted(roll):
+        value = base(roll)
+        jax.debug.callback(lambda v: calls.append(1), value)
+        return value
+
     res = jaxctc.tune(jaxctc.Plant(crane.model), jaxctc.LagrangeCTC(crane.model, crane.servo), tasks, ts,
-                      params_to_tune=("controller.k_beta",), loss=weighted((1e4, tracking_loss)),
+                      params_to_tune=("controller.k_beta",), loss=counted,
                       optimizer=optax.adam(0.1), steps=3, val_tasks=tasks, val_every=1)
-    after = T.evaluation_counts()
-    assert after["value_and_grad"] - before["value_and_grad"] == 3
-    assert after["forward"] - before["forward"] == 4 + 1  # validation at steps 0..3, final train loss
+    assert len(calls) == len(tasks) * (3 + 4 + 1)  # 3 steps, validation at steps 0..3, final train loss
     assert res.val_steps.tolist() == [0, 1, 2, 3] and res.loss_history.shape == (3,)
     np.testing.assert_allclose(res.val_history[:3], res.loss_history, rtol=1e-12)
     assert res.final_loss == res.val_history[-1] and res.final_loss < res.loss_history[0]
@@ -239,7 +245,7 @@ def test_checkpoint_bounds_gradient_memory(crane):
     for ck in (False, True):
         def f(kb, q0, qd0, ck=ck):
             c = dataclasses.replace(ctrl, k_beta=kb)
-            r = jaxctc.closed_loop(crane.model, c, q0, qd0, ts, checkpoint=ck)
+            r = jaxctc.closed_loop(crane.model, c, q0, qd0, ts, options=jaxctc.LoopOptions(remat=ck))
             return tracking_loss(r)
 
         mem = jax.jit(jax.grad(f)).lower(100.0, crane.q0, crane.qd0).compile().memory_analysis()

@@ -49,12 +49,12 @@ import numpy as np
 from .. import _config, _checks as checks
 from .._version import __version__
 from .._controller import Controller
-from .._dynamics import formulation
 from .._model import Model
 from .results import FORMAT_VERSION, TRAJECTORY, BatchResult, ResultFileError, json_default, load, new_run_id
 from .checkpoint import open_checkpoint, save_chunk
-from .._simulate import Plant, Rollout, checks_delay, closed_loop
-from .._stepping import DEFAULT_DIVERGENCE, Divergence
+from .._options import LoopOptions
+from .._simulate import Plant, Trajectory, closed_loop
+from .._stepping import DEFAULT_DIVERGENCE
 from .._status import SolverError, Status
 from .tasks import TaskSet
 
@@ -69,10 +69,10 @@ DEFAULT_SETTLE_TOL = 1e-2
 
 
 # ------------------------------------------------------------------------------------------------
-# Metrics: functions of one task's Rollout (unbatched), computed inside the jitted chunk.
+# Metrics: functions of one task's Trajectory (unbatched), computed inside the jitted chunk.
 
 
-def _servo_norm(r: Rollout) -> Array:
+def _servo_norm(r: Trajectory) -> Array:
     return jnp.sqrt(jnp.sum(r.servo_error**2, axis=-1))
 
 
@@ -155,14 +155,6 @@ METRICS: dict[str, tuple[Callable, str]] = {
 }
 _ALWAYS = ("status", "first_failure")
 
-_TRACES = {"chunk": 0}  # number of times the chunk function was traced (a test hook)
-
-
-def trace_count() -> int:
-    """How many times the jitted chunk function has been traced in this process."""
-    return _TRACES["chunk"]
-
-
 # ------------------------------------------------------------------------------------------------
 
 
@@ -186,16 +178,15 @@ def configure(plant: Plant, controller, servo_params=None, plant_params=None):
 
 def _chunk(plant, controller, ts, q0, qd0, sp, pp, keys, slots, *, substeps, disturbance, disturbance_std,
            noise_std, metrics, settle_tol, sharding, unroll=1, divergence=DEFAULT_DIVERGENCE, delay=0):
-    """Metrics of every task of a chunk, and the full Rollouts of the rows `slots` (K,)."""
-    _TRACES["chunk"] += 1
+    """Metrics of every task of a chunk, and the full Trajectories of the rows `slots` (K,)."""
     d_std = np.asarray(disturbance_std, np.float64) if isinstance(disturbance_std, tuple) else disturbance_std
     n_std = np.asarray(noise_std, np.float64) if isinstance(noise_std, tuple) else noise_std
 
     def one(q0, qd0, sp, pp, key):
         pl, ct = configure(plant, controller, sp, pp)
-        roll = closed_loop(pl, ct, q0, qd0, ts, substeps=substeps, disturbance=disturbance,
-                           disturbance_std=d_std, noise_std=n_std, key=key, unroll=unroll,
-                           divergence=divergence, delay=delay, throw=False)  # per-task status: a failing task must not stop the batch
+        opts = LoopOptions(disturbance=disturbance, disturbance_std=d_std, noise_std=n_std, divergence=divergence,
+                           delay=delay, unroll=unroll)
+        roll = closed_loop(pl, ct, q0, qd0, ts, substeps=substeps, options=opts, key=key, throw=False)  # per-task status: a failing task must not stop the batch
         t_end = motion_end(ct.servo.params, ts[0])
         out = {name: (fn(roll, settle_tol, t_end) if getattr(fn, "motion_end", False) else fn(roll, settle_tol))
                for name, fn in metrics}
@@ -268,9 +259,7 @@ def evaluate(
     ts: Array,
     *,
     substeps: int = 1,
-    disturbance: Callable | None = None,
-    disturbance_std: float = 0.0,
-    noise_std: float = 0.0,
+    options: LoopOptions | None = None,
     chunk_size: Optional[int] = None,
     metrics: Optional[Sequence[str]] = None,
     settle_tol: float = DEFAULT_SETTLE_TOL,
@@ -282,9 +271,6 @@ def evaluate(
     on_chunk: Optional[Callable[[int, int], None]] = None,
     metadata: Optional[Mapping[str, Any]] = None,
     throw: bool = False,
-    unroll: int = 1,
-    divergence: Divergence | None = DEFAULT_DIVERGENCE,
-    delay: int = 0,
 ) -> BatchResult:
     """Run `closed_loop` for every task of `tasks` (jit + vmap, chunked, sharded); keep metrics.
 
@@ -297,15 +283,15 @@ def evaluate(
         controller: `LagrangeCTC`, `DiscretizationCTC` or any controller with a `servo` field.
         tasks: the `TaskSet` (B tasks).
         ts: (N,) control sample times.
-        substeps, disturbance, disturbance_std, noise_std, unroll: as in `closed_loop` (the
-            random ones need `tasks.keys`; unroll=2 trades compile time for throughput).
-        delay: computational delay in samples (0 or 1), as in `closed_loop`.
+        substeps, options: as in `closed_loop` (`LoopOptions`; a random disturbance or noise
+            needs `tasks.keys`; ``options.save`` must be "all": the metrics read the whole
+            history).  The divergence bounds apply per task, from its own start and reference.
         chunk_size: tasks per jitted call (rounded up to a multiple of the device count);
             default min(B, 64) rounded.  Memory is O(chunk_size * N), independent of B.
         metrics: names of the `METRICS` to compute (default all; "status" and "first_failure"
             are always included).
         settle_tol: threshold on |sigma| of the "settling_time" metric.
-        keep: task indices whose full `Rollout`s are stored (gathered inside the same jitted chunk
+        keep: task indices whose full `Trajectory`s are stored (gathered inside the same jitted chunk
             call that computes the metrics, so they are exactly the runs the metrics describe;
             the number of kept tasks per chunk is a static shape: changing it retraces).
         progress: show a tqdm progress bar (tasks done).
@@ -327,8 +313,6 @@ def evaluate(
             checkpointed); an exception raised there stops the evaluation (the checkpoint stays).
         metadata: extra JSON-able entries for `BatchResult.meta` (e.g. {"model": "crane"}).
         throw: raise `SolverError` if any task failed (after the whole batch ran).
-        divergence: the `jaxctc.Divergence` bounds of `closed_loop` (per task, from its own start
-            and reference); a task beyond them is DIVERGED.  None: no test.
 
     Every task gets the checks `closed_loop` applies to one start, as its status instead of an
     exception: a start off phi = 0, phi' = 0 is INCONSISTENT, a non-finite one NONFINITE; the
@@ -358,13 +342,13 @@ def evaluate(
         if m not in names:
             names.append(m)
     metric_fns = tuple((m, METRICS[m][0]) for m in names)
-    random = not (np.all(np.asarray(disturbance_std) == 0) and np.all(np.asarray(noise_std) == 0))
+    opts = LoopOptions.of(options, "evaluate").only(
+        ("disturbance", "disturbance_std", "noise_std", "divergence", "delay", "unroll"), "evaluate")
+    disturbance, disturbance_std, noise_std = opts.disturbance, opts.disturbance_std, opts.noise_std
+    unroll, delay, divergence, random = opts.unroll, opts.delay, opts.divergence, opts.random
     if random and tasks.keys is None:
-        raise ValueError("evaluate: a nonzero 'disturbance_std' or 'noise_std' needs per-task keys (TaskSet.keys)")
+        raise ValueError("evaluate: a nonzero LoopOptions.disturbance_std or noise_std needs per-task keys (TaskSet.keys)")
     substeps = checks.positive_int(substeps, "substeps", "evaluate")
-    unroll = checks.positive_int(unroll, "unroll", "evaluate")
-    delay = checks_delay(delay, "evaluate")
-    divergence = Divergence.of(divergence, "evaluate")
     checks.controller_gains(controller, f"evaluate: {type(controller).__name__}")
     checks.controller_gains(plant, "evaluate: plant")
     keep_idx = np.zeros((0,), np.int64) if keep is None else np.asarray(sorted(set(int(k) for k in keep)), np.int64)
@@ -438,8 +422,8 @@ def evaluate(
             out, rolls = _chunk_jit(plant_dev, ctrl_dev, ts_dev, *args, jax.device_put(jnp.asarray(slots), replicated),
                                     metrics=metric_fns, sharding=sharding, **static)
             res = {k: _to_host(v)[: hi - lo] for k, v in out.items()}
-            for f in dataclasses.fields(Rollout):
-                res[TRAJECTORY + f.name] = _to_host(getattr(rolls, f.name))[: mine.size]
+            for name in Trajectory.ARRAYS:  # not stats (empty in a closed loop)
+                res[TRAJECTORY + name] = _to_host(getattr(rolls, name))[: mine.size]
             res["kept"] = (mine + lo).astype(np.int64)
             done[i] = res
             if ckpt is not None:
@@ -462,7 +446,7 @@ def evaluate(
         if any("kept" not in done[i] for i in range(n_chunks)) or not np.array_equal(gather("kept"), keep_idx):
             raise ResultFileError(ckdir, "evaluate: the checkpoint's chunks do not hold the kept trajectories (written "
                                          "by another version); use another folder or resume=False to start over")
-        trajectories = {f.name: gather(TRAJECTORY + f.name) for f in dataclasses.fields(Rollout)}
+        trajectories = {name: gather(TRAJECTORY + name) for name in Trajectory.ARRAYS}
 
     meta = dict(
         format=FORMAT_VERSION,
@@ -476,7 +460,7 @@ def evaluate(
         processes=jax.process_count(),
         platform=devices[0].platform,
         controller=_controller_meta(controller),
-        plant=dict(alpha=_hashable(plant.alpha), beta=_hashable(plant.beta), method=formulation(plant.method).name),
+        plant=dict(alpha=_hashable(plant.alpha), beta=_hashable(plant.beta), method=type(plant.method).__name__),
         ts=dict(t0=float(ts_host[0]), t_final=float(ts_host[-1]), samples=int(ts_host.shape[0]),
                 dt=float(ts_host[1] - ts_host[0])),
         substeps=int(substeps),

@@ -1,6 +1,6 @@
-"""Per-task losses of a closed-loop `Rollout` for gradient tuning (docs/theory.md, section 5).
+"""Per-task losses of a closed-loop `Trajectory` for gradient tuning (docs/theory.md, section 5).
 
-Each loss is a function loss(rollout) -> scalar of one task's `Rollout`; `jaxctc.tune` takes the
+Each loss is a function loss(rollout) -> scalar of one task's `Trajectory`; `jaxctc.tune` takes the
 masked batch mean over a task set.  `tracking_loss` (servo error sigma (3.3)),
 `constraint_drift_loss` (phi (3.2)), `effort_loss` (u, optionally about a reference) and
 `input_rate_loss` ((u[k+1] - u[k]) / dt) are time means; `weighted(...)` combines them.  Any
@@ -14,7 +14,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from .._simulate import Rollout
+from .._simulate import Trajectory
 
 __all__ = ["tracking_loss", "constraint_drift_loss", "effort_loss", "input_rate_loss", "weighted"]
 
@@ -26,11 +26,11 @@ def _time_mean(x: Array) -> Array:
     return jnp.mean(x, axis=0)
 
 
-def tracking_loss(rollout: Rollout, weights=None) -> Array:
+def tracking_loss(rollout: Trajectory, weights=None) -> Array:
     """Time-mean weighted squared servo error: mean_k sum_i w_i sigma_i(q_k, t_k)^2 (3.3).
 
     Arguments:
-        rollout: a `Rollout` (one task).
+        rollout: a `Trajectory` (one task).
         weights: None (all ones), an (l,) vector or an (l, l) matrix W (then sigma^T W sigma).
     Returns:
         scalar.
@@ -44,11 +44,11 @@ def tracking_loss(rollout: Rollout, weights=None) -> Array:
     return _time_mean(per)
 
 
-def constraint_drift_loss(rollout: Rollout, weights=None) -> Array:
+def constraint_drift_loss(rollout: Trajectory, weights=None) -> Array:
     """Time-mean squared geometric constraint drift mean_k sum_j w_j phi_j(q_k, t_k)^2 (3.2).
 
     Arguments:
-        rollout: a `Rollout`; weights: None or (m,).
+        rollout: a `Trajectory`; weights: None or (m,).
     Returns:
         scalar.
     """
@@ -57,11 +57,11 @@ def constraint_drift_loss(rollout: Rollout, weights=None) -> Array:
     return _time_mean(jnp.sum(w * c * c, axis=-1))
 
 
-def effort_loss(rollout: Rollout, weights=None, u_ref=None) -> Array:
+def effort_loss(rollout: Trajectory, weights=None, u_ref=None) -> Array:
     """Time-mean weighted squared input mean_k sum_i w_i (u_i - u_ref_i)^2.
 
     Arguments:
-        rollout: a `Rollout`; weights: None or (l,).
+        rollout: a `Trajectory`; weights: None or (l,).
         u_ref: None (zero), an (l,) array, or "mean" (the rollout's own time-mean input, i.e. the
             input variance: penalises effort beyond the static load, e.g. gravity compensation).
     Returns:
@@ -78,13 +78,13 @@ def effort_loss(rollout: Rollout, weights=None, u_ref=None) -> Array:
     return _time_mean(jnp.sum(w * u * u, axis=-1))
 
 
-def input_rate_loss(rollout: Rollout, weights=None) -> Array:
+def input_rate_loss(rollout: Trajectory, weights=None) -> Array:
     """Time-mean weighted squared input rate mean_k sum_i w_i ((u_i[k+1] - u_i[k]) / dt_k)^2.
 
     Penalises aggressive gains (chattering, large jumps of the zero-order-held input).
 
     Arguments:
-        rollout: a `Rollout` (N >= 2 samples); weights: None or (l,).
+        rollout: a `Trajectory` (N >= 2 samples); weights: None or (l,).
     Returns:
         scalar.
     """
@@ -115,7 +115,7 @@ class _Weighted:
         return " + ".join(f"{w:g} * {getattr(fn, '__name__', repr(fn))}" for w, fn in self.terms)
 
 
-def weighted(*terms, **options) -> Callable[[Rollout], Array]:
+def weighted(*terms, **options) -> Callable[[Trajectory], Array]:
     """Weighted sum of losses: ``weighted((1.0, tracking_loss), (1e-6, input_rate_loss))``.
 
     Arguments:

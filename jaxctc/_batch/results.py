@@ -1,7 +1,7 @@
 """Result files of `jaxctc.evaluate`: `BatchResult`, `load`, atomic writes (checkpoints: `checkpoint`).
 
 A result file is one .npz: ``metric/<name>`` (B, ...) per metric, ``ts``, ``kept`` (K,) and
-``trajectory/<Rollout field>`` (K, N, ...) for the kept tasks, and ``meta.json`` (the metadata as
+``trajectory/<Trajectory array field>`` (K, N, ...) for the kept tasks, and ``meta.json`` (the metadata as
 a JSON string, with the ``run_id`` of the evaluation that produced it).  `load` checks all of it
 (every metric has B rows, every trajectory K) and raises `ResultFileError` naming the file and
 what is wrong.  `BatchResult.save` refuses to replace a result file of another run unless
@@ -24,7 +24,7 @@ from typing import Callable, Mapping, Optional, Union
 import jax
 import numpy as np
 
-from .._simulate import Rollout
+from .._simulate import Trajectory
 from .._status import Status
 
 __all__ = ["BatchResult", "load", "ResultFileError", "FORMAT_VERSION", "TRAJECTORY", "json_default", "atomic_savez",
@@ -70,7 +70,7 @@ class BatchResult:
             (always "status" and "first_failure").
         ts: (N,) control sample times.
         kept: indices (K,) of the tasks whose full trajectories are stored.
-        trajectories: {Rollout field: (K, N, ...)} for the kept tasks (empty if none).
+        trajectories: {Trajectory array field (`Trajectory.ARRAYS`): (K, N, ...)} for the kept tasks (empty if none).
         meta: JSON-able metadata (jaxctc version, model, controller and gains, seed, ts, date,
             chunk size, devices, ...).
     """
@@ -102,14 +102,14 @@ class BatchResult:
         s = self.status
         return {Status(int(c)).name: int(np.sum(s == c)) for c in np.unique(s)}
 
-    def trajectory(self, task: int) -> Rollout:
-        """The stored `Rollout` of a kept task (by its task index)."""
+    def trajectory(self, task: int) -> Trajectory:
+        """The stored `Trajectory` of a kept task (by its task index; empty stats)."""
         where = np.flatnonzero(self.kept == task)
         if where.size == 0:
             raise KeyError(f"BatchResult: task {task} was not kept; kept tasks: {self.kept.tolist()} "
                            "(pass keep=[...] to jaxctc.evaluate)")
         j = int(where[0])
-        return Rollout(**{f.name: self.trajectories[f.name][j] for f in dataclasses.fields(Rollout)})
+        return Trajectory(**{name: self.trajectories[name][j] for name in Trajectory.ARRAYS})
 
     def summary(self) -> str:
         """A text table: status counts, quantiles of the error metrics, peak inputs."""
@@ -269,7 +269,7 @@ def load(path: Union[str, os.PathLike]) -> BatchResult:
     traj_keys = [k for k in z if k.startswith(TRAJECTORY)]
     _leading(path, z, traj_keys, kept.shape[0], f"{kept.shape[0]} kept tasks")
     if kept.size:
-        missing = [f.name for f in dataclasses.fields(Rollout) if TRAJECTORY + f.name not in z]
+        missing = [name for name in Trajectory.ARRAYS if TRAJECTORY + name not in z]
         if missing:
             raise ResultFileError(path, f"has no entries {[TRAJECTORY + m for m in missing]} for its kept tasks")
         for k in traj_keys:

@@ -1,6 +1,6 @@
 """Gradient tuning of stabilisation and servo gains with optax (docs/theory.md, section 5).
 
-`closed_loop` is one `lax.scan`, so a loss of its `Rollout` differentiates with `jax.grad` back
+`closed_loop` is one `lax.scan`, so a loss of its `Trajectory` differentiates with `jax.grad` back
 to the gains: the plant's Baumgarte gains alpha, beta (3.27), the servo gains K_alpha, K_beta of
 `LagrangeCTC` (3.31), or the PD gains K_P, K_D of `DiscretizationCTC` (docs/theory.md, section
 4B).  `tune` runs `optax` on the batch-mean loss over a `jaxctc.TaskSet` (`jax.vmap` of
@@ -16,8 +16,8 @@ How the gradient is computed
 - Mode (`gradient=`): "reverse" is `jax.value_and_grad` per task; "forward" is `jax.jacfwd`, one
   JVP per scalar of theta, batched with `jax.vmap` so the primal rollout is computed once and no
   residuals are stored (memory of the order of the forward pass).  "auto" (default) takes forward
-  mode for p <= FORWARD_MAX_PARAMS scalar parameters without `checkpoint`, reverse mode
-  otherwise; `checkpoint=True` wraps the scan body of `closed_loop` in `jax.checkpoint` (the
+  mode for p <= FORWARD_MAX_PARAMS scalar parameters without ``remat``, reverse mode
+  otherwise; ``LoopOptions(remat=True)`` wraps the scan body of `closed_loop` in `jax.checkpoint` (the
   backward pass stores only the carry per step: memory bounded for any number of parameters and
   independent of RK4 stages, Newton iterations and Jacobians; bench/tune_memory.py).  Measured
   time and memory of the three: bench/RESULTS.md, W3.  All give the same gradient to round-off.
@@ -32,7 +32,7 @@ How the gradient is computed
   where").  The mean is over the unmasked tasks; `TuneResult.masked` counts the masked ones per
   step; if every task is masked the update is zero.
 - Cost: one gradient evaluation per optimiser step; the validation losses and the final train
-  loss are forward passes only (`evaluation_counts`).
+  loss are forward passes only.
 
 Names of tunable parameters (`params_to_tune`)
 ----------------------------------------------
@@ -46,7 +46,6 @@ Any other "plant.<field>" / "controller.<field>" holding a positive array also w
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import time
 from typing import Any, Callable, Sequence
@@ -61,13 +60,13 @@ from .evaluate import configure
 from .._numerics.loops import entangle
 from .gains import GainMap
 from .losses import tracking_loss
-from .._simulate import Plant, Rollout, checks_delay, closed_loop
+from .._options import LoopOptions
+from .._simulate import Plant, Trajectory, closed_loop
 from .._status import Status
-from .._stepping import DEFAULT_DIVERGENCE, Divergence
 from .. import _checks as checks
 from .tasks import TaskSet
 
-__all__ = ["TuneResult", "tune", "tuning_objective", "gradient_mode", "evaluation_counts", "FORWARD_MAX_PARAMS",
+__all__ = ["TuneResult", "tune", "tuning_objective", "gradient_mode", "FORWARD_MAX_PARAMS",
            "GainMap"]
 
 Array = jax.Array
@@ -75,26 +74,6 @@ Array = jax.Array
 #: `gradient="auto"` uses forward mode up to this many scalar parameters (reverse mode costs a few
 #: forward passes whatever their number; forward mode about one or two more per parameter).
 FORWARD_MAX_PARAMS = 4
-
-_EVALUATIONS: collections.Counter = collections.Counter()  # calls of `tune`'s compiled functions, by kind
-
-
-def evaluation_counts() -> dict:
-    """How many times `tune` has evaluated its compiled objective in this process, by kind:
-    {"value_and_grad": loss and gradient (one per step), "forward": loss only (validation, final)}."""
-    return {kind: _EVALUATIONS[kind] for kind in ("value_and_grad", "forward")}
-
-
-def _counted(kind: str, fn: Callable) -> Callable:
-    """_config.jit(fn), each call counted in `_EVALUATIONS[kind]`."""
-    compiled = _config.jit(fn)
-
-    def call(*args):
-        _EVALUATIONS[kind] += 1
-        return compiled(*args)
-
-    return call
-
 
 # ------------------------------------------------------------------------------------------------
 # Tasks, objective and optimisation
@@ -133,17 +112,12 @@ def tuning_objective(
     ts: Array,
     *,
     params_to_tune: Sequence[str],
-    loss: Callable[[Rollout], Array] = tracking_loss,
+    loss: Callable[[Trajectory], Array] = tracking_loss,
     substeps: int = 1,
-    disturbance: Callable | None = None,
-    disturbance_std=0.0,
-    noise_std=0.0,
+    options: LoopOptions | None = None,
     seed: int = 0,
-    checkpoint: bool = False,
     parametrization: str = "log",
     gradient: str = "auto",
-    divergence: Divergence | None = DEFAULT_DIVERGENCE,
-    delay: int = 0,
 ):
     """The masked batch-mean loss of `tune` and its gradient, as pure functions of theta.
 
@@ -161,26 +135,25 @@ def tuning_objective(
     """
     _config.require_x64("tuning_objective")
     plant = Plant.of(plant, "tune")
-    divergence = Divergence.of(divergence, "tune")
+    opts = LoopOptions.of(options, "tune").only(
+        ("disturbance", "disturbance_std", "noise_std", "divergence", "delay", "unroll", "remat"), "tune")
     checks.controller_gains(controller, f"tune: {type(controller).__name__}")
     checks.controller_gains(plant, "tune: plant")
     gmap = GainMap.create(plant, controller, params_to_tune, parametrization)
     theta0 = gmap.init()
-    mode = gradient_mode(gradient, theta0, checkpoint)
+    mode = gradient_mode(gradient, theta0, opts.remat)
     data = _task_data(tasks, seed)
     dtype = jnp.result_type(float)
     ts = jnp.asarray(ts, dtype)
-    substeps, checkpoint = checks.positive_int(substeps, "substeps", "tune"), bool(checkpoint)
-    delay = checks_delay(delay, "tune")
+    substeps = checks.positive_int(substeps, "substeps", "tune")
 
     def task_loss(theta, q0_i, qd0_i, sp_i, pp_i, key_i):
         pl, ct = gmap.apply(theta, *configure(plant, controller, sp_i, pp_i))
         # the start differentiated (a zero tangent) like the gains: the closed loop's state has a
         # tangent from the first step, so jvp / linearize trace its step once (`_loops`)
         q0_i, qd0_i = entangle((q0_i, qd0_i), theta)
-        roll = closed_loop(pl, ct, q0_i, qd0_i, ts, substeps=substeps, disturbance=disturbance,
-                           disturbance_std=disturbance_std, noise_std=noise_std, key=key_i, throw=False,
-                           checkpoint=checkpoint, divergence=divergence, delay=delay)  # failed tasks are masked, not raised
+        roll = closed_loop(pl, ct, q0_i, qd0_i, ts, substeps=substeps, options=opts, key=key_i,
+                           throw=False)  # failed tasks are masked, not raised
         value = jnp.asarray(loss(roll), dtype)
         if value.shape != ():
             raise ValueError(f"tune: the loss must return a scalar per task, got shape {value.shape}")
@@ -343,22 +316,17 @@ def tune(
     ts: Array,
     *,
     params_to_tune: Sequence[str],
-    loss: Callable[[Rollout], Array] = tracking_loss,
+    loss: Callable[[Trajectory], Array] = tracking_loss,
     optimizer: optax.GradientTransformation | None = None,
     steps: int = 50,
     val_tasks: TaskSet | None = None,
     val_every: int = 0,
     seed: int = 0,
     substeps: int = 1,
-    disturbance: Callable | None = None,
-    disturbance_std=0.0,
-    noise_std=0.0,
-    checkpoint: bool = False,
+    options: LoopOptions | None = None,
     parametrization: str = "log",
     gradient: str = "auto",
     callback: Callable | None = None,
-    divergence: Divergence | None = DEFAULT_DIVERGENCE,
-    delay: int = 0,
 ) -> TuneResult:
     """Tune gains by gradient descent on the batch-mean closed-loop loss (docs/theory.md, section 5).
 
@@ -388,17 +356,14 @@ def tune(
         seed: seed of the per-task disturbance / noise keys when a task set has none (the
             validation set's keys use seed + 1).
         substeps: plant RK4 steps per control interval.
-        disturbance, disturbance_std, noise_std: passed to `closed_loop` (same for every task;
-            the random parts use the task's key, fixed over the steps, so the loss is smooth).
-        checkpoint: `jax.checkpoint` the scan body of `closed_loop` (bounded gradient memory on
-            long rollouts in reverse mode; same values; with gradient="auto" it selects reverse
-            mode).
+        options: the `LoopOptions` of `closed_loop`, the same for every task (the random
+            disturbance and noise use the task's key, fixed over the steps, so the loss is
+            smooth; ``remat=True`` bounds gradient memory on long rollouts in reverse mode and,
+            with gradient="auto", selects reverse mode; a diverged task is masked like a failed
+            one).  ``save`` must be "all".
         parametrization: "log" (default) or "softplus", see the module docstring.
         gradient: "auto" (default), "forward" or "reverse" (module docstring, "Mode").
         callback: optional callback(step, loss, gains, masked) called after every step.
-        divergence: the `jaxctc.Divergence` bounds of `closed_loop`: a diverged task is masked
-            like a failed one (None: no test).
-        delay: computational delay in samples (0 or 1), as in `closed_loop`.
 
     Returns:
         `TuneResult`.
@@ -417,9 +382,7 @@ def tune(
     val_data = None if val_tasks is None else _task_data(_check_tasks(val_tasks, "val_tasks"), seed + 1)
     gmap, theta, value_and_grad, batch_loss, data = tuning_objective(
         plant, controller, train_tasks, ts, params_to_tune=params_to_tune, loss=loss, substeps=substeps,
-        disturbance=disturbance, disturbance_std=disturbance_std, noise_std=noise_std, seed=seed,
-        checkpoint=checkpoint, parametrization=parametrization, gradient=gradient, divergence=divergence,
-        delay=delay)
+        options=options, seed=seed, parametrization=parametrization, gradient=gradient)
     _check_starts(Plant.of(plant, "tune"), data, jnp.asarray(ts, jnp.result_type(float))[0])
     opt = optax.adam(0.05) if optimizer is None else optimizer
     with jax.numpy_dtype_promotion("standard"):
@@ -439,7 +402,7 @@ def tune(
 
     # one compiled forward pass serves the validation set and the final train loss (the same
     # compilation when both task sets have the same shapes)
-    step, forward = _counted("value_and_grad", update), _counted("forward", forward_loss)
+    step, forward = _config.jit(update), _config.jit(forward_loss)
     val_steps, val_hist, val_masked = [], [], []
 
     def validate(k, theta):

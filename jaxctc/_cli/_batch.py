@@ -8,7 +8,7 @@ import sys
 import time
 from typing import Optional
 
-from ._common import EXIT_ERROR, UsageError, _nonneg_float, _nonneg_int, _positive_float, _positive_int
+from ._common import EXIT_ERROR, UsageError, _nonneg_float, _nonneg_int, _positive_float, _positive_int, controller_class
 
 
 # ------------------------------------------------------------------------------------------------
@@ -129,9 +129,6 @@ def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, sa
     """The controller `name` ("auto" chooses from the task's stored structure) for the task."""
     import dataclasses
 
-    from .._method.derivative_array import DerivativeArrayCTC
-    from .._method.discretization import DiscretizationCTC
-    from .._method.multipliers import LagrangeCTC
     from .._status import Status
 
     info = ex.task_info(task) if task in ex.structure else None
@@ -145,7 +142,7 @@ def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, sa
         raise UsageError(f"--controller lagrange cannot run task {task!r} of model {ex.name!r} ({info['realisation']} "
                          f"realisation, relative degrees {tuple(info['relative_degree'])}): TANGENTIAL: "
                          f"{Status.TANGENTIAL.explanation}; or use --controller auto")
-    cls = {"lagrange": LagrangeCTC, "derivative_array": DerivativeArrayCTC, "discretization": DiscretizationCTC}[name]
+    cls = controller_class(name)
     fields = {f.name for f in dataclasses.fields(cls)}
     kw = {k: v for k, v in dict(ex.cli_defaults.get("gains", {}).get(name, {})).items()}
     kw.update(gains)
@@ -157,7 +154,7 @@ def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, sa
     if name == "derivative_array" and info is not None:
         kw["relative_degree"] = tuple(int(r) for r in info["relative_degree"])
     if name == "derivative_array" and info is None:
-        return DerivativeArrayCTC.for_task(ex.model, servo, ex.q0, ex.qd0, 0.0, **kw)
+        return cls.for_task(ex.model, servo, ex.q0, ex.qd0, 0.0, **kw)
     return cls(ex.model, servo, **{k: (float(v) if not isinstance(v, (tuple, int)) else v) for k, v in kw.items()})
 
 
@@ -180,6 +177,7 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     import jaxctc
     import jaxctc.models
     from .._batch.evaluate import evaluate
+    from .._options import LoopOptions
     from .._simulate import Plant
     from .._batch.tasks import TaskSet
 
@@ -211,8 +209,8 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
         _Compiling.start(f"compiling the closed loop of {type(controller).__name__} on {ex.name} (first chunk)")
     try:
         result = evaluate(
-            Plant(ex.model), controller, tasks, ts, substeps=args.substeps, disturbance_std=disturbance,
-            noise_std=noise, chunk_size=args.chunk_size, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
+            Plant(ex.model), controller, tasks, ts, substeps=args.substeps,
+            options=LoopOptions(disturbance_std=disturbance, noise_std=noise), chunk_size=args.chunk_size, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
             checkpoint=ckdir, resume=args.resume,
             metadata=dict(model=ex.name, task=task, seed=args.seed, command=" ".join(sys.argv[1:]) or None,
                           input_names=list(ex.model.name_of("u", ex.dims.l))),
@@ -265,7 +263,7 @@ def _physical_memory() -> float:
 
 def _check_memory(samples: int, tasks: int, dims, horizon: float, dt: float) -> None:
     """Refuse a run whose per-chunk rollouts (samples x tasks in a chunk x the float64 values a
-    `Rollout` stores per sample: t, q, qd, u, lam, servo and constraint errors, status) would
+    `Trajectory` stores per sample: t, q, qd, u, lam, servo and constraint errors, status) would
     need more than half of the machine's memory, before anything is allocated."""
     per_sample = 2 * (dims.n + dims.m + dims.l + 1)
     need = float(samples) * tasks * per_sample * 8.0

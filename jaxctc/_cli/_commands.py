@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
 
-from ._common import EXIT_USAGE, UsageError, _nonneg_int, _positive_float, _positive_int
+from ._common import EXIT_USAGE, UsageError, _nonneg_int, _positive_float, _positive_int, controller_class
 from ._batch import CONTROLLERS, _Compiling, _add_run_options, _defaults_help, _run_batch, _task_name, _writable_dir
 
 
@@ -132,7 +133,7 @@ def _tune_run(args) -> int:
             raise UsageError("--controller baumgarte is defined for --model crane only")
         prob = baumgarte_problem(n_train=args.tasks, n_val=args.tasks, t_final=args.t_final, seed=args.seed)
     else:
-        prob = servo_problem(args.model, args.controller, n_train=args.tasks, n_val=args.tasks,
+        prob = servo_problem(args.model, controller_class(args.controller), n_train=args.tasks, n_val=args.tasks,
                              t_final=args.t_final, seed=args.seed)
     from tqdm.auto import tqdm
 
@@ -147,7 +148,8 @@ def _tune_run(args) -> int:
         bar.update(1)
 
     try:
-        res = prob.run(steps=args.steps, optimizer=optax.adam(args.lr), checkpoint=bool(args.checkpoint),
+        options = dataclasses.replace(prob.kwargs()["options"], remat=bool(args.checkpoint))
+        res = prob.run(steps=args.steps, optimizer=optax.adam(args.lr), options=options,
                        val_every=max(1, args.steps // 10), callback=callback)
     finally:
         _Compiling.stop()
@@ -242,13 +244,13 @@ def _stability_run(args) -> int:
                      f"{args.controller}, got {' '.join(names)}")
     out = _writable_dir(args.out)
     from .. import plot
+    from .._options import LoopOptions
     from .._stability import stability_chart
 
     servo = ex.servo if args.task is None else ex.tasks[args.task]
-    cls = jaxctc.LagrangeCTC if args.controller == "lagrange" else jaxctc.DiscretizationCTC
-    make = functools.partial(_make_stability_controller, cls, ex.model, servo)
+    make = functools.partial(_make_stability_controller, controller_class(args.controller), ex.model, servo)
     t = time.perf_counter()
-    chart = stability_chart(ex.model, make, ex.q0, ex.qd0, 0.0, args.dt, dict(args.grid), delay=args.delay,
+    chart = stability_chart(ex.model, make, ex.q0, ex.qd0, 0.0, args.dt, dict(args.grid), options=LoopOptions(delay=args.delay),
                             substeps=args.substeps)
     wall = time.perf_counter() - t
     chart.save(os.path.join(out, "stability_chart.npz"))

@@ -41,3 +41,14 @@ _positive_int = _number(int, lambda v: v >= 1, "a positive integer")
 _nonneg_int = _number(int, lambda v: v >= 0, "an integer >= 0")
 _positive_float = _number(float, lambda v: 0 < v < float("inf"), "a positive number")
 _nonneg_float = _number(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
+
+
+def controller_class(name: str):
+    """The controller class the command line calls `name`: the one table from the command line's
+    names (--controller, `Example.task_info`'s "controller", the per-model gain defaults) to the
+    objects of the Python API, which takes no names."""
+    from .._method.derivative_array import DerivativeArrayCTC
+    from .._method.discretization import DiscretizationCTC
+    from .._method.multipliers import LagrangeCTC
+
+    return {"lagrange": LagrangeCTC, "derivative_array": DerivativeArrayCTC, "discretization": DiscretizationCTC}[name]

@@ -6,16 +6,15 @@ optimistix does: `Multipliers` (4A), `Discretization` (4B), `FullyActuated` (4C)
 arguments, asks the method for its own eager checks and for the options it finds from concrete
 values (`InverseDynamicsMethod.prepare`), runs `method.solve` under one `jax.jit` per
 configuration and applies ``throw``.  A new method plugs in by subclassing, without touching
-`inverse_dynamics`.  The names "multipliers", "discretization", "newton" and "derivative_array"
-stay accepted as shorthands for the default objects (keyword options then go to the method's
-constructor).
+`inverse_dynamics`.  Only objects are accepted (no method names): the command line keeps its
+names and maps them to objects (jaxctc/_cli/_common.py).
 """
 
 from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import Any, ClassVar, Union
+from typing import ClassVar, Optional
 
 import jax
 
@@ -25,7 +24,7 @@ from .._simulate import Trajectory
 from .._status import raise_on_failure
 from .._structure import warn_if_non_minimum_phase
 
-__all__ = ["InverseDynamicsMethod", "inverse_dynamics", "method_from"]
+__all__ = ["InverseDynamicsMethod", "inverse_dynamics", "method_object"]
 
 Array = jax.Array
 
@@ -34,23 +33,18 @@ class InverseDynamicsMethod(abc.ABC):
     """Base of the inverse-dynamics methods taken by `inverse_dynamics`.
 
     Subclasses are frozen dataclasses registered as pytrees and implement `solve`.  Class
-    attributes: `name`, the shorthand string accepted by `inverse_dynamics` (empty: none);
-    `uniform_grid`, whether the method needs a constant step; `needs_consistent_start`, whether
-    (q0, qd0) must satisfy phi, phi', sigma, sigma' at ts[0] (checked eagerly);
-    `float64_required`, whether float32 data are converted to float64 with a warning (the
-    badly conditioned direct-discretization Newton matrix).
+    attributes: `uniform_grid`, whether the method needs a constant step;
+    `needs_consistent_start`, whether (q0, qd0) must satisfy phi, phi', sigma, sigma' at ts[0]
+    (checked eagerly); `float64_required`, whether float32 data are converted to float64 with a
+    warning (the badly conditioned direct-discretization Newton matrix).
     """
 
-    name: ClassVar[str] = ""
     uniform_grid: ClassVar[bool] = False
     needs_consistent_start: ClassVar[bool] = True
     float64_required: ClassVar[bool] = False
-    _registry: ClassVar[dict[str, type]] = {}
-
-    def __init_subclass__(cls, **kwargs):
-        super().__init_subclass__(**kwargs)
-        if cls.__dict__.get("name"):
-            InverseDynamicsMethod._registry[cls.name] = cls
+    #: the method class `inverse_dynamics` uses when given none: `Discretization`, set by its module
+    #: (importing it here would close an import cycle)
+    default: ClassVar[Optional[type]] = None
 
     def check(self, model: Model, servo: ServoConstraint, ts: Array, q0: Array, qd0: Array, dims: Dims) -> None:
         """Eager, method-specific checks on concrete arguments (raise ValueError).  Default: none."""
@@ -66,32 +60,27 @@ class InverseDynamicsMethod(abc.ABC):
     def solve(
         self, model: Model, servo: ServoConstraint, ts: Array, q0: Array, qd0: Array
     ) -> tuple[Trajectory, dict[str, Array]]:
-        """Pure, jit-able: the `Trajectory` (u[k] the input acting at ts[k], per-step status) and a
-        dict of per-step diagnostics (stored as `Trajectory.stats`)."""
+        """Pure, jit-able: the `Trajectory` (t, q, qd, u, lam, status; u[k] the input acting at
+        ts[k], per-step status) and a dict of per-step diagnostics (stored as `Trajectory.stats`).
+        servo_error and constraint_error may be left None: `inverse_dynamics` computes them."""
 
 
-def method_from(method: Union[str, InverseDynamicsMethod], options: dict[str, Any]) -> InverseDynamicsMethod:
-    """The method object for `inverse_dynamics`: `method` itself, or the default object named by
-    the shorthand string, built with `options`."""
+#: the shipped method classes, as an error message names them
+_SHIPPED = "jaxctc.Multipliers(), jaxctc.Discretization(), jaxctc.DerivativeArray(), jaxctc.FullyActuated()"
+
+
+def method_object(method, where: str = "inverse_dynamics") -> InverseDynamicsMethod:
+    """`method` itself if it is an `InverseDynamicsMethod` object; TypeError otherwise (a method
+    name, the class instead of an instance, anything else), naming the argument and the classes."""
     if isinstance(method, InverseDynamicsMethod):
-        if options:
-            raise TypeError(
-                f"inverse_dynamics: options {sorted(options)} are given both as keywords and through the "
-                f"method object {type(method).__name__}; set them on the object"
-            )
         return method
-    registry = InverseDynamicsMethod._registry
-    if method not in registry:
-        raise ValueError(
-            f"inverse_dynamics: method must be one of {tuple(sorted(registry))} or a "
-            f"jaxctc.InverseDynamicsMethod, got {method!r}"
-        )
-    cls = registry[method]
-    fields = {f.name for f in dataclasses.fields(cls)}
-    bad = sorted(set(options) - fields)
-    if bad:
-        raise TypeError(f"inverse_dynamics: method={method!r} takes no option(s) {bad}; its options: {sorted(fields)}")
-    return cls(**options)
+    if isinstance(method, str):
+        got = f"the string {method!r}"
+    elif isinstance(method, type) and issubclass(method, InverseDynamicsMethod):
+        got = f"the class {method.__name__} (call it: {method.__name__}())"
+    else:
+        got = f"{type(method).__name__}"
+    raise TypeError(f"{where}: argument 'method' must be an InverseDynamicsMethod object ({_SHIPPED}), got {got}")
 
 
 def _solve(method: InverseDynamicsMethod, model: Model, servo: ServoConstraint, ts, q0, qd0):
@@ -101,13 +90,23 @@ def _solve(method: InverseDynamicsMethod, model: Model, servo: ServoConstraint, 
     registered pytree (a leaf of itself) runs eagerly."""
     leaves = jax.tree_util.tree_leaves(method)
     if len(leaves) == 1 and leaves[0] is method:
-        return method.solve(model, servo, ts, q0, qd0)
+        return _solve_complete(method, model, servo, ts, q0, qd0)
     return _solve_jit(method, model, servo, ts, q0, qd0)
 
 
 @_config.jit
 def _solve_jit(method, model, servo, ts, q0, qd0):
-    return method.solve(model, servo, ts, q0, qd0)
+    return _solve_complete(method, model, servo, ts, q0, qd0)
+
+
+def _solve_complete(method, model, servo, ts, q0, qd0) -> Trajectory:
+    """`method.solve` and the fields every method shares, computed here once and not by each
+    method: the residuals along the returned history, servo_error = sigma(q[k], t[k]) and
+    constraint_error = phi(q[k], t[k]) (one `jax.vmap` over the grid each), and the stats."""
+    traj, stats = method.solve(model, servo, ts, q0, qd0)
+    servo_error = jax.vmap(servo)(traj.q, traj.t)
+    constraint_error = jax.vmap(model.phi)(traj.q, traj.t)
+    return dataclasses.replace(traj, servo_error=servo_error, constraint_error=constraint_error, stats=dict(stats))
 
 
 def inverse_dynamics(
@@ -116,31 +115,29 @@ def inverse_dynamics(
     ts: Array,
     q0: Array,
     qd0: Array,
+    method: Optional[InverseDynamicsMethod] = None,
     *,
-    method: Union[str, InverseDynamicsMethod] = "discretization",
     throw: bool = True,
-    return_info: bool = False,
-    **options,
 ) -> Trajectory:
     """Inputs u(t) that make the model realise the servo-constraints sigma(q, t) = 0 along ts.
 
     Arguments:
         model: the `Model` (3.1)-(3.2); servo: the task (3.3), one servo-constraint per input.
         ts: (N,) increasing time grid; q0, qd0: (n,) initial state, consistent with phi and sigma.
-        method: an `InverseDynamicsMethod` object (`Multipliers`, `Discretization`,
-            `FullyActuated`, `DerivativeArray`, or your own), or the shorthand "multipliers",
-            "discretization", "newton" (fully actuated) or "derivative_array" for the default
-            object; with a shorthand, `**options` are passed to its constructor (e.g.
-            ``method="multipliers", k_alpha=10.0``).
+        method: an `InverseDynamicsMethod` object carrying its options: `Multipliers()` (4A),
+            `Discretization()` (4B, the default when None), `FullyActuated()` (4C),
+            `DerivativeArray()` (4D), or your own subclass (e.g.
+            ``method=jaxctc.Multipliers(k_alpha=10.0)``); a method name is a TypeError.
         throw: raise `SolverError` (naming the step and the failure) if any step fails
             (`jaxctc.jit` under jit); with throw=False inspect `Trajectory.status` instead.
-        return_info: also return ``trajectory.stats`` (kept for older code: the same dict).
 
     Returns:
         `Trajectory` with u[k] the input acting at ts[k] (and lam[k], q[k], qd[k] at ts[k]),
-        status[k] a `jaxctc.Status` code, stats the method's per-step diagnostics.
+        status[k] a `jaxctc.Status` code, servo_error sigma(q[k], t[k]) and constraint_error
+        phi(q[k], t[k]) along the returned states, stats the method's per-step diagnostics
+        (e.g. ``traj.stats["iterations"]``).
     """
-    method = method_from(method, options)
+    method = InverseDynamicsMethod.default() if method is None else method_object(method)
     if method.float64_required:
         q0, qd0 = checks.warn_float32((q0, qd0), f"inverse_dynamics(method={type(method).__name__})")
     q0, qd0 = checks.state(model, q0, qd0, "inverse_dynamics")
@@ -152,9 +149,8 @@ def inverse_dynamics(
     if method.needs_consistent_start:
         checks.consistent(model, q0, qd0, ts[0], "inverse_dynamics", servo=servo)
     method = method.prepare(model, servo, ts, q0, qd0)
-    traj, stats = _solve(method, model, servo, ts, q0, qd0)
-    traj = dataclasses.replace(traj, stats=dict(stats))
+    traj = _solve(method, model, servo, ts, q0, qd0)
     checks.cable_tensions(model, ts, traj.u, f"inverse_dynamics(method={type(method).__name__})")
     if throw:
         raise_on_failure(traj.status, f"inverse_dynamics(method={type(method).__name__})")
-    return (traj, traj.stats) if return_info else traj
+    return traj

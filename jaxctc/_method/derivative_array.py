@@ -430,7 +430,6 @@ class DerivativeArray(InverseDynamicsMethod):
     "free_state", plus "order" (`task_structure` gives the internal dimension).
     """
 
-    name: ClassVar[str] = "derivative_array"
     float64_required: ClassVar[bool] = True
 
     order: Optional[int] = dataclasses.field(default=None, metadata=dict(static=True))
@@ -464,4 +463,4 @@ class DerivativeArray(InverseDynamicsMethod):
         )
         arrays = {k: v for k, v in stats.items() if hasattr(v, "shape")}
         scalars = {k: v for k, v in stats.items() if not hasattr(v, "shape") and v is not None}
-        return Trajectory(ts, q, qd, u, lam, status), {**arrays, **scalars}
+        return Trajectory(t=ts, q=q, qd=qd, u=u, lam=lam, status=status), {**arrays, **scalars}

@@ -194,7 +194,6 @@ class Discretization(InverseDynamicsMethod):
     estimated input errors per step (`error_truncation`, `error_noise`, (N, l)).
     """
 
-    name: ClassVar[str] = "discretization"
     uniform_grid: ClassVar[bool] = True
     float64_required: ClassVar[bool] = True
 
@@ -248,7 +247,10 @@ class Discretization(InverseDynamicsMethod):
             unknown = ~solved & (status == Status.SUCCESS)
             cause = _window_max(status[:, None], 2)[:, 0]
             status = jnp.where(unknown, cause, jnp.where(lost, Status.ACCURACY_LOST, status)).astype(jnp.int32)
-        return Trajectory(ts, q, qd, u, lam, status), stats
+        return Trajectory(t=ts, q=q, qd=qd, u=u, lam=lam, status=status), stats
+
+
+InverseDynamicsMethod.default = Discretization  # inverse_dynamics' default (base.py cannot import this module)
 
 
 def _march(opts: Discretization, schemes: tuple, model, servo, ts, q0, qd0) -> list:

@@ -36,7 +36,6 @@ class FullyActuated(InverseDynamicsMethod):
     an underactuated model.
     """
 
-    name: ClassVar[str] = "newton"
     needs_consistent_start: ClassVar[bool] = False
 
     tol: float = dataclasses.field(default=1e-10, metadata=dict(static=True))
@@ -47,9 +46,10 @@ class FullyActuated(InverseDynamicsMethod):
         checks.positive_tol(self.tol, "tol", "FullyActuated")
         if dims.n != dims.m + dims.l:
             raise ValueError(
-                f"inverse_dynamics: method='newton' needs a fully actuated model (n = m + l), got "
+                f"inverse_dynamics: method=jaxctc.FullyActuated() needs a fully actuated model (n = m + l), got "
                 f"n = {dims.n}, m = {dims.m}, l = {dims.l} ({dims.n - dims.m} DoF, {dims.l} inputs); "
-                f"use method='derivative_array', 'discretization' or 'multipliers' for underactuated systems"
+                f"use method=jaxctc.DerivativeArray(), jaxctc.Discretization() or jaxctc.Multipliers() for "
+                f"underactuated systems"
             )
 
     def solve(self, model, servo, ts, q0, qd0):
@@ -77,4 +77,4 @@ class FullyActuated(InverseDynamicsMethod):
             return q, (q, qd, u, lam, st, it)
 
         _, (q, qd, u, lam, st, it) = jax.lax.scan(step, q0, ts)
-        return Trajectory(ts, q, qd, u, lam, st), dict(iterations=it)
+        return Trajectory(t=ts, q=q, qd=qd, u=u, lam=lam, status=st), dict(iterations=it)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, ClassVar, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -50,8 +50,11 @@ Array = jax.Array
 TANGENTIAL_RCOND = 1e-9
 
 
-class Coupling(NamedTuple):
-    """Solvability of acceleration-level CTC at one state (docs/theory.md, section 4A).
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Coupling:
+    """Solvability of acceleration-level CTC at one state (docs/theory.md, section 4A); a frozen
+    dataclass pytree.
 
     Fields:
         matrix: the l x l coupling matrix sigma_q N H, N = M^-1 - M^-1 A^T (A M^-1 A^T)^-1 A M^-1.
@@ -108,12 +111,13 @@ def _m_solver(M):
 
 
 def coupling(model: Model, servo: ServoConstraint, q: Array, t=0.0) -> Coupling:
-    """Tell whether acceleration-level CTC (method="multipliers", `LagrangeCTC`) applies at q.
+    """Tell whether acceleration-level CTC (method=`Multipliers()`, `LagrangeCTC`) applies at q.
 
     Computes the l x l coupling matrix sigma_q N H of docs/theory.md, section 4A, its scaled singular values, rank
     and condition: nonsingular = orthogonal realisation (strong inertial coupling), singular =
     tangential realisation (e.g. a non-collocated output of relative degree 4), where only
-    direct discretization (method="discretization", `DiscretizationCTC`) works.
+    the derivative array (method=`DerivativeArray()`, `DerivativeArrayCTC`) and direct discretization
+    (method=`Discretization()`, `DiscretizationCTC`) work.
 
     Arguments:
         model, servo: the plant model and the task.
@@ -135,7 +139,9 @@ def _coupling_at(model: Model, servo: ServoConstraint, q: Array, t: Array) -> Co
     return _coupling_from(_m_solver(model.M(q)), A, S, model.H(q))
 
 
-class CTCSolution(NamedTuple):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CTCSolution:
     """One solve of the extended hyper-matrix: q'' (n,), lam (m,), u (l,), status, coupling rcond
     (None when not computed: `ctc_accelerations(..., with_rcond=False)`)."""
 
@@ -188,7 +194,7 @@ def ctc_accelerations(
     m, l = A.shape[0], H.shape[1]
     if max(m, l) > _small.UNROLL_MAX:
         sol = _ctc_accelerations_lapack(terms, sl, b_sigma)
-        return sol if with_rcond else sol._replace(rcond=None)
+        return sol if with_rcond else dataclasses.replace(sol, rcond=None)
     # Performance path (docs/theory.md, section 6): M^-1 once (unbatched and loop-invariant for constant M), block
     # elimination of lam with P = A M^-1 A^T (m x m), so that the l x l system left for u is
     # exactly -(sigma_q N H) u = ..., the coupling matrix itself; tiny solves and singular values
@@ -310,8 +316,6 @@ class Multipliers(InverseDynamicsMethod):
         substeps: RK4 steps per grid interval (static).
     """
 
-    name: ClassVar[str] = "multipliers"
-
     k_alpha: Any = 20.0
     k_beta: Any = 100.0
     alpha: Any = DEFAULT_ALPHA
@@ -339,7 +343,7 @@ class Multipliers(InverseDynamicsMethod):
         # the diagnostic once per sample, outside the loop (vectorised LAPACK SVDs, not traced into
         # every RK4 stage)
         rcond = jax.vmap(lambda q_, t_: coupling(model, servo, q_, t_).rcond)(q, ts)
-        return Trajectory(ts, q, qd, sol.u, sol.lam, st), dict(coupling_rcond=rcond)
+        return Trajectory(t=ts, q=q, qd=qd, u=sol.u, lam=sol.lam, status=st), dict(coupling_rcond=rcond)
 
 
 @jax.tree_util.register_dataclass
@@ -387,6 +391,6 @@ class LagrangeCTC(Controller):
                 "LagrangeCTC: the coupling matrix sigma_q N H is singular at q0 (rank "
                 f"{int(cp.rank)} of {cp.matrix.shape[0]}, scaled rcond {float(cp.rcond):.2e}): tangential "
                 "realisation, acceleration-level CTC cannot produce the inputs. Use DerivativeArrayCTC or "
-                "DiscretizationCTC (inverse dynamics: method='derivative_array' or 'discretization')."
+                "DiscretizationCTC (inverse dynamics: method=jaxctc.DerivativeArray() or jaxctc.Discretization())."
             )
 

@@ -13,7 +13,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+import dataclasses
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +30,10 @@ Array = jax.Array
 PIVOT_TOL = 1e-14
 
 
-class NewtonSolution(NamedTuple):
-    """Result of `newton`.
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NewtonSolution:
+    """Result of `newton` (a frozen dataclass pytree).
 
     Fields:
         z: the solution (or the last iterate when the solve failed).

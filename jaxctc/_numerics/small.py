@@ -27,15 +27,15 @@ def matmul(A: jax.Array, B: jax.Array, unroll: bool = True) -> jax.Array:
     `jax.vmap` a batched `@` of tiny matrices becomes a batched dot (or, with one operand
     unbatched, a GEMM with transposes around it), each a separate kernel that materialises its
     operands; the unrolled form is elementwise over the batch, so XLA fuses it with the producers
-    and consumers (the plant's RK4 stages, bench/NOTES.md round 4).
+    and consumers (the plant's RK4 stages; bench/NOTES.md).
     unroll=False: XLA's dot (the controller, whose products with the unbatched M^-1 are GEMMs;
-    unrolled they were slower, round 4).
+    unrolled they are slower).
 
     Differentiation (custom JVP, the same for both): the tangent dA @ B + A @ dB is written as
     broadcast products summed over the contraction, so that reverse mode transposes them into
     broadcasts and sums instead of slices (each slice's transpose would scatter into a zero
-    matrix), and a vmapped tangent (jax.jacfwd) adds no batched dots (round 5: -20 % W3 forward
-    mode for the controller's products).  Symbolic-zero tangents (a constant M^-1) are skipped.
+    matrix), and a vmapped tangent (jax.jacfwd) adds no batched dots (faster forward-mode
+    gradients of the controller's products).  Symbolic-zero tangents (a constant M^-1) are skipped.
     Exact zero sizes give zeros."""
     return _matmul(A, B, bool(unroll))
 
@@ -102,8 +102,7 @@ def schur_solve(Minv: jax.Array, A: jax.Array, f: jax.Array, b: jax.Array) -> tu
         r = M^-1 (df - dA^T lam) + dMinv (f - A^T lam),  dlam = P^-1 (A r + dA q'' - db),
         dq'' = r - M^-1 A^T dlam,
 
-    about half the products of differentiating the explicit formula term by term (plant JVP
-    -12 %, bench/NOTES.md round 5).  Symbolic-zero tangents (a constant M^-1) are skipped; the
+    about half the products of differentiating the explicit formula term by term.  Symbolic-zero tangents (a constant M^-1) are skipped; the
     tangent map is linear in (dMinv, dA, df, db), so reverse mode transposes it."""
     return _schur(Minv, A, f, b)
 

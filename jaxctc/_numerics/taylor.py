@@ -329,8 +329,7 @@ def _after(x, *done):
     jaxlib 0.10's batched LAPACK kernels split a batch over XLA's CPU thread pool and wait for the
     parts on a thread of that same pool: when as many of them run at once as the pool has
     threads, none of the parts can start and the program never returns (seen as a hang of a
-    `DerivativeArrayCTC` closed loop vmapped over 1024-4096 starts on two cores, bench/NOTES.md
-    round 14).  Two factorisations that no data orders (two SVDs of one Jacobian, the first
+    `DerivativeArrayCTC` closed loop vmapped over 1024-4096 starts on two cores; bench/NOTES.md).  Two factorisations that no data orders (two SVDs of one Jacobian, the first
     guess's least squares and the state series' LU) are therefore ordered by this barrier;
     values unchanged."""
     return jax.lax.optimization_barrier((x, done))[0]

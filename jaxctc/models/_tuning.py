@@ -26,6 +26,7 @@ import optax
 
 from .._method.discretization import DiscretizationCTC
 from .._method.multipliers import LagrangeCTC
+from .._options import LoopOptions
 from .._batch.losses import constraint_drift_loss, input_rate_loss, tracking_loss, weighted
 from .._simulate import Plant, consistent_initial_conditions
 from .._batch.tasks import TaskSet
@@ -62,7 +63,7 @@ class TuningProblem:
     def kwargs(self) -> dict:
         """Keyword arguments of `tune` (beyond plant, controller, train_tasks, ts)."""
         return dict(params_to_tune=self.params_to_tune, loss=self.loss, substeps=self.substeps,
-                    disturbance=self.disturbance, disturbance_std=self.disturbance_std,
+                    options=LoopOptions(disturbance=self.disturbance, disturbance_std=self.disturbance_std),
                     optimizer=self.optimizer, steps=self.steps, val_tasks=self.val_tasks)
 
     def run(self, **overrides) -> TuneResult:
@@ -126,7 +127,7 @@ def _push(magnitude: float, t_on: float, n: int, idx: Sequence[int]):
 
 def servo_problem(
     model: str = "crane",
-    controller: str = "lagrange",
+    controller: type = LagrangeCTC,
     *,
     n_train: int = 6,
     n_val: int = 6,
@@ -151,21 +152,23 @@ def servo_problem(
     Loss: 1e4 * (`tracking_loss` + rate_weight * `input_rate_loss`).
 
     Arguments:
-        model: a `jaxctc.models` name; controller: "lagrange" (tunes K_alpha, K_beta) or
-            "discretization" (tunes K_P, K_D).
+        model: a `jaxctc.models` name; controller: the controller class, `jaxctc.LagrangeCTC`
+            (tunes K_alpha, K_beta) or `jaxctc.DiscretizationCTC` (tunes K_P, K_D).
     Returns:
         `TuningProblem`.
     """
     ex = get(model)
     plant = Plant(ex.model)
-    if controller == "lagrange":
+    if controller is LagrangeCTC:
         ctrl = LagrangeCTC(ex.model, ex.servo)
         names = ("controller.k_alpha", "controller.k_beta")
-    elif controller == "discretization":
+    elif controller is DiscretizationCTC:
         ctrl = DiscretizationCTC(ex.model, ex.servo, dt=dt)
         names = ("controller.kp", "controller.kd")
     else:
-        raise ValueError(f"servo_problem: controller must be 'lagrange' or 'discretization', got {controller!r}")
+        got = f"the string {controller!r}" if isinstance(controller, str) else repr(controller)
+        raise TypeError(f"servo_problem: argument 'controller' must be the class jaxctc.LagrangeCTC or "
+                        f"jaxctc.DiscretizationCTC, got {got}")
     train = TaskSet.sample(ex, n_train, seed, target_radius=target_radius, param_spread=param_spread)
     val = TaskSet.sample(ex, n_val, seed + 1000, target_radius=target_radius, param_spread=param_spread)
     n = ex.q0.shape[0]
@@ -175,10 +178,10 @@ def servo_problem(
         plant=plant, controller=ctrl, train_tasks=train, val_tasks=val, ts=ts, params_to_tune=names, loss=loss,
         substeps=substeps, disturbance=_push(push, 0.3, n, range(0, n, 2)), disturbance_std=disturbance_std,
         optimizer=optax.adam(0.1), steps=30,
-        description=f"{model}, {controller}: servo gains under +-{param_spread:.0%} mass mismatch and a push",
+        description=f"{model}, {controller.__name__}: servo gains under +-{param_spread:.0%} mass mismatch and a push",
     )
 
 
 def crane_servo_problem(**options) -> TuningProblem:
-    """Tuning problem 2: crane `LagrangeCTC` K_alpha, K_beta (`servo_problem("crane", "lagrange")`)."""
-    return servo_problem("crane", "lagrange", **options)
+    """Tuning problem 2: crane `LagrangeCTC` K_alpha, K_beta (`servo_problem("crane", LagrangeCTC)`)."""
+    return servo_problem("crane", LagrangeCTC, **options)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -20,8 +20,11 @@ def sigma_load(q, t, ref):
     return q[2:4] - rest_to_rest(t, ref["start"], ref["target"], ref["T"])
 
 
-class ExactSolution(NamedTuple):
-    """The exact (flat) solution of the trolley crane on its reference at one time."""
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ExactSolution:
+    """The exact (flat) solution of the trolley crane on its reference at one time (a frozen
+    dataclass pytree)."""
 
     q: jax.Array  # (4,)
     qd: jax.Array  # (4,)

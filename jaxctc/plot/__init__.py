@@ -6,9 +6,9 @@ figure displays itself, elsewhere call ``fig.savefig(path)``.  `figure` gives su
 Figure for your own plots.  matplotlib is imported lazily, on the first call, so
 ``import jaxctc`` does not pay for it.
 
-- time histories: `plot_trajectory` (q, q', u, lam of a `Trajectory` or `Rollout`, labelled with
+- time histories: `plot_trajectory` (q, q', u, lam, errors of a `Trajectory`, labelled with
   the model's coordinate, input and constraint names), `plot_errors` (servo error sigma (3.3) and
-  constraint error phi (3.2) of a `Rollout`, log scale);
+  constraint error phi (3.2) of a `Trajectory`, log scale);
 - batch views of a `jaxctc.BatchResult`: `plot_error_distribution`, `plot_status_counts`,
   `plot_error_vs_parameter`; of a `jaxctc.TuneResult` (`jaxctc.tune`): `plot_tuning`;
 - mechanism drawings of natural-coordinate models (`jaxctc.natural.Drawing`, from
@@ -109,11 +109,11 @@ def _finish(fig, axes, title):
 
 def plot_trajectory(traj, model=None, *, which: Sequence[str] = ("q", "u", "lam"), title: Optional[str] = None,
                     figsize=None):
-    """Time histories of a `jaxctc.Trajectory` or `jaxctc.Rollout`, one panel per field.
+    """Time histories of a `jaxctc.Trajectory`, one panel per field.
 
     Arguments:
-        traj: a `Trajectory` (t, q, qd, u, lam, status) or `Rollout` (also servo_error,
-            constraint_error).
+        traj: a `Trajectory` (of `simulate`, `closed_loop`, `inverse_dynamics` or
+            `BatchResult.trajectory`).
         model: the `Model` (or `Example`) whose names label the curves: coordinates
             ``model.name_of("q", n)``, inputs ``name_of("u", l)``, multipliers after the
             constraints ``name_of("phi", m)``.  None: q0, q1, ...
@@ -129,7 +129,7 @@ def plot_trajectory(traj, model=None, *, which: Sequence[str] = ("q", "u", "lam"
     for w in which:
         if w not in _TITLES:
             raise ValueError(f"plot_trajectory: unknown field {w!r}; choose from {list(_TITLES)}")
-        if not hasattr(traj, w):
+        if getattr(traj, w, None) is None:
             raise ValueError(f"plot_trajectory: {type(traj).__name__} has no field {w!r}")
         y = _np(getattr(traj, w))
         if y.ndim == 1:
@@ -156,8 +156,8 @@ def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.
     """Servo error |sigma_i(q, t)| (3.3) and constraint error |phi_j(q, t)| (3.2) on a log scale.
 
     Arguments:
-        rollout: a `Rollout` (servo_error (N, l), constraint_error (N, m)); a `Trajectory` has no
-            error fields (compute them with the servo and model yourself).
+        rollout: a `Trajectory` (servo_error (N, l), constraint_error (N, m)); one of `simulate`
+            without a task has no servo error columns.
         model: the `Model` / `Example` for the constraint names (None: phi0, ...).
     Returns:
         the Figure: |error| floored at `ERROR_FLOOR`, time in s; failed steps shaded.
@@ -174,7 +174,8 @@ def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.
             ax.semilogy(t, np.maximum(np.where(np.isfinite(e[:, j]), e[:, j], np.nan), ERROR_FLOOR),
                         label=f"|{lab}|", lw=1.2)
         if e.shape[1] == 0:
-            ax.text(0.5, 0.5, "no constraints", transform=ax.transAxes, ha="center")
+            ax.text(0.5, 0.5, "no task" if w == "servo_error" else "no constraints", transform=ax.transAxes,
+                    ha="center")
         else:
             ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
         ax.set_ylabel(long)

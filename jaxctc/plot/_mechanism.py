@@ -140,7 +140,7 @@ def _frames(traj, n: int) -> np.ndarray:
 
 def plot_snapshots(drawing, traj, params, n: int = 6, *, labels: bool = False, show_inputs: bool = True,
                    title: Optional[str] = None, figsize=None):
-    """A strip of n snapshots of the mechanism moving along a `Trajectory` / `Rollout`.
+    """A strip of n snapshots of the mechanism moving along a `Trajectory`.
 
     Arguments:
         drawing: `jaxctc.natural.Drawing`; traj: anything with t (N,), q (N, n) and optionally
