@@ -268,3 +268,19 @@ def cable_tensions(model: Model, ts, u, where: str, *, rtol: float = 1e-9) -> No
                 f"{neg.size} of {uj.size} samples, min {float(uj[k]):.4g} at t = {float(np.asarray(ts)[k]):.4g} s "
                 f"(step {k}); a cable cannot push, so the task is not realisable by cables there",
                 RuntimeWarning, stacklevel=3)
+
+
+def method_instance(obj, cls: type, shipped: str, where: str, argument: str = "method"):
+    """`obj` itself if it is an instance of `cls`; TypeError otherwise (a name string, the class
+    instead of an instance, anything else), naming the argument, the expected class and `shipped`
+    (the shipped choices, e.g. "jaxctc.HyperMatrix(), ...")."""
+    if isinstance(obj, cls):
+        return obj
+    if isinstance(obj, str):
+        got = f"the string {obj!r}"
+    elif isinstance(obj, type) and issubclass(obj, cls):
+        got = f"the class {obj.__name__} (call it: {obj.__name__}())"
+    else:
+        got = type(obj).__name__
+    raise TypeError(f"{where}: argument '{argument}' must be a{'n' if cls.__name__[0] in 'AEIOU' else ''} "
+                    f"{cls.__name__} object ({shipped}), got {got}")

@@ -159,17 +159,10 @@ _SHIPPED = "jaxctc.HyperMatrix(), jaxctc.ClosedFormMultipliers(), jaxctc.Project
 
 
 def formulation_object(method, where: str = "forward_dynamics") -> Formulation:
-    """`method` itself if it is a `Formulation` object; TypeError otherwise (a formulation name,
-    the class instead of an instance, anything else), naming the argument and the classes."""
-    if isinstance(method, Formulation):
-        return method
-    if isinstance(method, str):
-        got = f"the string {method!r}"
-    elif isinstance(method, type) and issubclass(method, Formulation):
-        got = f"the class {method.__name__} (call it: {method.__name__}())"
-    else:
-        got = type(method).__name__
-    raise TypeError(f"{where}: argument 'method' must be a Formulation object ({_SHIPPED}), got {got}")
+    """`method` itself if it is a `Formulation` object; TypeError naming the classes otherwise."""
+    from . import _checks as checks
+
+    return checks.method_instance(method, Formulation, _SHIPPED, where)
 
 
 def forward_dynamics(

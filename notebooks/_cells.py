@@ -915,8 +915,8 @@ def servo_terms(k_alpha, k_beta):
     def one(ka, kb, q0, qd0, sp, pp, key):
         plant = dataclasses.replace(prob_s.plant, model=prob_s.plant.model.replace(params=pp))
         ctrl = dataclasses.replace(prob_s.controller, k_alpha=ka, k_beta=kb, servo=prob_s.controller.servo.replace(params=sp))
-        r = jaxctc.closed_loop(plant, ctrl, q0, qd0, prob_s.ts, substeps=prob_s.substeps, disturbance=prob_s.disturbance,
-                               disturbance_std=prob_s.disturbance_std, key=key, throw=False)
+        r = jaxctc.closed_loop(plant, ctrl, q0, qd0, prob_s.ts, substeps=prob_s.substeps, key=key, throw=False,
+                               options=jaxctc.LoopOptions(disturbance=prob_s.disturbance, disturbance_std=prob_s.disturbance_std))
         return jnp.stack([jaxctc.tracking_loss(r), jaxctc.input_rate_loss(r), prob_s.loss(r)]), jnp.linalg.norm(r.servo_error, axis=1)
     per_gain = lambda ka, kb: jax.vmap(lambda *task: one(ka, kb, *task))(val.q0, val.qd0, val.servo_params, val.plant_params, val.keys)
     return jax.vmap(per_gain)(k_alpha, k_beta)

@@ -113,7 +113,7 @@ a_grid, b_grid = np.linspace(0.01, 3.0, N), np.linspace(0.01, 5.0, N)
 fig = plot.figure((10.0, 4.0)); axes = fig.subplots(1, 2)
 for ax, delay in zip(axes, (0, 1)):
     ch = jaxctc.stability_chart(unit, make_unit, jnp.zeros(1), jnp.zeros(1), 0.0, 1.0,
-                                {"k_alpha": a_grid, "k_beta": b_grid}, delay=delay)
+                                {"k_alpha": a_grid, "k_beta": b_grid}, options=jaxctc.LoopOptions(delay=delay))
     plot.plot_stability_chart(ch, ax=ax, title=f"double integrator, delay {delay} (dt = 1: axes are a, b)")
     ax.set_xlabel("a = k_alpha dt"); ax.set_ylabel("b = k_beta dt^2")
     print(f"delay {delay}: {ch.stable.mean():.1%} of the grid stable")
@@ -142,7 +142,7 @@ for i, dt in enumerate((0.005, 0.02)):
     for j, delay in enumerate(delays):
         t0 = time.perf_counter()
         ch = charts[dt, delay] = jaxctc.stability_chart(crane.model, make_crane, crane.q0, crane.qd0, 0.0, dt,
-                                                        {"k_alpha": ka, "k_beta": kb}, delay=delay)
+                                                        {"k_alpha": ka, "k_beta": kb}, options=jaxctc.LoopOptions(delay=delay))
         print(f"dt = {dt*1e3:4.1f} ms, delay {delay}: {ch.spectral_radius.size} points in {time.perf_counter() - t0:.2f} s, "
               f"{ch.stable.mean():.1%} stable, radius {ch.spectral_radius.min():.5f} .. {ch.spectral_radius.max():.3f}")
         plot.plot_stability_chart(ch, ax=axes[i, j], title=f"crane, dt = {dt*1e3:g} ms, delay {delay}")

@@ -70,17 +70,8 @@ _SHIPPED = "jaxctc.Multipliers(), jaxctc.Discretization(), jaxctc.DerivativeArra
 
 
 def method_object(method, where: str = "inverse_dynamics") -> InverseDynamicsMethod:
-    """`method` itself if it is an `InverseDynamicsMethod` object; TypeError otherwise (a method
-    name, the class instead of an instance, anything else), naming the argument and the classes."""
-    if isinstance(method, InverseDynamicsMethod):
-        return method
-    if isinstance(method, str):
-        got = f"the string {method!r}"
-    elif isinstance(method, type) and issubclass(method, InverseDynamicsMethod):
-        got = f"the class {method.__name__} (call it: {method.__name__}())"
-    else:
-        got = f"{type(method).__name__}"
-    raise TypeError(f"{where}: argument 'method' must be an InverseDynamicsMethod object ({_SHIPPED}), got {got}")
+    """`method` itself if it is an `InverseDynamicsMethod` object; TypeError naming the classes otherwise."""
+    return checks.method_instance(method, InverseDynamicsMethod, _SHIPPED, where)
 
 
 def _solve(method: InverseDynamicsMethod, model: Model, servo: ServoConstraint, ts, q0, qd0):
