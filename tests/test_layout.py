@@ -104,3 +104,34 @@ def test_no_module_over_500_lines():
     long = {str(p.relative_to(ROOT)): n for p in (ROOT / "jaxctc").rglob("*.py")
             if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert long == {}
+
+
+def test_import_changes_no_jax_setting_and_x64_off_is_a_clear_error():
+    """`import jaxctc` leaves JAX's x64 mode as it was; an entry point called with x64 off raises
+    jaxctc.Float64Error saying how to switch it on (a fresh process: this one has x64 on)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import json, jax\n"
+        "import jaxctc\n"
+        "before = bool(jax.config.jax_enable_x64)\n"
+        "ex = jaxctc.models.get('crane')\n"
+        "import jax.numpy as jnp\n"
+        "try:\n"
+        "    jaxctc.closed_loop(ex.model, jaxctc.LagrangeCTC(ex.model, ex.servo), ex.q0, ex.qd0, jnp.linspace(0.0, 0.01, 3))\n"
+        "    err = None\n"
+        "except jaxctc.Float64Error as e:\n"
+        "    err = str(e)\n"
+        "print(json.dumps(dict(before=before, err=err)))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_ENABLE_X64", "JAXCTC_DISABLE_X64")}
+    out = subprocess.run([sys.executable, "-c", script], env=dict(env, JAX_PLATFORMS="cpu"), capture_output=True,
+                         text=True, timeout=300, cwd=str(ROOT))
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["before"] is False
+    assert res["err"] is not None and "closed_loop: jaxctc computes in float64" in res["err"]
+    assert 'jax.config.update("jax_enable_x64", True)' in res["err"]
