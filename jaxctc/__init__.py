@@ -44,10 +44,8 @@ from ._simulate import (
 from ._numerics.newton import NewtonSolution as NewtonSolution, newton as newton  # noqa: E402
 
 # inverse dynamics: one entry point, one method object per method (docs/theory.md, section 4)
-from ._method.base import (
-    InverseDynamicsMethod as InverseDynamicsMethod,
-    inverse_dynamics as inverse_dynamics,
-)  # noqa: E402
+from ._method.base import InverseDynamicsMethod as InverseDynamicsMethod  # noqa: E402
+from ._method.inverse import inverse_dynamics as inverse_dynamics  # noqa: E402
 from ._method.multipliers import (
     Coupling as Coupling,
     LagrangeCTC as LagrangeCTC,

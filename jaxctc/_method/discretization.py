@@ -250,7 +250,6 @@ class Discretization(InverseDynamicsMethod):
         return Trajectory(t=ts, q=q, qd=qd, u=u, lam=lam, status=status), stats
 
 
-InverseDynamicsMethod.default = Discretization  # inverse_dynamics' default (base.py cannot import this module)
 
 
 def _march(opts: Discretization, schemes: tuple, model, servo, ts, q0, qd0) -> list:
