@@ -190,7 +190,8 @@ def simulate(
         servo: optional task (`ServoConstraint`) whose sigma(q[k], t[k]) along the simulated
             states is recorded as `Trajectory.servo_error` (e.g. to see how well an open-loop
             input from `inverse_dynamics` realises it); None: servo_error has shape (N, 0).
-        throw: raise `SolverError` if a state diverged or became non-finite (`jaxctc.jit` under jit).
+        throw: raise `SolverError` if a state diverged or became non-finite (under a `jax.jit` of
+            yours the message arrives in JAX's runtime error).
 
     Returns:
         `Trajectory` with q, qd, u, lam on the grid, servo_error (see `servo`), constraint_error
