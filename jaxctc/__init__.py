@@ -62,6 +62,7 @@ from ._method.derivative_array import DerivativeArray as DerivativeArray  # noqa
 from ._method.derivative_array import DerivativeArrayCTC as DerivativeArrayCTC, relative_degree as relative_degree
 from ._structure import TaskStructure as TaskStructure, task_structure as task_structure  # noqa: E402
 from ._structure import NonMinimumPhaseWarning as NonMinimumPhaseWarning  # noqa: E402
+from ._auto import auto_controller as auto_controller  # noqa: E402
 from ._stability import (
     SampledStability as SampledStability,
     StabilityChart as StabilityChart,
@@ -133,6 +134,7 @@ __all__ = [
     "Trajectory",
     "TuneResult",
     "WeightedProjection",
+    "auto_controller",
     "baumgarte_rhs",
     "closed_loop",
     "consistent_initial_conditions",

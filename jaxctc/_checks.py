@@ -11,10 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _config
+from ._callables import callable_error, callable_signature, describe  # noqa: F401 (shared: re-exported)
 from ._model import Model, mass_shape
 
 __all__ = ["state", "time_grid", "is_concrete", "consistent", "consistency_status", "warn_float32", "positive_int",
-           "positive_tol", "gain", "controller_gains", "cable_tensions", "CONSISTENCY_TOL"]
+           "positive_tol", "gain", "gain_shape", "controller_gains", "per_output_gains", "task", "controller_task",
+           "independent_constraints", "describe", "callable_signature", "callable_error", "failure_note",
+           "cable_tensions", "CONSISTENCY_TOL"]
 
 #: Max |phi|, |phi'| at the start beyond which a closed loop's initial state is inconsistent.
 CONSISTENCY_TOL = 1e-6
@@ -45,47 +48,130 @@ def positive_tol(value, name: str, where: str) -> None:
 
 
 def gain(value, name: str, where: str, *, allow_zero: bool = False) -> None:
-    """ValueError unless a concrete gain is positive (>= 0 with `allow_zero`) and finite: a scalar,
-    a vector (elementwise) or a square matrix (symmetric positive (semi)definite).  Traced values
-    (inside jit / vmap / grad) are not checked."""
+    """ValueError "<where>: argument '<name>' must be > 0, got <value>" unless a concrete gain is
+    positive (>= 0 with `allow_zero`) and finite: a scalar, a vector (elementwise) or a square
+    matrix (symmetric positive (semi)definite).  Traced values (inside jit / vmap / grad) are not
+    checked; shapes are `gain_shape`'s."""
     if value is None or not is_concrete(value):
         return
     try:
         v = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise TypeError(f"{where}: gain '{name}' must be a number or an array, got {type(value).__name__}") from None
+        raise TypeError(f"{where}: argument '{name}' must be a number or an array (a gain), "
+                        f"got {type(value).__name__}") from None
     expected = ">= 0" if allow_zero else "> 0"
     if not np.all(np.isfinite(v)):
-        raise ValueError(f"{where}: gain '{name}' must be finite, got {v.tolist()}")
+        raise ValueError(f"{where}: argument '{name}' must be finite, got {v.tolist()}")
     if v.ndim == 2:
         if v.shape[0] != v.shape[1] or not np.allclose(v, v.T, rtol=1e-12, atol=0.0):
-            raise ValueError(f"{where}: gain '{name}' as a matrix must be square and symmetric positive "
+            raise ValueError(f"{where}: argument '{name}' as a matrix must be square and symmetric positive "
                              f"definite, got {v.tolist()}")
         w = float(np.linalg.eigvalsh(v).min())
         if not (w >= 0 if allow_zero else w > 0):
-            raise ValueError(f"{where}: gain '{name}' must be symmetric positive {'semi' if allow_zero else ''}"
-                             f"definite; its smallest eigenvalue is {w:.6g}")
+            raise ValueError(f"{where}: argument '{name}' must be symmetric positive {'semi' if allow_zero else ''}"
+                             f"definite, got {v.tolist()} (smallest eigenvalue {w:.6g})")
     elif v.ndim > 2:
-        raise ValueError(f"{where}: gain '{name}' must be a scalar, a vector or a square matrix, got shape {v.shape}")
+        raise ValueError(f"{where}: argument '{name}' must be a scalar, a vector or a square matrix, got shape {v.shape}")
     elif not np.all(v >= 0 if allow_zero else v > 0):
-        raise ValueError(f"{where}: gain '{name}' must be {expected}, got {v.tolist() if v.ndim else float(v)}")
+        raise ValueError(f"{where}: argument '{name}' must be {expected}, got {v.tolist() if v.ndim else float(v)}")
 
 
 #: Gain fields of the shipped controllers and the plant: name -> zero allowed.  Servo gains must
-#: be positive (definite); Baumgarte gains may be zero (no stabilisation).
-_GAINS = {"k_alpha": False, "k_beta": False, "kp": False, "kd": False, "alpha": True, "beta": True}
+#: be positive (definite); Baumgarte gains may be zero (no stabilisation); the bandwidth of
+#: `DerivativeArrayCTC` (its poles at -bandwidth) must be positive.
+_GAINS = {"k_alpha": False, "k_beta": False, "kp": False, "kd": False, "alpha": True, "beta": True,
+          "bandwidth": False}
+
+#: What each gain field is sized by: "l" (one per servo-constraint), "m" (one per geometric
+#: constraint) or None (a scalar only)
+_GAIN_SIZE = {"k_alpha": "l", "k_beta": "l", "kp": "l", "kd": "l", "alpha": "m", "beta": "m", "bandwidth": None}
+
+#: The gains that may also be square matrices (the stabilised constraints (3.27), (3.31) as
+#: ``b = -gamma - K_vel g' - K_pos g`` with matrices): those of `LagrangeCTC`, `Multipliers` and
+#: the `Plant`; `DiscretizationCTC` (kp, kd) and `DerivativeArrayCTC` (alpha, beta) take scalars
+#: or vectors only.
+MATRIX_GAINS = frozenset({"k_alpha", "k_beta", "alpha", "beta"})
 
 
-def controller_gains(obj, where: str) -> None:
+def gain_shape(value, name: str, where: str, dims, *, matrix: bool = True) -> None:
+    """ValueError "<where>: argument '<name>' must be a scalar, an (l,) vector or an (l, l) matrix
+    (...), got shape <shape>" unless the gain's shape fits its size in `_GAIN_SIZE` (l inputs or
+    m geometric constraints of `dims`; None: scalar only); `matrix`: whether a square matrix is
+    allowed.  Shapes are static: traced gains are checked too."""
+    if value is None:
+        return
+    shape = tuple(np.shape(value))
+    size = _GAIN_SIZE.get(name, "l")
+    if size is None:
+        ok, allowed = shape == (), "a scalar"
+    else:
+        k = dims.l if size == "l" else dims.m
+        what = (f"one per servo-constraint, l = {k} inputs" if size == "l"
+                else f"one per geometric constraint, m = {k}")
+        ok = shape in ((), (k,)) + (((k, k),) if matrix else ())
+        allowed = f"a scalar, a ({k},) vector" + (f" or a ({k}, {k}) matrix" if matrix else "") + f" ({what})"
+    if not ok:
+        raise ValueError(f"{where}: argument '{name}' must be {allowed}, got shape {shape}")
+
+
+def controller_gains(obj, where: str, dims=None, *, matrix=MATRIX_GAINS) -> None:
     """Check the gain fields (`_GAINS`) of a controller, `Plant` or method object, and a given
-    sample time 'dt' (> 0), with `gain` (concrete values only)."""
+    sample time 'dt' (> 0), with `gain` (concrete values only); with `dims` (the model's `Dims`)
+    also their shapes (`gain_shape`; `matrix`: the gains that may be square matrices)."""
     for name, zero_ok in _GAINS.items():
         if hasattr(obj, name):
+            if dims is not None:
+                gain_shape(getattr(obj, name), name, where, dims, matrix=name in matrix)
             gain(getattr(obj, name), name, where, allow_zero=zero_ok)
     dt = getattr(obj, "dt", None)
     if dt is not None and is_concrete(dt):
         if not (np.ndim(dt) == 0 and np.isfinite(float(dt)) and float(dt) > 0):
             raise ValueError(f"{where}: 'dt' must be a positive sample time in s (or None), got {dt!r}")
+
+
+def per_output_gains(gains, l: int, relative_degree, where: str, name: str = "gains") -> None:
+    """Check explicit per-output gains of the form of `DerivativeArrayCTC`: a sequence of l
+    coefficient vectors (K_i0 .. K_i,r_i-1, r_i entries each when `relative_degree` is known) or
+    an (l, r) array (r >= max r_i), each coefficient > 0 (those of a Hurwitz polynomial); the
+    values only when concrete, the shapes always.  None: nothing to check."""
+    if gains is None:
+        return
+    rd = None if relative_degree is None else tuple(int(r) for r in relative_degree)
+    form = f"a sequence of l = {l} coefficient vectors (K_i0, ..., K_i,r_i-1; one per servo-constraint) or an (l, r) array"
+    if hasattr(gains, "ndim"):
+        shape = tuple(np.shape(gains))
+        if len(shape) != 2 or shape[0] != l:
+            raise ValueError(f"{where}: argument '{name}' must be {form}, got an array of shape {shape}")
+        if rd is not None and shape[1] < max(rd):
+            raise ValueError(f"{where}: argument '{name}' must have r = max r_i = {max(rd)} columns (relative degrees "
+                             f"{rd}), got shape {shape}")
+        rows = [gains[i, : (rd[i] if rd is not None else shape[1])] for i in range(l)]
+        strict = rd is not None  # without the r_i, entries beyond them may be unused zeros
+    else:
+        try:
+            rows = list(gains)
+        except TypeError:
+            raise TypeError(f"{where}: argument '{name}' must be {form}, got {type(gains).__name__}") from None
+        if len(rows) != l:
+            raise ValueError(f"{where}: argument '{name}' must be {form}, got {len(rows)} entries")
+        shapes = tuple(np.shape(k) for k in rows)
+        if any(len(s) != 1 for s in shapes):
+            raise ValueError(f"{where}: argument '{name}' must be {form}, got entries of shapes {shapes}")
+        lens = tuple(s[0] for s in shapes)
+        if rd is not None and lens != rd:
+            raise ValueError(f"{where}: argument '{name}' must have r_i = {rd} entries per output (the relative "
+                             f"degrees), got {lens}")
+        strict = True
+    for i, k in enumerate(rows):
+        if not is_concrete(k) or any(not is_concrete(x) for x in (k if isinstance(k, (list, tuple)) else ())):
+            continue
+        v = np.asarray(k, dtype=np.float64)
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{where}: argument '{name}' must be finite, got {v.tolist()} for output {i}")
+        bad = ~(v > 0) if strict else (v < 0) | (np.arange(v.size) == 0) & ~(v > 0)
+        if np.any(bad):
+            raise ValueError(f"{where}: argument '{name}' must be > 0 (the coefficients of a stable polynomial), "
+                             f"got {v.tolist()} for output {i}")
 
 
 def _n_of(model: Model, q0) -> int:
@@ -148,9 +234,20 @@ def _start_residuals(model: Model, q0, qd0, t0, servo=None) -> dict:
     return out
 
 
-#: `_start_residuals` as one compiled program, for the eager check (op by op it would be about a
-#: hundred small compilations per process); the traced check inlines the plain function
-_start_residuals_jit = _config.jit(_start_residuals)
+def _start_checks(model: Model, q0, qd0, t0, servo=None) -> dict:
+    """`_start_residuals` and, for a model with constraints, the constraint Jacobian "phi_q" at
+    q0 (for `independent_constraints`)."""
+    from ._kinematics import constraint_jacobian
+
+    out = _start_residuals(model, q0, qd0, t0, servo)
+    if model.constraints is not None:
+        out["phi_q"] = constraint_jacobian(model, q0, t0)
+    return out
+
+
+#: `_start_checks` as one compiled program, for the eager checks (op by op it would be about a
+#: hundred small compilations per process); the traced check inlines the plain `_start_residuals`
+_start_checks_jit = _config.jit(_start_checks)
 
 
 def consistency_status(model: Model, q0, qd0, t0, *, tol: float = CONSISTENCY_TOL):
@@ -173,7 +270,8 @@ def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = CONSISTENC
     if not all(is_concrete(x) for x in jax.tree_util.tree_leaves((model, servo, q0, qd0, t0))):
         return
     t0 = jnp.asarray(t0, jnp.asarray(q0).dtype)
-    res = _start_residuals_jit(model, q0, qd0, t0, servo)
+    res = _start_checks_jit(model, q0, qd0, t0, servo)
+    jac = res.pop("phi_q", None)
     for name, r in res.items():
         if not is_concrete(r):  # inside a caller's trace: skip
             return
@@ -186,6 +284,39 @@ def consistent(model: Model, q0, qd0, t0, where: str, *, tol: float = CONSISTENC
                 f"jaxctc.consistent_initial_conditions(model, q0, qd0)"
                 + ("" if name.startswith("phi") else " and start on the task's reference")
             )
+    if jac is not None and is_concrete(jac):
+        independent_constraints(model, np.asarray(jac), where, at="q0")
+
+
+def independent_constraints(model: Model, jac, where: str, at: str = "q0") -> None:
+    """ValueError naming the rank and the dependent rows when the constraint Jacobian `jac` =
+    phi_q (m x n, concrete) of `model` at the configuration `at` has rank < m: redundant
+    (dependent) constraints, whose multipliers are not unique (every solver then reports
+    SINGULAR, or an acceleration-level method TANGENTIAL)."""
+    A = np.asarray(jac, dtype=np.float64)
+    m = A.shape[0]
+    if m == 0 or not np.all(np.isfinite(A)):
+        return
+    sv = np.linalg.svd(A, compute_uv=False)
+    tol = sv[0] * max(A.shape) * np.finfo(np.float64).eps
+    rank = int(np.sum(sv > tol)) if sv[0] > 0 else 0
+    if rank >= m:
+        return
+    kept, dependent = [], []  # greedy: a row that adds no rank to the rows before it depends on them
+    for i in range(m):
+        trial = A[kept + [i]]
+        if sv[0] > 0 and int(np.sum(np.linalg.svd(trial, compute_uv=False) > tol)) > len(kept):
+            kept.append(i)
+        else:
+            dependent.append(i)
+    names = model.name_of("phi", m) if model.names is not None and "phi" in model.names.mapping else None
+    rows = ", ".join(f"{i} ({names[i]})" if names else str(i) for i in dependent)
+    raise ValueError(
+        f"{where}: redundant constraints: the constraint Jacobian phi_q ({m} x {A.shape[1]}) must have full row "
+        f"rank m = {m} at {at}, got rank {rank}: constraint row(s) {rows} depend on the others, so the "
+        f"multipliers are not unique (solvers would report SINGULAR or TANGENTIAL); remove the dependent rows "
+        f"from the model's 'constraints' ({describe(model.constraints)})"
+    )
 
 
 def time_grid(ts, where: str, *, dtype=None, uniform: bool = False, name: str = "ts"):
@@ -284,3 +415,70 @@ def method_instance(obj, cls: type, shipped: str, where: str, argument: str = "m
         got = type(obj).__name__
     raise TypeError(f"{where}: argument '{argument}' must be a{'n' if cls.__name__[0] in 'AEIOU' else ''} "
                     f"{cls.__name__} object ({shipped}), got {got}")
+
+
+# ------------------------------------------------------------------------------------------------
+# controllers
+
+
+def task(model, servo, q, where: str):
+    """The model (a `Model`, its callables at q: `Model.dims`) and the servo (its output of shape
+    (l,): `validate_servo`), for an entry point or controller `where`; returns the `Dims`."""
+    from ._model import validate_servo
+
+    if not isinstance(model, Model):
+        raise TypeError(f"{where}: argument 'model' must be a jaxctc.Model, got {type(model).__name__}")
+    dims = model.dims(q)
+    validate_servo(servo, q, dims, where)
+    return dims
+
+
+def controller_task(controller, q0, t0, where: str, *, matrix=MATRIX_GAINS):
+    """The eager checks every shipped controller's `check` shares, on the controller's own model
+    and task at the first state q0 (at t0): the model's callables (`Model.dims`), the servo's
+    output shape (l,) (`validate_servo`), the gains' shapes and signs (`controller_gains`) and,
+    when the values are concrete (not under a caller's trace), the mass matrix at q0
+    (symmetric positive definite) and the independence of the constraints
+    (`independent_constraints`).  Returns the model's `Dims`."""
+    from ._model import _check_spd, mass_matrix
+
+    model = getattr(controller, "model", None)
+    q0 = jnp.asarray(q0)
+    dims = task(model, getattr(controller, "servo", None), q0, where)
+    controller_gains(controller, where, dims, matrix=matrix)
+    leaves = jax.tree_util.tree_leaves((q0, t0, model.params))
+    if _config.staging() or not all(is_concrete(x) for x in leaves):
+        return dims
+    if callable(model.mass):
+        _check_spd(np.asarray(mass_matrix(model, q0)), f"{where}: the mass matrix of argument 'model', mass(q0, params)")
+    if model.constraints is not None:
+        t0 = jnp.asarray(t0, q0.dtype)
+        jac = _start_checks_jit(model, q0, jnp.zeros_like(q0), t0, None)["phi_q"]  # closed_loop's program
+        if is_concrete(jac):
+            independent_constraints(model, np.asarray(jac), f"{where}: argument 'model'", at="q0")
+    return dims
+
+
+def failure_note(models, q_hist):
+    """``note(index) -> str`` for `raise_on_failure`: for each distinct model of `models` ((label,
+    model) pairs) whose callable mass matrix is not symmetric positive definite at the state
+    q_hist[step] of the first failing step, a sentence saying so (a singular mass matrix makes
+    the solvers report SINGULAR or TANGENTIAL, whose texts point elsewhere), else ""."""
+    from ._model import _check_spd, mass_matrix
+
+    def note(index) -> str:
+        k, out, seen = int(index[-1]), "", []
+        for label, model in models:
+            if not isinstance(model, Model) or any(model is m for m in seen) or not callable(model.mass):
+                continue
+            seen.append(model)
+            q = q_hist[k]
+            if is_concrete(q) and not _config.staging() and bool(jnp.all(jnp.isfinite(q))):
+                try:
+                    _check_spd(np.asarray(mass_matrix(model, q)), f"the mass matrix mass(q, params) at the state of "
+                                                                  f"step {k}{label}")
+                except ValueError as e:
+                    out += f" Note: {e}."
+        return out
+
+    return note

@@ -221,14 +221,7 @@ def forward_dynamics(
         f = f + f_ext
     A = terms.phi.jac
     if concrete and A.shape[0] > 0 and checks.is_concrete(A):
-        sv = np.linalg.svd(np.asarray(A), compute_uv=False)
-        rank = int(np.sum(sv > sv[0] * max(A.shape) * np.finfo(sv.dtype).eps)) if sv[0] > 0 else 0
-        if rank < A.shape[0]:
-            raise ValueError(
-                f"forward_dynamics: the constraint Jacobian phi_q ({A.shape[0]} x {A.shape[1]}) has rank {rank} "
-                f"< m = {A.shape[0]} at q: redundant (dependent) constraints, the multipliers are not unique; "
-                "remove the dependent rows of the constraints"
-            )
+        checks.independent_constraints(model, np.asarray(A), "forward_dynamics", at="q")
     if A.shape[0] == 0:  # no geometric constraints: M q'' = f
         return jnp.linalg.solve(terms.M, f), jnp.zeros((0,), q.dtype)
     return solve(terms.M, A, f, terms.b)

@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _config
+from ._callables import MODEL_SIGNATURES, callable_error, callable_signature, describe, describe_servo, \
+    servo_signature_hint
 
 __all__ = ["Model", "ServoConstraint", "Dims"]
 
@@ -46,12 +48,18 @@ def _is_array_like(x) -> bool:
 
 
 def _shape_of(fn: Callable, *args, name: str | None = None) -> tuple[int, ...]:
-    out = jax.eval_shape(fn, *args)
+    return _output_shape(jax.eval_shape(fn, *args), name)
+
+
+def _output_shape(out, name: str | None = None, where: str | None = None) -> tuple[int, ...]:
+    """The shape of an `eval_shape` result; TypeError "<where>: '<name>' must return ..." unless
+    it is a floating-point array."""
+    pre = f"{where}: " if where else ""
     if not hasattr(out, "shape"):
-        raise TypeError(f"'{name}' must return an array, got {type(out).__name__}")
+        raise TypeError(f"{pre}'{name}' must return an array, got {type(out).__name__}")
     if name is not None and not jnp.issubdtype(out.dtype, jnp.floating):
         raise TypeError(
-            f"'{name}' must return a floating-point array, got dtype {out.dtype} (shape {out.shape}); "
+            f"{pre}'{name}' must return a floating-point array, got dtype {out.dtype} (shape {out.shape}); "
             f"write float literals (1.0, not 1) or cast with .astype(float)"
         )
     return tuple(out.shape)
@@ -96,6 +104,10 @@ class Model:
                 "Model: argument 'constraints' must be a callable constraints(q, t, params) -> (m,) "
                 f"or None, got {type(self.constraints).__name__}"
             )
+        for name, form, nargs in MODEL_SIGNATURES:
+            fn = getattr(self, name)
+            if callable(fn):
+                callable_signature(fn, name, form, nargs, "Model")
         for name in ("mass", "inputs"):
             value = getattr(self, name)
             if callable(value):
@@ -237,9 +249,13 @@ def _check_spd(M: np.ndarray, what: str) -> None:
         )
     w = np.linalg.eigvalsh(0.5 * (M + M.T))
     if not w[0] > 0:
+        singular = abs(w[0]) <= M.shape[0] * np.finfo(np.float64).eps * max(abs(w[-1]), 1e-300)
         raise ValueError(
             f"{what} must be positive definite; its smallest eigenvalue is {w[0]:.3e} "
-            f"(a free coordinate without mass?)"
+            + ("(largest {:.3e}): it is singular (a coordinate without mass, or a configuration where the "
+               "mass matrix degenerates)".format(w[-1]) if singular else
+               "(largest {:.3e}): it is indefinite (a negative mass or inertia, or a configuration where the "
+               "mass matrix degenerates)".format(w[-1]))
         )
 
 
@@ -277,24 +293,27 @@ def validate_model(model: Model, q: Array) -> Dims:
     t = jnp.zeros((), q.dtype)
     p = model.params
 
-    def call(name, fn, *args):
+    def call(name, form, fn, *args):
         try:
-            return _shape_of(fn, *args, name=name)
-        except (TypeError, ValueError, IndexError) as e:
-            raise type(e)(f"Model: '{name}' (called with q of shape {q.shape}): {e}") from e
+            out = jax.eval_shape(fn, *args)
+        except Exception as e:  # anything the user's function raises, JAX's tracer errors included
+            raise callable_error(e, "Model", f"the model's '{name}' function {describe(getattr(model, name))}",
+                                 f"{form} with q of shape {q.shape}") from e
+        return _output_shape(out, name, "Model")
 
-    ms = call("mass", lambda q: model.M(q), q) if callable(model.mass) else tuple(model.mass.shape)
+    ms = call("mass", "mass(q, params)", lambda q: model.M(q), q) if callable(model.mass) else tuple(model.mass.shape)
     if ms != (n, n):
         raise ValueError(f"Model: 'mass' must be ({n}, {n}) for q of length {n}, got shape {ms}")
-    cs = call("forces", lambda q, qd, t: model.C(q, qd, t), q, q, t)
+    cs = call("forces", "forces(q, qd, t, params)", lambda q, qd, t: model.C(q, qd, t), q, q, t)
     if cs != (n,):
         raise ValueError(f"Model: 'forces' must return shape ({n},), got {cs}")
-    hs = call("inputs", lambda q: model.H(q), q) if callable(model.inputs) else tuple(model.inputs.shape)
+    hs = (call("inputs", "inputs(q, params)", lambda q: model.H(q), q) if callable(model.inputs)
+          else tuple(model.inputs.shape))
     if len(hs) != 2 or hs[0] != n:
         raise ValueError(f"Model: 'inputs' must be ({n}, l) (n rows = length of q), got shape {hs}")
     m = 0
     if model.constraints is not None:
-        ps = call("constraints", lambda q, t: model.phi(q, t), q, t)
+        ps = call("constraints", "constraints(q, t, params)", lambda q, t: model.phi(q, t), q, t)
         if len(ps) != 1:
             raise ValueError(f"Model: 'constraints' must return a vector (m,), got shape {ps}")
         m = ps[0]
@@ -327,6 +346,8 @@ class ServoConstraint:
                 f"ServoConstraint: argument 'fn' must be a callable fn(q, t, params) -> (l,), "
                 f"got {type(self.fn).__name__}"
             )
+        if not isinstance(self.fn, (_OutputFn, _CoordinateFn)):
+            callable_signature(self.fn, "fn", "fn(q, t, params) -> (l,)", 3, "ServoConstraint", servo_signature_hint)
 
     def tree_flatten(self):
         return (self.params, self.Sc), (self.fn, self.kind)
@@ -359,6 +380,8 @@ class ServoConstraint:
         """
         if not callable(h) or not callable(p):
             raise TypeError("ServoConstraint.output: arguments 'h' and 'p' must both be callables")
+        callable_signature(h, "h", "h(q, params) -> (l,)", 2, "ServoConstraint.output")
+        callable_signature(p, "p", "p(t, params) -> (l,)", 2, "ServoConstraint.output")
         return cls(_OutputFn(h, p), params, kind="output")
 
     @classmethod
@@ -374,6 +397,7 @@ class ServoConstraint:
             raise ValueError(f"ServoConstraint.coordinates: 'Sc' must be an (n, l) matrix, got shape {Sc.shape}")
         if not callable(qc_ref):
             raise TypeError("ServoConstraint.coordinates: argument 'qc_ref' must be a callable qc_ref(t, params)")
+        callable_signature(qc_ref, "qc_ref", "qc_ref(t, params) -> (l,)", 2, "ServoConstraint.coordinates")
         return cls(_CoordinateFn(qc_ref), params, kind="coordinates", Sc=Sc)
 
 
@@ -409,23 +433,49 @@ class _CoordinateFn:
         return isinstance(other, _CoordinateFn) and self.qc_ref == other.qc_ref
 
 
-def validate_servo(servo: ServoConstraint, q: Array, dims: Dims) -> None:
-    """Check that sigma(q, t) is a vector with one entry per input (l = number of inputs)."""
+def validate_servo(servo: ServoConstraint, q: Array, dims: Dims, where: str = "ServoConstraint") -> None:
+    """Check that sigma(q, t) is a floating-point vector of shape (l,), one entry per input (l =
+    number of inputs), by shape evaluation at q; errors start with `where` (the entry point or
+    controller), name the servo's function and the expected and actual shapes, and an exception
+    raised by the servo's function is re-raised chained (`jaxctc._callables.callable_error`)."""
     if not isinstance(servo, ServoConstraint):
-        raise TypeError(f"servo must be a jaxctc.ServoConstraint, got {type(servo).__name__}")
-    t = jnp.zeros((), jnp.asarray(q).dtype)
+        raise TypeError(f"{where}: argument 'servo' must be a jaxctc.ServoConstraint, got {type(servo).__name__}")
+    q = jnp.asarray(q)
+    leaves, tree = jax.tree_util.tree_flatten((servo.params, servo.Sc))
+    key = (q.shape, str(q.dtype), dims, tree, tuple((jnp.shape(x), str(jnp.result_type(x))) for x in leaves))
+    done = _SERVO_OK.setdefault(servo, set())
+    if key in done:  # validated before for these shapes (a servo is immutable): no new trace
+        return
+    t = jnp.zeros((), q.dtype)
+    l = dims.l
+    what = f"argument 'servo' ({describe_servo(servo)})"
     if servo.Sc is not None and servo.Sc.shape[0] != dims.n:
         raise ValueError(
-            f"ServoConstraint: selector 'Sc' must have n = {dims.n} rows, got shape {servo.Sc.shape}"
+            f"{where}: {what}: its selector 'Sc' must have n = {dims.n} rows, got shape {servo.Sc.shape}"
         )
     try:
-        s = _shape_of(lambda q, t: servo(q, t), q, t, name="fn")
-    except (TypeError, ValueError, IndexError) as e:
-        raise type(e)(f"ServoConstraint: 'fn' (called with q of shape {jnp.shape(q)}): {e}") from e
+        out = jax.eval_shape(lambda q, t: servo(q, t), q, t)
+    except Exception as e:  # anything the user's function raises, JAX's tracer errors included
+        form = "fn(q, t, params)" if servo.kind == "general" else f"the {servo.kind} form's functions"
+        raise callable_error(e, where, what, f"{form} with q of shape {q.shape}") from e
+    s = _output_shape(out, "fn", f"{where}: {what}")
     if len(s) != 1:
-        raise ValueError(f"ServoConstraint: 'fn' must return a vector (l,), got shape {s}")
-    if s[0] != dims.l:
+        hint = ("; it returns a scalar: index with a slice, q[2:3] rather than q[2], or build the vector "
+                "with jnp.stack([...])" if s == () else "")
         raise ValueError(
-            f"ServoConstraint: the task has {s[0]} servo-constraints but the model has l = {dims.l} "
-            f"inputs; computed torque control needs exactly one servo-constraint per input"
+            f"{where}: {what} must return a vector of shape ({l},) (one servo-constraint per input, l = {l}), "
+            f"got shape {s}{hint}"
         )
+    if s[0] != l:
+        raise ValueError(
+            f"{where}: {what} must return a vector of shape ({l},) (one servo-constraint per input), got shape {s}: "
+            f"{s[0]} servo-constraints but the model has l = {l} inputs; computed torque control needs exactly "
+            f"one servo-constraint per input"
+        )
+    done.add(key)
+
+
+#: the shapes (of q, the dims, the params and Sc) for which `validate_servo` passed, per servo
+#: (weakly: an entry goes with its servo), so that the eager checks of a second run, and of a
+#: controller after its entry point, do not trace the servo's function again (1.4 ms on the crane)
+_SERVO_OK: "weakref.WeakKeyDictionary[ServoConstraint, set]" = weakref.WeakKeyDictionary()

@@ -203,7 +203,7 @@ def simulate(
     ts = checks.time_grid(ts, "simulate", dtype=q0.dtype)
     dims = model.dims(q0)
     if servo is not None:
-        validate_servo(servo, q0, dims)
+        validate_servo(servo, q0, dims, "simulate")
     N = ts.shape[0]
     if callable(u):
         u_of, us = u, None
@@ -237,7 +237,7 @@ def simulate(
     q, qd, (uu, se, ce), lam, st = time_loop(ts, q0, qd0, (), sample, accel, substeps=substeps, diverged=diverged)
     traj = Trajectory(t=ts, q=q, qd=qd, u=uu, lam=lam, status=st, servo_error=se, constraint_error=ce)
     if throw:
-        raise_on_failure(st, "simulate")
+        raise_on_failure(st, "simulate", note=checks.failure_note((("", model),), q))
     return traj
 
 
@@ -332,7 +332,7 @@ def closed_loop(
     ts = checks.time_grid(ts, "closed_loop", dtype=q0.dtype)
     checks.consistent(model, q0, qd0, ts[0], "closed_loop")
     substeps = checks.positive_int(substeps, "substeps", "closed_loop")
-    checks.controller_gains(plant, "closed_loop: plant")
+    checks.controller_gains(plant, "closed_loop: plant", model.dims(q0))
     opts = LoopOptions.of(options, "closed_loop")
     disturbance, disturbance_std, noise_std = opts.disturbance, opts.disturbance_std, opts.noise_std
     save, random = opts.save, opts.random
@@ -352,7 +352,10 @@ def closed_loop(
         if save == "final":
             raise_on_failure(roll.status, "closed_loop (save='final': the worst status of the run)", ("row",))
         else:
-            raise_on_failure(roll.status, "closed_loop")
+            cmodel = getattr(controller, "model", None)
+            note = checks.failure_note((("", model),) if cmodel is model else
+                                       ((" (plant model)", model), (" (controller model)", cmodel)), roll.q)
+            raise_on_failure(roll.status, "closed_loop", note=note)
     return roll
 
 

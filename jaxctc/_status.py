@@ -50,14 +50,16 @@ _EXPLANATIONS = {
         "reduce the step, raise max_iter, or check that the task is reachable"
     ),
     Status.SINGULAR: (
-        "a linear system was numerically singular (redundant constraints, a degenerate "
-        "configuration, or a first guess that leaves an unknown out of every equation)"
+        "a linear system was numerically singular (redundant constraints, a mass matrix M(q) that is "
+        "singular or indefinite at that state, a degenerate configuration, or a first guess that leaves "
+        "an unknown out of every equation)"
     ),
     Status.TANGENTIAL: (
         "the coupling matrix sigma_q N H is singular (tangential realisation): the "
         "acceleration-level method cannot produce the input; use method=jaxctc.DerivativeArray() "
         "(controller jaxctc.DerivativeArrayCTC) or method=jaxctc.Discretization() (controller "
-        "jaxctc.DiscretizationCTC)"
+        "jaxctc.DiscretizationCTC); unless the mass matrix M(q) became singular there (then N is not "
+        "defined: check mass(q, params) at that state)"
     ),
     Status.INCONSISTENT: (
         "the initial state violates the geometric constraints phi = 0, phi' = 0 (a batch task's start "
@@ -89,7 +91,7 @@ class SolverError(RuntimeError):
         self.index = index
 
 
-def _message(status: np.ndarray, what: str, axis_names: Sequence[str]) -> tuple[str, Status, tuple]:
+def _message(status: np.ndarray, what: str, axis_names: Sequence[str], note=None) -> tuple[str, Status, tuple]:
     status = np.asarray(status)
     bad = np.argwhere(status != 0)
     first = tuple(int(i) for i in bad[0])
@@ -101,17 +103,24 @@ def _message(status: np.ndarray, what: str, axis_names: Sequence[str]) -> tuple[
         f"Failed entries by status: {counts} of {status.size}. "
         f"Pass throw=False to get the result with per-step status codes instead."
     )
+    if note is not None:
+        msg += note(first)
     return msg, code, first
 
 
-def raise_on_failure(status: jax.Array, what: str, axis_names: Sequence[str] = ("step",)) -> None:
+def raise_on_failure(status: jax.Array, what: str, axis_names: Sequence[str] = ("step",),
+                     note: Callable | None = None) -> None:
     """Raise `SolverError` if any entry of `status` is not `Status.SUCCESS`.
 
     Arguments:
         status: integer status array (any shape; its axes are named by `axis_names`).
         what: the solver's name, used in the message.
         axis_names: names of the axes of `status`, e.g. ("task", "step").
+        note: optional ``note(index) -> str`` appended to the message of a concrete status
+            (index: the first failing entry), e.g. a diagnosis of the state there.
     """
+
+    traced = isinstance(status, jax.core.Tracer)  # the note reads concrete states only
 
     def check(s):
         s = np.asarray(s)
@@ -120,7 +129,7 @@ def raise_on_failure(status: jax.Array, what: str, axis_names: Sequence[str] = (
             extra = s.ndim - len(names)  # leading axes of the caller's vmap: the tasks
             if extra > 0:
                 names = (("task",) if extra == 1 else tuple(f"task axis {i}" for i in range(extra))) + names
-            msg, code, idx = _message(s, what, names)
+            msg, code, idx = _message(s, what, names, None if extra > 0 or traced else note)
             raise SolverError(msg, code, idx)
 
     if isinstance(status, jax.core.Tracer):

@@ -29,12 +29,17 @@ from ._numerics.taylor import (
     _static_guess,
 )
 
-__all__ = ["TaskStructure", "task_structure", "NonMinimumPhaseWarning", "MINIMUM_PHASE_TOL"]
+__all__ = ["TaskStructure", "task_structure", "NonMinimumPhaseWarning", "MINIMUM_PHASE_TOL", "PHASES"]
 
-#: An eigenvalue of the zero dynamics counts as unstable when its real part exceeds this times
-#: max(1, the largest eigenvalue magnitude) (1/s): marginal (undamped) internal motions, whose
-#: real parts are round-off, stay minimum phase.
+#: An eigenvalue of the zero dynamics counts as ON the imaginary axis when |Re lambda| is at most
+#: this times max(1 1/s, the largest eigenvalue magnitude): the tolerance is relative to the
+#: eigenvalues' own scale (with a floor of 1 1/s for slow or zero eigenvalues), so that the
+#: round-off real parts of undamped internal motions (~1e-15 |lambda|) are "marginal", while a
+#: damping ratio above ~1e-6 is resolved.  Re lambda above it is unstable, below -it stable.
 MINIMUM_PHASE_TOL = 1e-6
+
+#: values of `TaskStructure.phase` (None: zero dynamics not computed)
+PHASES = ("minimum", "marginal", "non-minimum", "none")
 
 
 class NonMinimumPhaseWarning(UserWarning):
@@ -62,12 +67,23 @@ class TaskStructure:
             manifold) at the given state, sorted by decreasing real part; empty when
             internal_dimension is 0; None when the linearisation's decoupling matrix is singular
             (no relative-degree vector: not computed).
-        minimum_phase: no eigenvalue with real part above MINIMUM_PHASE_TOL x max(1, max |eig|);
-            None when the eigenvalues are None.
+        minimum_phase: strictly minimum phase: True when phase is "minimum" or "none" (every
+            eigenvalue has real part below -tol, or there are none), False when "marginal" or
+            "non-minimum"; None when the eigenvalues are None.  (Before `phase` existed,
+            marginal zero dynamics counted as minimum phase: True.)
         equilibrium_residual: max |q''| of the constrained motion under the least-squares static
             inputs plus max |q'| at the state: ~0 at an equilibrium of the task held constant,
             where the eigenvalues describe the internal motion (elsewhere they are those of the
             linearisation at a moving point).
+        phase: which of `PHASES`, with tol = MINIMUM_PHASE_TOL x max(1 1/s, max |eig|):
+            "non-minimum" (an eigenvalue with real part > tol: causal inversion integrates a
+            motion growing like exp(lambda t); `NonMinimumPhaseWarning`), "marginal" (none above
+            tol, at least one with |real part| <= tol: on the imaginary axis, e.g. an undamped
+            internal swing: the inversion neither damps nor excites it exponentially; its
+            stability is decided by Jordan blocks and nonlinear terms, not by the
+            linearisation), "minimum" (all real parts < -tol: asymptotically stable zero
+            dynamics), "none" (internal_dimension 0: nothing to be unstable); None when the
+            eigenvalues are None.
     """
 
     relative_degree: tuple
@@ -80,11 +96,19 @@ class TaskStructure:
     zero_dynamics_eigenvalues: Optional[np.ndarray] = None
     minimum_phase: Optional[bool] = None
     equilibrium_residual: float = float("nan")
+    phase: Optional[str] = None
 
     @property
     def unstable_eigenvalues(self) -> np.ndarray:
         """The zero-dynamics eigenvalues with positive real part (beyond MINIMUM_PHASE_TOL)."""
         return _unstable(self.zero_dynamics_eigenvalues)
+
+    @property
+    def marginal_eigenvalues(self) -> np.ndarray:
+        """The zero-dynamics eigenvalues on the imaginary axis (|real part| <= the tolerance of
+        `phase`)."""
+        ev = self.zero_dynamics_eigenvalues
+        return np.zeros(0, complex) if ev is None or ev.size == 0 else ev[np.abs(ev.real) <= _tol(ev)]
 
     def __str__(self):
         n, m, l = self.dims
@@ -94,8 +118,7 @@ class TaskStructure:
         elif ev.size == 0:
             zd = "no zero dynamics"
         else:
-            zd = (f"zero-dynamics eigenvalues [{_fmt(ev)}] 1/s: "
-                  f"{'minimum phase' if self.minimum_phase else 'NON-MINIMUM PHASE'}")
+            zd = f"zero-dynamics eigenvalues [{_fmt(ev)}] 1/s: {_PHASE_TEXT[self.phase]}"
         return (
             f"TaskStructure(n={n}, m={m}, l={l}): relative degrees {self.relative_degree} "
             f"({'regular' if self.regular else f'decoupling matrix singular, rank {self.decoupling_rank} of {l}'}), "
@@ -108,11 +131,36 @@ def _fmt(ev) -> str:
     return ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" if abs(z.imag) > 0 else f"{z.real:.4g}" for z in ev)
 
 
+#: what `TaskStructure.__str__` says of each phase
+_PHASE_TEXT = {
+    "minimum": "minimum phase",
+    "marginal": ("MARGINAL (eigenvalues on the imaginary axis: an undamped internal motion, not "
+                 "asymptotically stable; the inversion does not damp it)"),
+    "non-minimum": "NON-MINIMUM PHASE",
+}
+
+
+def _tol(ev) -> float:
+    """The imaginary-axis band of `MINIMUM_PHASE_TOL`, relative to the eigenvalues' scale."""
+    return MINIMUM_PHASE_TOL * max(1.0, float(np.max(np.abs(ev))))
+
+
 def _unstable(ev) -> np.ndarray:
     if ev is None or ev.size == 0:
         return np.zeros(0, complex)
-    tol = MINIMUM_PHASE_TOL * max(1.0, float(np.max(np.abs(ev))))
-    return ev[ev.real > tol]
+    return ev[ev.real > _tol(ev)]
+
+
+def _phase(ev) -> Optional[str]:
+    """`TaskStructure.phase` of the eigenvalues (None when not computed)."""
+    if ev is None:
+        return None
+    if ev.size == 0:
+        return "none"
+    tol = _tol(ev)
+    if np.any(ev.real > tol):
+        return "non-minimum"
+    return "marginal" if np.any(ev.real >= -tol) else "minimum"
 
 
 @_config.jit(static_argnames=("lay", "mode"))
@@ -148,7 +196,9 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
     of the exact constrained motion at the state, restricted to the tangent space of
     {phi = 0, phi' = 0}, under the inputs that keep sigma^(r_i) = 0, on the subspace where
     sigma^(j) = 0 for j < r_i.  Give an equilibrium of the task held constant (e.g. the start of
-    a rest-to-rest move); `equilibrium_residual` says how far the state is from one.
+    a rest-to-rest move); `equilibrium_residual` says how far the state is from one.  `phase`
+    classifies them: minimum, marginal (on the imaginary axis within `MINIMUM_PHASE_TOL`
+    relative to max(1, max |eig|)), non-minimum, or none.
 
     Returns:
         `TaskStructure`.
@@ -182,9 +232,10 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
     if regular:
         internal = 2 * (dims.n - dims.m) - int(rd.sum())
     ev, resid = zero_dynamics(model, servo, q, qd, t)
-    mp = None if ev is None else bool(_unstable(ev).size == 0)
+    phase = _phase(ev)
+    mp = None if phase is None else phase in ("minimum", "none")
     return TaskStructure(tuple(int(x) for x in rd), rank, regular, r, int(internal), real,
-                         (dims.n, dims.m, dims.l), ev, mp, resid)
+                         (dims.n, dims.m, dims.l), ev, mp, resid, phase)
 
 
 # ------------------------------------------------------------------------------------------------

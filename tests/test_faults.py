@@ -257,17 +257,18 @@ BAD_ARGUMENTS = {
     "substeps_tune": (lambda: jaxctc.tune(pendulum(), _lagrange(), jaxctc.TaskSet(_start(X0)[None], jnp.zeros((1, 2))),
                                           TS, params_to_tune=["controller.k_beta"], substeps=0),
                       ValueError, r"tune: 'substeps' must be a positive integer, got 0"),
-    "k_alpha_negative": (_cl(_lagrange(k_alpha=-1.0)), ValueError, r"LagrangeCTC: gain 'k_alpha' must be > 0, got -1.0"),
-    "k_beta_zero": (_cl(_lagrange(k_beta=0.0)), ValueError, r"LagrangeCTC: gain 'k_beta' must be > 0, got 0.0"),
+    "k_alpha_negative": (_cl(_lagrange(k_alpha=-1.0)), ValueError, r"LagrangeCTC: argument 'k_alpha' must be > 0, got -1.0"),
+    "k_beta_zero": (_cl(_lagrange(k_beta=0.0)), ValueError, r"LagrangeCTC: argument 'k_beta' must be > 0, got 0.0"),
     "gain_matrix_indefinite": (
         lambda: jaxctc.inverse_dynamics(DP, DP_SERVO, TS, jnp.zeros(4), jnp.zeros(4),
                                         method=jaxctc.Multipliers(k_beta=jnp.array([[1.0, 2.0], [2.0, 1.0]]))),
-        ValueError, r"Multipliers: gain 'k_beta' must be symmetric positive definite; its smallest eigenvalue is -1"),
+        ValueError, r"Multipliers: argument 'k_beta' must be symmetric positive definite, got \[\[1.0, 2.0\], \[2.0, 1.0\]\] "
+                   r"\(smallest eigenvalue -1\)"),
     "gain_matrix_asymmetric": (
         lambda: jaxctc.inverse_dynamics(DP, DP_SERVO, TS, jnp.zeros(4), jnp.zeros(4),
                                         method=jaxctc.Multipliers(k_alpha=jnp.array([[1.0, 1.0], [0.0, 1.0]]))),
-        ValueError, r"gain 'k_alpha' as a matrix must be square and symmetric positive definite, got \[\[1.0, 1.0\]"),
-    "kp_negative": (_cl(_disc(kp=-100.0)), ValueError, r"DiscretizationCTC: gain 'kp' must be > 0, got -100.0"),
+        ValueError, r"argument 'k_alpha' as a matrix must be square and symmetric positive definite, got \[\[1.0, 1.0\]"),
+    "kp_negative": (_cl(_disc(kp=-100.0)), ValueError, r"DiscretizationCTC: argument 'kp' must be > 0, got -100.0"),
     "dt_negative": (_cl(_disc(dt=-0.02)), ValueError, r"DiscretizationCTC: 'dt' must be a positive sample time in s"),
     "max_iter_zero": (_cl(_disc(max_iter=0)), ValueError, r"DiscretizationCTC: 'max_iter' must be a positive integer, got 0"),
     "tol_negative": (_cl(_disc(tol=-1e-10)), ValueError, r"DiscretizationCTC: 'tol' must be a positive finite number, got -1e-10"),
@@ -275,7 +276,7 @@ BAD_ARGUMENTS = {
                 ValueError, r"consistent_initial_conditions: 'tol' must be a positive finite number, got nan"),
     "plant_alpha_negative": (lambda: jaxctc.closed_loop(jaxctc.Plant(pendulum(), alpha=-1.0), _lagrange(), _start(X0),
                                                         jnp.zeros(2), TS),
-                             ValueError, r"closed_loop: plant: gain 'alpha' must be >= 0, got -1.0"),
+                             ValueError, r"closed_loop: plant: argument 'alpha' must be >= 0, got -1.0"),
     "divergence_bound": (lambda: jaxctc.Divergence(state=-1.0), ValueError,
                          r"Divergence: 'state' must be a positive finite number or None, got -1.0"),
     "divergence_type": (lambda: jaxctc.LoopOptions(divergence=1e3), TypeError,
@@ -290,7 +291,7 @@ BAD_ARGUMENTS = {
     "mass_indefinite": (_fd(_mass_model([[1.0, 0.0], [0.0, -1.0]]), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2)),
                         ValueError, r"forward_dynamics: the mass matrix mass\(q0, params\) must be .*positive definite"),
     "constraints_redundant": (_fd(_redundant(), _start(X0), jnp.zeros(2), jnp.zeros(1)), ValueError,
-                              r"phi_q \(2 x 2\) has rank 1 < m = 2 at q: redundant"),
+                              r"forward_dynamics: redundant constraints: .*phi_q \(2 x 2\) must have full row rank m = 2 at q, got rank 1"),
     "forward_q_shape": (_fd(DP, jnp.zeros(3), jnp.zeros(4), jnp.zeros(2)), ValueError,
                         r"forward_dynamics: argument 'q' must have shape \(4,\) .* got shape \(3,\)"),
     "forward_f_ext_shape": (lambda: jaxctc.forward_dynamics(pendulum(), _start(X0), jnp.zeros(2), 0.0, jnp.zeros(1),
@@ -321,14 +322,14 @@ def test_float32_grid_is_uniform():
 
 
 def test_cli_horizon_refused_before_allocation(tmp_path, capsys):
-    """--horizon 1e9 s at 5 ms: 2e11 samples x 2 tasks x 24 values x 8 B = 7.7e13 B (estimate
-    computed here), refused in one line before anything is allocated (was RESOURCE_EXHAUSTED)."""
+    """--horizon 1e9 s at 5 ms: 2e11 samples, beyond the int32 step indices (2**31 - 1), refused as
+    a bad value (exit 2, one line naming the option and the bound) before anything is allocated
+    (was RESOURCE_EXHAUSTED, then exit 1)."""
     code = cli(["evaluate", "--model", "crane", "--horizon", "1e9", "--tasks", "2", "--out", str(tmp_path / "o"),
                 "--no-plots", "--no-progress"])
     err = capsys.readouterr().err.strip()
-    assert code == 1 and len(err.splitlines()) == 1
-    need = (int(1e9 / 0.005) + 1) * 2 * 2 * (6 + 1 + 4 + 1) * 8 / 1e9  # crane: n, m, l = 6, 1, 4
-    assert f"about {need:.3g} GB for 2 tasks per chunk" in err and "lower --horizon, raise --dt" in err
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "--horizon 1e+09 s at --dt 0.005 s: expected at most 2147483647 samples" in err and "got 2e+11 samples" in err
 
 
 def test_cli_tune_nan_learning_rate(tmp_path, capsys):

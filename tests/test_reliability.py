@@ -44,7 +44,8 @@ def test_inputs_callable_wrong_rows():
 
 def test_servo_output_not_vector(arm):
     bad = jaxctc.ServoConstraint(lambda q, t, p: jnp.zeros((2, 2)))
-    with pytest.raises(ValueError, match=r"ServoConstraint: 'fn' must return a vector \(l,\), got shape \(2, 2\)"):
+    with pytest.raises(ValueError, match=r"inverse_dynamics: argument 'servo' \(fn = .*\) must return a vector of shape "
+                                         r"\(\d+,\) \(one servo-constraint per input, l = \d+\), got shape \(2, 2\)"):
         jaxctc.inverse_dynamics(arm.model, bad, jnp.linspace(0, 0.1, 3), arm.q0, arm.qd0)
 
 
@@ -74,15 +75,18 @@ def test_inconsistent_initial_conditions(crane):
 def test_time_grid_errors(crane):
     with pytest.raises(ValueError, match=r"'ts' must be strictly increasing; ts\[1\] = 0.2 >= ts\[2\] = 0.1"):
         jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.array([0.0, 0.2, 0.1]), crane.q0, crane.qd0)
-    with pytest.raises(ValueError, match="'ts' must be uniform"):
-        jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.array([0.0, 0.01, 0.03]), crane.q0, crane.qd0)
+    with pytest.raises(ValueError, match="'ts' must be uniform"):  # Discretization's own requirement (named:
+        # the default, chosen from the task structure, is Multipliers() for the crane, which takes any grid)
+        jaxctc.inverse_dynamics(crane.model, crane.servo, jnp.array([0.0, 0.01, 0.03]), crane.q0, crane.qd0,
+                                method=jaxctc.Discretization())
 
 
 def test_float32_warning(crane):
     ts = jnp.linspace(0, 0.02, 3)
     with pytest.warns(RuntimeWarning, match="float32 data.*float32 gives wrong inputs.*converted to float64"):
         tr = jaxctc.inverse_dynamics(  # 3 samples: too few for the accuracy monitor, hence throw=False
-            crane.model, crane.servo, ts, crane.q0.astype(jnp.float32), crane.qd0.astype(jnp.float32), throw=False
+            crane.model, crane.servo, ts, crane.q0.astype(jnp.float32), crane.qd0.astype(jnp.float32), throw=False,
+            method=jaxctc.Discretization(),  # its own float32 reason (it was the default; now Multipliers() is)
         )
     assert tr.u.dtype == jnp.float64
 
@@ -101,7 +105,10 @@ def _redundant_pendulum():
 
 
 def test_redundant_constraints_singular():
-    """Singular hyper-matrix: SINGULAR with throw=False, SolverError naming the step with throw."""
+    """Redundant constraints: eagerly (concrete start) a ValueError naming the rank of phi_q before
+    any solve, with throw=False too (as for an inconsistent start; was SINGULAR statuses /
+    SolverError); the solvers themselves, reached under a jit of the caller's (the eager check
+    skipped), report SINGULAR at the first failing step."""
     model = _redundant_pendulum()
     servo = jaxctc.ServoConstraint(lambda q, t, p: q[:1] - 0.6)
     q0, qd0 = jnp.array([0.6, -0.8]), jnp.zeros(2)
@@ -109,18 +116,22 @@ def test_redundant_constraints_singular():
     from jaxctc._numerics.taylor import _input_sensitivity
 
     for method in (jaxctc.Multipliers(), jaxctc.Discretization()):
+        for throw in (False, True):
+            with pytest.raises(ValueError, match=r"inverse_dynamics: redundant constraints: .* must have full row rank "
+                                                 r"m = 2 at q0, got rank 1: constraint row\(s\) 1 depend"):
+                jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method, throw=throw)
         built = _input_sensitivity._cache_size()
-        tr = jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method, throw=False)
+        prepared = method.prepare(model, servo, ts, q0, qd0)
         # the input's relative degree (Discretization's lag): the Taylor series of the motion is
         # NaN from its first solve, so the search stops at the first truncation (not 2, 4, 6, 8)
         assert _input_sensitivity._cache_size() - built == isinstance(method, jaxctc.Discretization)
+        status = jax.jit(lambda q: jaxctc.inverse_dynamics(model, servo, ts, q, qd0, method=prepared,
+                                                           throw=False).status)(q0)
         # the first failing step says why (multipliers: at t0 already; discretization: at the
         # first Newton solve), later steps may be NONFINITE after a failed step
-        first = int(np.flatnonzero(np.asarray(tr.status))[0])
-        assert int(tr.status[first]) == jaxctc.Status.SINGULAR, method
+        first = int(np.flatnonzero(np.asarray(status))[0])
+        assert int(status[first]) == jaxctc.Status.SINGULAR, method
         assert first <= 1
-        with pytest.raises(jaxctc.SolverError, match=r"failed at step \d+: SINGULAR"):
-            jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method)
 
 
 def test_unreachable_target_flagged(arm):

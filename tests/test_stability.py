@@ -69,15 +69,17 @@ ZERO = jnp.zeros(3)
 def test_chain_output_on_the_forced_mass():
     """y = x1, force on mass 1: relative degree 2, and the zeros are the natural frequencies of the
     sub-chain (2, 3) with mass 1 held: det [[M2 S + K1 + K2, -K2], [-K2, M3 S + K2]] = 0, i.e.
-    M2 M3 S^2 + (M2 K2 + M3 (K1 + K2)) S + K1 K2 = 0 (S = s^2): two undamped pairs, minimum phase."""
+    M2 M3 S^2 + (M2 K2 + M3 (K1 + K2)) S + K1 K2 = 0 (S = s^2): two undamped pairs, marginal (on the
+    imaginary axis: not minimum phase, which needs asymptotically stable zero dynamics; it said
+    "minimum phase" before `TaskStructure.phase`)."""
     model, servo = chain_with_output([1.0, 0.0, 0.0])
     ts = jaxctc.task_structure(model, servo, ZERO, ZERO)
     assert ts.relative_degree == (2,) and ts.internal_dimension == 2 * 3 - 2 and ts.regular
     want = zeros_from_quadratic_in_s2(M2 * M3, M2 * K2 + M3 * (K1 + K2), K1 * K2)
     assert np.all(np.abs(want.real) == 0)  # the closed form: purely imaginary
     assert_same_set(ts.zero_dynamics_eigenvalues, want, 1e-9)
-    assert ts.minimum_phase is True
-    assert "minimum phase" in str(ts) and "internal dimension 4" in str(ts)
+    assert ts.phase == "marginal" and ts.minimum_phase is False and ts.unstable_eigenvalues.size == 0
+    assert "MARGINAL" in str(ts) and "minimum phase" not in str(ts) and "internal dimension 4" in str(ts)
 
 
 def test_chain_output_two_springs_away():
@@ -88,7 +90,7 @@ def test_chain_output_two_springs_away():
     assert ts.relative_degree == (4,) and ts.internal_dimension == 2
     w = np.sqrt(K2 / M3)
     assert_same_set(ts.zero_dynamics_eigenvalues, [1j * w, -1j * w], 1e-9)
-    assert ts.minimum_phase is True
+    assert ts.phase == "marginal" and ts.minimum_phase is False  # undamped: marginal (was minimum_phase True)
 
 
 def test_chain_non_minimum_phase_output():

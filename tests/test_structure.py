@@ -108,7 +108,9 @@ def test_discretization_prepare_finds_input_degrees(crane):
 
 def test_method_strings_refused(crane):
     """inverse_dynamics takes only method objects: a name, the class or a keyword option is a
-    TypeError naming the argument and the four method classes; the default is Discretization()."""
+    TypeError naming the argument and the four method classes; without a method the shared rule
+    chooses (Multipliers() for the crane's orthogonal, underactuated task; it was Discretization()
+    before the rule: tests/test_auto.py)."""
     ts = jnp.linspace(0.0, 0.05, 6)
     args = (crane.model, crane.servo, ts, crane.q0, crane.qd0)
     classes = r"\(jaxctc\.Multipliers\(\), jaxctc\.Discretization\(\), jaxctc\.DerivativeArray\(\), jaxctc\.FullyActuated\(\)\)"
@@ -120,8 +122,9 @@ def test_method_strings_refused(crane):
     with pytest.raises(TypeError, match="k_alpha"):  # no **options any more
         jaxctc.inverse_dynamics(*args, method=jaxctc.Multipliers(), k_alpha=5.0)
     a = jaxctc.inverse_dynamics(*args, throw=False)
-    b = jaxctc.inverse_dynamics(*args, jaxctc.Discretization(), throw=False)  # method may be positional
+    b = jaxctc.inverse_dynamics(*args, jaxctc.Multipliers(), throw=False)  # method may be positional
     np.testing.assert_array_equal(np.asarray(a.u), np.asarray(b.u))
+    assert a.stats["method"] == b.stats["method"] == "Multipliers" and "orthogonal" in a.stats["method_reason"]
 
 
 @jax.tree_util.register_dataclass

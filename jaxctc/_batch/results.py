@@ -2,9 +2,9 @@
 
 A result file is one .npz: ``metric/<name>`` (B, ...) per metric, ``ts``, ``kept`` (K,) and
 ``trajectory/<Trajectory array field>`` (K, N, ...) for the kept tasks, and ``meta.json`` (the metadata as
-a JSON string, with the ``run_id`` of the evaluation that produced it).  `load` checks all of it
-(every metric has B rows, every trajectory K) and raises `ResultFileError` naming the file and
-what is wrong.  `BatchResult.save` refuses to replace a result file of another run unless
+a JSON string, with the ``run_id`` of the evaluation that produced it and the layout's version
+``format`` = `FORMAT_VERSION`).  `load` checks all of it (the format version, every metric has B
+rows, every trajectory K) and raises `ResultFileError` naming the file and what is wrong.  `BatchResult.save` refuses to replace a result file of another run unless
 ``overwrite=True``.
 """
 
@@ -146,7 +146,9 @@ class BatchResult:
 
         The file is written to a temporary file in the same folder and moved into place with
         `os.replace`, so a reader (or a kill) never sees a half-written file; its mode is the
-        usual 0666 less the umask (0644 by default).  Load with `jaxctc.load`.
+        usual 0666 less the umask (0644 by default).  The arrays are streamed into the file (no
+        second copy of them in memory).  ``meta["format"]`` is written as `FORMAT_VERSION`.
+        Load with `jaxctc.load`.
 
         A file already at `path` is replaced only if it holds a result of the same run (the same
         ``meta["run_id"]``, e.g. the same result saved twice) or if `overwrite` is true; else
@@ -159,7 +161,8 @@ class BatchResult:
         if not overwrite:
             check_overwrite(path, self.meta.get("run_id"))
         arrays = self._arrays()
-        arrays["meta.json"] = np.asarray(json.dumps(self.meta, sort_keys=True, default=json_default))
+        meta = dict(self.meta, format=FORMAT_VERSION)  # the layout written here is this version's
+        arrays["meta.json"] = np.asarray(json.dumps(meta, sort_keys=True, default=json_default))
         atomic_savez(path, arrays)
         return path
 
@@ -224,7 +227,8 @@ def _leading(path: str, arrays: Mapping[str, np.ndarray], keys, rows: int, what:
 def load(path: Union[str, os.PathLike]) -> BatchResult:
     """Read a `BatchResult` written by `BatchResult.save`, checking it.
 
-    Every entry is read and checked: the metadata is valid JSON, every metric named in
+    Every entry is read and checked: the metadata is valid JSON, ``meta["format"]`` is
+    `FORMAT_VERSION` (the layout this version reads and writes), every metric named in
     ``meta["metrics"]`` (and "status") is there, every metric has one row per task
     (``meta["tasks"]``), ``kept`` holds K task indices in range, every trajectory has K rows and
     one sample per entry of ``ts``.
@@ -232,8 +236,8 @@ def load(path: Union[str, os.PathLike]) -> BatchResult:
     Raises:
         OSError: a missing or unreadable file.
         ResultFileError (a ValueError): anything wrong with its content (empty, truncated, bad
-            CRC, not a jaxctc result file, a missing entry, an array of the wrong length); the
-            message names the file and the problem.
+            CRC, not a jaxctc result file, a missing or other format version, a missing entry, an
+            array of the wrong length); the message names the file and the problem.
     """
     path = os.fspath(path)
     if not os.path.exists(path) and os.path.exists(path + ".npz"):
@@ -247,6 +251,13 @@ def load(path: Union[str, os.PathLike]) -> BatchResult:
         raise ResultFileError(path, f"its 'meta.json' entry is not valid JSON ({e})") from None
     if not isinstance(meta, dict):
         raise ResultFileError(path, "its 'meta.json' entry is not a JSON object")
+    found = meta.get("format")
+    if isinstance(found, bool) or found != FORMAT_VERSION:
+        raise ResultFileError(
+            path, ("has no format version in its metadata (meta['format'] missing)" if "format" not in meta else
+                   f"is a result file of format {found!r}") + f"; this jaxctc reads format {FORMAT_VERSION} only "
+                   "(the file was written by another jaxctc version, or its metadata was edited): load it with the "
+                   "jaxctc version that wrote it, or evaluate again")
     names = list(meta.get("metrics") or [])
     for name in names + ["status"]:
         if METRIC + name not in z:
@@ -310,10 +321,12 @@ def _umask() -> int:
     return mask
 
 
-def _atomic_write(path: str, write: Callable, mode: str, suffix: str = "") -> None:
+def _atomic_write(path: str, write: Callable, mode: str, suffix: str = "", digest: bool = False) -> Optional[str]:
     """write(file) into a temporary file next to `path`, fsync, then os.replace it onto `path`.
 
-    The file gets mode 0666 less the umask (as `open` would give it), not mkstemp's 0600.
+    The file gets mode 0666 less the umask (as `open` would give it), not mkstemp's 0600.  With
+    `digest`, returns the sha256 (hex) of the temporary file as written (read back before the
+    replace, so it is the digest of the file that lands at `path`).
     """
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
@@ -324,7 +337,9 @@ def _atomic_write(path: str, write: Callable, mode: str, suffix: str = "") -> No
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
+        sha = _sha256(tmp) if digest else None
         os.replace(tmp, path)
+        return sha
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -332,16 +347,39 @@ def _atomic_write(path: str, write: Callable, mode: str, suffix: str = "") -> No
 
 
 def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """The bytes of np.savez(**arrays) (in memory; `atomic_savez` streams to the file instead)."""
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     return buf.getvalue()
 
 
+def _out_of_memory(e: BaseException) -> bool:
+    """Whether a MemoryError is `e` or in its chain (zipfile's cleanup after a MemoryError in a
+    write raises "I/O operation on closed file", hiding the cause)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, MemoryError):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
 def atomic_savez(path: str, arrays: Mapping[str, np.ndarray]) -> str:
-    """np.savez(path, **arrays), atomically; returns the sha256 (hex) of the file written."""
-    data = _npz_bytes(arrays)
-    _atomic_write(path, lambda fh: fh.write(data), "wb", ".npz")
-    return hashlib.sha256(data).hexdigest()
+    """np.savez(path, **arrays), atomically; returns the sha256 (hex) of the file written.
+
+    The arrays are streamed into the temporary file (numpy writes each in buffered pieces), so
+    writing needs no copy of the whole archive in memory.  Out of memory while writing: a
+    MemoryError naming the file and the size of the arrays (not zipfile's "I/O operation on
+    closed file" that follows it)."""
+    try:
+        return _atomic_write(path, lambda fh: np.savez(fh, **arrays), "wb", ".npz", digest=True)
+    except Exception as e:
+        if not _out_of_memory(e):
+            raise
+        size = sum(np.asarray(a).nbytes for a in arrays.values())
+        raise MemoryError(f"{path}: out of memory while writing the file ({size / 1e9:.3g} GB of arrays); free "
+                          "memory, or keep fewer trajectories") from None
 
 
 def _sha256(path: str) -> str:

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from typing import Any, Callable, Sequence
 
 import jax
@@ -74,6 +75,10 @@ Array = jax.Array
 #: `gradient="auto"` uses forward mode up to this many scalar parameters (reverse mode costs a few
 #: forward passes whatever their number; forward mode about one or two more per parameter).
 FORWARD_MAX_PARAMS = 4
+
+#: `tune` warns when the final train loss exceeds the initial one by more than this relative
+#: amount (round-off between the compiled gradient step and the forward pass is ~1e-15).
+LOSS_RISE_RTOL = 1e-9
 
 # ------------------------------------------------------------------------------------------------
 # Tasks, objective and optimisation
@@ -234,6 +239,35 @@ def _check_step(k: int, mean: float, n_masked: int, B: int, theta, gmap) -> None
             "rate?)")
 
 
+def _warn_if_loss_rose(initial: float, final: float, steps: int, masked: tuple, theta0, grad, theta1) -> None:
+    """RuntimeWarning when the train loss at the final gains exceeds the one at the initial gains
+    (beyond `LOSS_RISE_RTOL`): the optimizer climbed the loss.  The apparent step of the first
+    update, s = -<update, gradient> / |gradient| (the update's length along the descent direction,
+    in theta; about the learning rate for adam, lr |gradient| for sgd), tells a negative step
+    size (s < 0) from a too large one (s > 0)."""
+    if not final > initial + LOSS_RISE_RTOL * max(abs(initial), abs(final)):
+        return
+    g = np.concatenate([np.ravel(np.asarray(x, np.float64)) for x in jax.tree_util.tree_leaves(grad)])
+    d = np.concatenate([np.ravel(np.asarray(b, np.float64) - np.asarray(a, np.float64))
+                        for a, b in zip(jax.tree_util.tree_leaves(theta0), jax.tree_util.tree_leaves(theta1))])
+    gnorm = float(np.linalg.norm(g))
+    along = -float(d @ g) / gnorm if gnorm > 0 else float("nan")
+    if along < 0:
+        why = ("negative: the updates go up the gradient, the step size (learning rate) looks negative (optax "
+               "optimizers descend with a positive one)")
+    elif along > 0:
+        why = "positive, yet the loss rose: the step size (learning rate) looks too large; try a smaller one"
+    else:
+        why = "undefined (zero gradient at the first step): the step size looks negative or too large"
+    note = (f" (the means are over the unmasked tasks: {masked[0]} masked at the start, {masked[1]} at the end)"
+            if masked[0] != masked[1] else "")
+    warnings.warn(
+        f"tune: the train loss rose over the run, from {initial:.6g} at the start (initial gains) to {final:.6g} "
+        f"at the end (after {steps} steps, x{final / initial if initial else float('inf'):.3g}){note}; the "
+        f"optimizer's apparent step at the first update (-<update, gradient> / |gradient|, in theta) is "
+        f"{along:.3g} (|update| {float(np.linalg.norm(d)):.3g}), {why}", RuntimeWarning, stacklevel=3)
+
+
 def gradient_mode(gradient: str, theta, checkpoint: bool = False) -> str:
     """"forward" or "reverse" for `tune(gradient=..., checkpoint=...)`: "auto" is forward mode for
     at most `FORWARD_MAX_PARAMS` scalar parameters in theta unless `checkpoint` (a reverse-mode
@@ -368,6 +402,12 @@ def tune(
     Returns:
         `TuneResult`.
 
+    Warns:
+        RuntimeWarning: when the train loss at the final gains is above the loss at the initial
+            gains (beyond round-off, `LOSS_RISE_RTOL`): the message names both losses and the
+            optimizer's apparent step at the first update (its length along -gradient: negative
+            for a negative learning rate such as ``optax.adam(-0.1)``, positive for one too large).
+
     Raises:
         ValueError: when every train task is masked at a step (inconsistent or non-finite starts,
             or gains that make every rollout fail: nothing to learn from), or when the loss or
@@ -394,7 +434,7 @@ def tune(
         with jax.numpy_dtype_promotion("standard"):  # optax mixes int step counts and floats
             updates, opt_state = opt.update(grad, opt_state, theta)
             theta = optax.apply_updates(theta, updates)
-        return theta, opt_state, mean, jnp.sum(~ok)
+        return theta, opt_state, mean, jnp.sum(~ok), grad
 
     def forward_loss(theta, data):
         mean, _, ok = batch_loss(theta, data)
@@ -414,9 +454,13 @@ def tune(
     validate(0, theta)  # the first call of the forward pass: trace + compile (+ one run)
     compile_time = time.perf_counter() - t0
     losses, masked = [], []
+    first = None  # (theta before, gradient, theta after) of the first update: the optimizer's apparent step
     for k in range(steps):
         t0 = time.perf_counter()
-        theta, opt_state, mean, nm = step(theta, opt_state, data)
+        before = theta
+        theta, opt_state, mean, nm, grad = step(theta, opt_state, data)
+        if k == 0:
+            first = (before, grad, theta)
         _check_step(k, float(mean), int(nm), len(data[0]), theta, gmap)
         losses.append(float(mean)), masked.append(int(nm))
         if k == 0:  # the first gradient step: trace + compile (+ one run)
@@ -430,6 +474,8 @@ def tune(
     final, nm = forward(theta, data)  # train loss at the final gains
     final = float(final)
     _check_step(steps, final, int(nm), len(data[0]), theta, gmap)
+    if steps > 0:
+        _warn_if_loss_rose(losses[0], final, steps, (masked[0], int(nm)), *first)
     gains = {n: np.asarray(v) for n, v in gmap.value(theta).items()}
     init_gains = {n: np.asarray(v) for n, v in gmap.value(gmap.init()).items()}
     pl, ct = gmap.apply(theta, Plant.of(plant, "tune"), controller)

@@ -13,13 +13,17 @@ Plots are written to files: unless MPLBACKEND is set, `main` selects matplotlib'
 non-interactive Agg backend before anything imports pyplot.
 
 Errors print one line "jaxctc <cmd>: error: ..." on stderr.  Exit codes: 0 success; 1 a failed
-run (a solver error) or a batch in which every task failed; 2 every usage error (`UsageError`:
-unknown model or task, bad values, a controller the task cannot use, an unwritable or occupied
-output folder; argparse's own errors too).
+run (a solver error, out of memory) or a batch in which every task failed; 2 every usage error
+(`UsageError`: unknown model or task, bad values (a --gain out of range, a --horizon beyond
+2**31 - 1 samples, a run whose memory estimate exceeds this machine's: `_batch._check_memory`),
+a controller the task cannot use, an unwritable or occupied output folder; argparse's own
+errors too).
 
-`--controller auto` chooses from the task structure stored with each example
-(`Example.structure`, `Example.task_info`): LagrangeCTC for an orthogonal realisation,
-DerivativeArrayCTC otherwise.  Model-dependent defaults come from `Example.cli_defaults`.  The
+`--controller auto` applies the rule of `jaxctc.auto_controller` (`jaxctc._auto.choose`) to
+`jaxctc.task_structure` at the example's start: LagrangeCTC for an orthogonal realisation,
+DerivativeArrayCTC otherwise, a non-minimum-phase task refused (exit 2); `jaxctc models` shows
+the same rule's choice from the structure stored with each example (`Example.structure`,
+`Example.task_info`).  Model-dependent defaults come from `Example.cli_defaults`.  The
 command line (never `import jaxctc`) turns on JAX's persistent compilation cache in `cache_dir()`.
 
 Several hosts: run the same `jaxctc evaluate ... --distributed` on every host (with
@@ -150,9 +154,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         from .._status import SolverError
 
-        errors = (ValueError, TypeError, OSError, KeyError, SolverError)
+        errors = (ValueError, TypeError, OSError, KeyError, MemoryError, SolverError)
     except Exception:  # pragma: no cover
-        errors = (ValueError, TypeError, OSError, KeyError)
+        errors = (ValueError, TypeError, OSError, KeyError, MemoryError)
     from .._batch.results import ResultFileError
 
     try:

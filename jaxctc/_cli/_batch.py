@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
 from typing import Optional
 
-from ._common import EXIT_ERROR, UsageError, _nonneg_float, _nonneg_int, _positive_float, _positive_int, controller_class
+from ._common import (EXIT_ERROR, UsageError, _nonneg_float, _nonneg_int, _positive_float, _positive_int, _seed,
+                      controller_class)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -19,6 +21,9 @@ CONTROLLERS = ("auto", "lagrange", "derivative_array", "discretization")
 
 #: fallbacks of the per-model defaults (`jaxctc.models.Example.cli_defaults`)
 FALLBACK_DEFAULTS = {"disturbance": 0.0, "noise": 0.0, "dt": 0.005}
+
+#: From this many tasks on, a line before and after sampling them (about 10 s per million tasks).
+SAMPLE_NOTICE = 100_000
 
 
 def _defaults_help(model_names=None) -> str:
@@ -56,7 +61,7 @@ def _writable_dir(path: str) -> str:
 def _add_run_options(p: argparse.ArgumentParser, *, tasks: int, horizon: Optional[float], dt: float, substeps: int,
                      out: str, keep: int) -> None:
     p.add_argument("--tasks", type=_positive_int, default=tasks, help=f"number of sampled tasks (default {tasks})")
-    p.add_argument("--seed", type=int, default=0, help="seed of the task sampler (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the task sampler, in [0, 2**62] (default 0)")
     p.add_argument("--out", default=out, help=f"output folder (default {out})")
     p.add_argument("--horizon", type=_positive_float, default=horizon,
                    help="simulated time in s (default: " + ("the model's, below" if horizon is None else f"{horizon}") + ")")
@@ -126,18 +131,23 @@ def _gain(text: str):
 
 
 def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, say=print):
-    """The controller `name` ("auto" chooses from the task's stored structure) for the task."""
+    """The controller `name` for the task; "auto": the shared rule of `jaxctc.auto_controller` and
+    `inverse_dynamics` without method (`jaxctc._auto.choose`) on the task's structure at the
+    example's start."""
     import dataclasses
 
     from .._status import Status
 
     info = ex.task_info(task) if task in ex.structure else None
     if name == "auto":
-        if info is None:
-            raise UsageError(f"--controller auto: model {ex.name!r} stores no structure of task {task!r}; "
-                             f"name a controller")
-        name = info["controller"]
-        say(f"controller: auto -> {name} ({ex.name}/{task}: {info['why']})")
+        from .._auto import CLI_NAMES, choose
+
+        try:
+            _, chosen, why = choose(ex.model, servo, ex.q0, ex.qd0, 0.0, where="--controller auto")
+        except ValueError as e:  # a non-minimum-phase task, or no structure found
+            raise UsageError(str(e)) from None
+        name = CLI_NAMES[chosen.__name__]
+        say(f"controller: auto -> {name} ({ex.name}/{task}: {why})")
     if name == "lagrange" and info is not None and info["realisation"] != "orthogonal":
         raise UsageError(f"--controller lagrange cannot run task {task!r} of model {ex.name!r} ({info['realisation']} "
                          f"realisation, relative degrees {tuple(info['relative_degree'])}): TANGENTIAL: "
@@ -153,9 +163,21 @@ def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, sa
         kw["dt"] = dt
     if name == "derivative_array" and info is not None:
         kw["relative_degree"] = tuple(int(r) for r in info["relative_degree"])
-    if name == "derivative_array" and info is None:
-        return cls.for_task(ex.model, servo, ex.q0, ex.qd0, 0.0, **kw)
-    return cls(ex.model, servo, **{k: (float(v) if not isinstance(v, (tuple, int)) else v) for k, v in kw.items()})
+    try:  # a bad --gain value (negative, zero where not allowed, not finite): a usage error, before any work
+        if name == "derivative_array" and info is None:
+            controller = cls.for_task(ex.model, servo, ex.q0, ex.qd0, 0.0, **kw)
+        else:
+            controller = cls(ex.model, servo, **{k: (float(v) if not isinstance(v, (tuple, int)) else v)
+                                                 for k, v in kw.items()})
+        from .. import _checks
+
+        _checks.controller_gains(controller, cls.__name__)
+    except (ValueError, TypeError) as e:
+        bad = [k for k in gains if f"'{k}'" in str(e)]  # the user's --gain that the message names
+        if not bad:
+            raise
+        raise UsageError(f"--gain {bad[0]}={gains[bad[0]]:g}: {' '.join(str(e).split())}") from None
+    return controller
 
 
 def _run_batch(args, *, model_name: str, controller_name: str, task_form: Optional[str] = None) -> int:
@@ -192,25 +214,34 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     dt, horizon = (d["dt"] if args.dt is None else args.dt), (d["horizon"] if args.horizon is None else args.horizon)
     disturbance, noise = (d["disturbance"] if args.disturbance is None else args.disturbance,
                           d["noise"] if args.noise is None else args.noise)
-    n_steps = int(round(horizon / dt))
-    if n_steps < 2:
-        raise UsageError(f"--horizon {horizon} with --dt {dt} gives fewer than 2 samples")
-    _check_memory(n_steps + 1, min(args.tasks, args.chunk_size or 64), ex.dims, horizon, dt)
-    say = print if jax.process_index() == 0 else (lambda *a: None)
+    samples = _samples(horizon, dt)
+    # chunk: never more than the tasks (evaluate pads a chunk to its full size)
+    chunk, n_keep = min(args.tasks, args.chunk_size or 64), min(args.keep, args.tasks)
+    _check_memory(samples, args.tasks, chunk, n_keep, ex.dims, _task_bytes(ex, servo), horizon, dt)
+    say = print if jax.process_index() == 0 else (lambda *a, **k: None)
     controller = _make_controller(controller_name, ex, servo, task, dict(args.gain), dt, say)
     say(f"model {ex.name}/{task}: {args.tasks} tasks, horizon {horizon:g} s, dt {dt:g} s, disturbance {disturbance:g}, "
         f"noise {noise:g}, settle_tol {args.settle_tol:g}")
-    ts = jnp.arange(n_steps + 1, dtype=float) * dt  # (float: also under strict dtype promotion)
+    ts = jnp.arange(samples, dtype=float) * dt  # (float: also under strict dtype promotion)
     t0 = time.perf_counter()
-    tasks = TaskSet.sample(ex, args.tasks, args.seed, servo=servo, target_radius=args.target_radius,
-                           param_spread=args.param_spread)
-    keep = list(range(min(args.keep, args.tasks)))
+    if args.tasks >= SAMPLE_NOTICE:  # one compiled program over every task: say so before it runs
+        say(f"sampling {args.tasks} tasks (reachability projections, one program over all of them) ...", flush=True)
+    try:
+        tasks = TaskSet.sample(ex, args.tasks, args.seed, servo=servo, target_radius=args.target_radius,
+                               param_spread=args.param_spread)
+    except ValueError as e:  # targets out of reach: --target-radius too large for the model
+        if "reachable" not in str(e):
+            raise
+        raise UsageError(f"--target-radius {args.target_radius:g}: {' '.join(str(e).split())}") from None
+    if args.tasks >= SAMPLE_NOTICE:
+        say(f"  sampled in {time.perf_counter() - t0:.1f} s", flush=True)
+    keep = list(range(n_keep))
     if jax.process_index() == 0:
         _Compiling.start(f"compiling the closed loop of {type(controller).__name__} on {ex.name} (first chunk)")
     try:
         result = evaluate(
             Plant(ex.model), controller, tasks, ts, substeps=args.substeps,
-            options=LoopOptions(disturbance_std=disturbance, noise_std=noise), chunk_size=args.chunk_size, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
+            options=LoopOptions(disturbance_std=disturbance, noise_std=noise), chunk_size=chunk, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
             checkpoint=ckdir, resume=args.resume,
             metadata=dict(model=ex.name, task=task, seed=args.seed, command=" ".join(sys.argv[1:]) or None,
                           input_names=list(ex.model.name_of("u", ex.dims.l))),
@@ -253,26 +284,159 @@ def _distributed_init(args) -> None:
     jax.distributed.initialize(**kw)
 
 
+# ------------------------------------------------------------------------------------------------
+# memory guard: the run's size against the machine's memory, before anything is allocated or sampled
+
+#: Most samples (horizon / dt + 1) of one rollout: the step indices (`first_failure`) are int32.
+MAX_SAMPLES = 2**31 - 1
+#: XLA's temporaries (RK4 stages, solves, the metrics' reductions) over a chunk's stored rollouts.
+ROLLOUT_FACTOR = 2
+#: Copies of the kept trajectories held at once: the finished chunks', the gathered result's, and
+#: the plots' (a fraction of one).
+KEPT_COPIES = 3
+#: Peak memory of `TaskSet.sample` per task, in multiples of one task's stored arrays (the
+#: vmapped Newton projections at t = 0 and t = T; measured 6 to 9 for the shipped models).
+SAMPLER_FACTOR = 10
+#: `jaxctc tune`: the train and validation rollouts with the forward-mode tangents of its two
+#: tuned gains (1 + 2 trajectories), times ROLLOUT_FACTOR.
+TUNE_FACTOR = 3 * ROLLOUT_FACTOR
+
+
+def _cgroup_limit() -> Optional[float]:
+    """The memory limit of this process's cgroup (v2 memory.max or v1 memory.limit_in_bytes), if any."""
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(path) as fh:
+                text = fh.read().strip()
+        except OSError:
+            continue
+        if text.isdigit() and int(text) < 2**60:  # "max" or a huge number: no limit
+            return float(text)
+    return None
+
+
 def _physical_memory() -> float:
-    """Bytes of physical memory of this machine (16 GiB when the OS does not say)."""
+    """Bytes of memory this process may use: the machine's physical memory (16 GiB when the OS
+    does not say), or less where a cgroup memory limit or an address-space limit (ulimit -v) is set."""
     try:
-        return float(os.sysconf("SC_PAGE_SIZE")) * float(os.sysconf("SC_PHYS_PAGES"))
+        have = float(os.sysconf("SC_PAGE_SIZE")) * float(os.sysconf("SC_PHYS_PAGES"))
     except (ValueError, OSError, AttributeError):  # pragma: no cover
-        return 16.0 * 2**30
+        have = 16.0 * 2**30
+    limits = [_cgroup_limit()]
+    try:
+        import resource
+
+        limits += [float(resource.getrlimit(r)[0]) for r in (resource.RLIMIT_AS, resource.RLIMIT_DATA)
+                   if resource.getrlimit(r)[0] != resource.RLIM_INFINITY]
+    except (ImportError, ValueError, OSError):  # pragma: no cover
+        pass
+    return min([have] + [x for x in limits if x is not None and x > 0])
 
 
-def _check_memory(samples: int, tasks: int, dims, horizon: float, dt: float) -> None:
-    """Refuse a run whose per-chunk rollouts (samples x tasks in a chunk x the float64 values a
-    `Trajectory` stores per sample: t, q, qd, u, lam, servo and constraint errors, status) would
-    need more than half of the machine's memory, before anything is allocated."""
-    per_sample = 2 * (dims.n + dims.m + dims.l + 1)
-    need = float(samples) * tasks * per_sample * 8.0
-    have = _physical_memory()
-    if need > 0.5 * have:
-        raise ValueError(
-            f"--horizon {horizon:g} s at --dt {dt:g} s is {samples} samples: about {need / 1e9:.3g} GB for {tasks} "
-            f"tasks per chunk (samples x tasks x {per_sample} float64 values per sample), more than half of this "
-            f"machine's {have / 1e9:.3g} GB of memory; lower --horizon, raise --dt, or lower --chunk-size")
+def _samples(horizon: float, dt: float, names=("--horizon", "--dt")) -> int:
+    """horizon / dt + 1 control samples: UsageError beyond `MAX_SAMPLES` (or not finite), or below 2."""
+    ratio = horizon / dt
+    if not math.isfinite(ratio) or ratio + 1 > MAX_SAMPLES:
+        raise UsageError(f"{names[0]} {horizon:g} s at {names[1]} {dt:g} s: expected at most {MAX_SAMPLES} samples "
+                         f"(2**31 - 1: step indices are int32), got {ratio + 1:.4g} samples")
+    n_steps = int(round(ratio))
+    if n_steps < 2:
+        raise UsageError(f"{names[0]} {horizon} with {names[1]} {dt} gives fewer than 2 samples")
+    return n_steps + 1
+
+
+def _task_bytes(ex, servo) -> int:
+    """Bytes of one sampled task's arrays in float64: q0, qd0, the servo and plant params, the key."""
+    import jax
+    import numpy as np
+
+    leaves = jax.tree_util.tree_leaves((servo.params, ex.model.params))
+    return 8 * (2 * ex.dims.n + sum(int(np.size(x)) for x in leaves)) + 8
+
+
+def _gb(x: float) -> str:
+    return f"{x / 1e9:.3g} GB"
+
+
+def _check_memory(samples: int, tasks: int, chunk: int, keep: int, dims, task_bytes: int, horizon: float,
+                  dt: float) -> None:
+    """Refuse (`UsageError`, exit 2) a run whose estimated memory exceeds this machine's
+    (`_physical_memory`), before anything is allocated or sampled.  The estimate, in float64:
+
+    - rollouts of a chunk: samples x chunk x (t, q, qd, u, lam, servo and constraint errors,
+      status: 2 (n + m + l + 1) values) per sample, times `ROLLOUT_FACTOR` for XLA's temporaries;
+    - kept trajectories (--keep K): K full trajectories of the same size, `KEPT_COPIES` copies;
+    - task arrays (--tasks B): B x (`SAMPLER_FACTOR` x one task's arrays, the sampler's peak, plus
+      the per-task metrics).
+
+    The message (one line) names the option that tips the estimate over: --keep when the rollouts
+    and the task arrays alone fit, else --tasks when the task arrays are the larger part, else
+    --horizon / --dt (the samples); with the largest value of it that fits with the others as
+    given, and the value asked for."""
+    per_sample = 8 * 2 * (dims.n + dims.m + dims.l + 1)
+    per_task = SAMPLER_FACTOR * task_bytes + 2 * 8 * (7 + 2 * dims.l)
+    parts = dict(rollouts=ROLLOUT_FACTOR * float(samples) * chunk * per_sample,
+                 kept=KEPT_COPIES * float(samples) * keep * per_sample, tasks=float(tasks) * per_task)
+    need, have = sum(parts.values()), _physical_memory()
+    if need <= have:
+        return
+    values = per_sample // 8
+    detail = (f"memory estimate {_gb(need)}, more than the {_gb(have)} of memory available to this process: "
+              "rollouts of a chunk "
+              f"{_gb(parts['rollouts'])} ({chunk} tasks x {samples} samples x {values} float64, x{ROLLOUT_FACTOR} for "
+              f"XLA's temporaries), kept trajectories {_gb(parts['kept'])} ({keep} x {samples} samples x {values} "
+              f"float64, x{KEPT_COPIES} copies), task arrays {_gb(parts['tasks'])} ({tasks} tasks x {per_task} bytes "
+              "while sampling)")
+    if parts["rollouts"] + parts["tasks"] <= have:  # the kept trajectories tip it over: --keep
+        most = int((have - parts["rollouts"] - parts["tasks"]) // (KEPT_COPIES * samples * per_sample))
+        raise UsageError(f"--keep {keep}: expected at most {most} kept trajectories of {samples} samples on this "
+                         f"machine, got {keep} ({detail}); lower --keep, or --horizon, or raise --dt")
+    if parts["tasks"] > parts["rollouts"]:  # the task arrays: --tasks
+        most = int((have - parts["rollouts"] - parts["kept"]) // per_task)
+        raise UsageError(f"--tasks {tasks}: expected at most {max(most, 0)} tasks on this machine, got {tasks} "
+                         f"({detail}); lower --tasks (several runs with other --seed values add up)")
+    # the rollouts of a chunk (and with them the kept trajectories): the samples, --horizon / --dt
+    most = int((have - parts["tasks"]) // ((ROLLOUT_FACTOR * chunk + KEPT_COPIES * keep) * per_sample))
+    bound = f"at most {max(most, 0)} samples" + (f" (--horizon <= {(most - 1) * dt:.4g} s at this --dt)"
+                                                 if most >= 2 else "")
+    raise UsageError(f"--horizon {horizon:g} s at --dt {dt:g} s: expected {bound} with {chunk} tasks per chunk and "
+                     f"--keep {keep} on this machine, got {samples} samples ({detail}); lower --horizon, raise --dt, "
+                     "or lower --chunk-size or --keep")
+
+
+def _check_tune_size(args, problem) -> None:
+    """`jaxctc tune`'s --t-final and --tasks against `MAX_SAMPLES` and the memory (`_check_tune_memory`)
+    before the tuning problem (`problem`: `servo_problem` or `baumgarte_problem`, at its default dt)
+    is built or sampled."""
+    import inspect
+
+    import jaxctc.models
+
+    dt = getattr(inspect.signature(problem).parameters.get("dt"), "default", None)
+    if not isinstance(dt, float):  # not a shipped problem (a stand-in): nothing to estimate
+        return
+    samples = _samples(args.t_final, dt, ("--t-final", "dt"))
+    ex = jaxctc.models.get(args.model)
+    _check_tune_memory(samples, args.tasks, ex.dims, _task_bytes(ex, ex.servo), args.t_final, dt)
+
+
+def _check_tune_memory(samples: int, tasks: int, dims, task_bytes: int, t_final: float, dt: float) -> None:
+    """`jaxctc tune`: refuse (`UsageError`) when the train and validation rollouts (2 x --tasks
+    tasks at once, with forward-mode tangents: `TUNE_FACTOR`) and their sampling exceed this
+    machine's memory."""
+    per_sample = 8 * 2 * (dims.n + dims.m + dims.l + 1)
+    per_task = TUNE_FACTOR * float(samples) * per_sample + SAMPLER_FACTOR * task_bytes
+    need, have = 2 * tasks * per_task, _physical_memory()
+    if need <= have:
+        return
+    most_tasks = int(have // (2 * per_task))
+    most_samples = int((have / (2 * tasks) - SAMPLER_FACTOR * task_bytes) // (TUNE_FACTOR * per_sample))
+    other = f", or --t-final <= {(most_samples - 1) * dt:.4g} s with {tasks} tasks" if most_samples >= 2 else ""
+    raise UsageError(
+        f"--tasks {tasks} with --t-final {t_final:g} s ({samples} samples at dt {dt:g} s): expected at most "
+        f"{max(most_tasks, 0)} tasks at this --t-final{other}, on this machine (memory estimate {_gb(need)} for {2 * tasks} train and validation rollouts of "
+        f"{samples} samples x {per_sample // 8} float64, x{TUNE_FACTOR} for the gradient's tangents and XLA's "
+        f"temporaries, more than the {_gb(have)} of memory available to this process); lower --tasks or --t-final")
 
 
 def _task_name(ex, servo) -> str:

@@ -8,8 +8,9 @@ import os
 import sys
 import time
 
-from ._common import EXIT_USAGE, UsageError, _nonneg_int, _positive_float, _positive_int, controller_class
-from ._batch import CONTROLLERS, _Compiling, _add_run_options, _defaults_help, _run_batch, _task_name, _writable_dir
+from ._common import EXIT_USAGE, UsageError, _nonneg_int, _positive_float, _positive_int, _seed, controller_class
+from ._batch import (CONTROLLERS, _Compiling, _add_run_options, _check_tune_size, _defaults_help, _run_batch,
+                     _task_name, _writable_dir)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -31,8 +32,9 @@ def _demo_run(args) -> int:
 def _evaluate_args(p):
     p.add_argument("--model", required=True, help="example model (see 'jaxctc models')")
     p.add_argument("--controller", default="auto", choices=CONTROLLERS,
-                   help="controller (default auto: lagrange (LagrangeCTC) when the task's realisation is "
-                        "orthogonal, derivative_array (DerivativeArrayCTC) otherwise; see 'jaxctc models')")
+                   help="controller (default auto, the rule of jaxctc.auto_controller: lagrange (LagrangeCTC) when "
+                        "the task's realisation is orthogonal, derivative_array (DerivativeArrayCTC) otherwise, a "
+                        "non-minimum-phase task refused; see 'jaxctc models')")
     p.add_argument("--task", default=None, help="task form of the model (default: its default task)")
     _add_run_options(p, tasks=64, horizon=None, dt=None, substeps=1, out=os.path.join("jaxctc-out", "evaluate"), keep=2)
     p.epilog = _defaults_help()
@@ -75,8 +77,9 @@ def _models_run(args) -> int:
             rd = ",".join(str(r) for r in info["relative_degree"])
             left = f"{name:<15}{n:>3}{m:>3}{l:>3}{dof:>5}  {act:<15}{t_final:>8.2f}  " if j == 0 else " " * 56
             print(f"{left}{label:<15}{info['realisation']:<12}{rd:<14}{info['controller']}")
-    print("* default task.  auto: LagrangeCTC for an orthogonal realisation, DerivativeArrayCTC for a "
-          "tangential or mixed one (a relative degree > 2; docs/theory.md, section 4D)")
+    print("* default task.  auto (the rule of jaxctc.auto_controller): LagrangeCTC for an orthogonal realisation, "
+          "DerivativeArrayCTC for a tangential or mixed one (a relative degree > 2), a non-minimum-phase task "
+          "refused (docs/theory.md, section 4)")
     return 0
 
 
@@ -91,7 +94,8 @@ def _tune_args(p):
     p.add_argument("--steps", type=_nonneg_int, default=30, help="optimiser steps (default 30)")
     p.add_argument("--lr", type=_positive_float, default=0.1, help="adam learning rate (on log gains; default 0.1)")
     p.add_argument("--t-final", type=_positive_float, default=1.5, help="rollout horizon in s (default 1.5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the train/validation tasks (default 0)")
+    p.add_argument("--seed", type=_seed, default=0,
+                   help="seed of the train/validation tasks, in [0, 2**62] (default 0)")
     p.add_argument("--checkpoint", action="store_true", help="jax.checkpoint the rollout scan body")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", default=os.path.join("jaxctc-out", "tune"),
@@ -128,9 +132,10 @@ def _tune_run(args) -> int:
         info = task_info(mod.STRUCTURE[mod.DEFAULT_TASK])
         args.controller = "lagrange" if info["controller"] == "lagrange" else "discretization"
         print(f"controller: auto -> {args.controller} ({args.model}/{mod.DEFAULT_TASK}: {info['why']})")
+    if args.controller == "baumgarte" and args.model != "crane":
+        raise UsageError("--controller baumgarte is defined for --model crane only")
+    _check_tune_size(args, baumgarte_problem if args.controller == "baumgarte" else servo_problem)  # exit 2: too large
     if args.controller == "baumgarte":
-        if args.model != "crane":
-            raise UsageError("--controller baumgarte is defined for --model crane only")
         prob = baumgarte_problem(n_train=args.tasks, n_val=args.tasks, t_final=args.t_final, seed=args.seed)
     else:
         prob = servo_problem(args.model, controller_class(args.controller), n_train=args.tasks, n_val=args.tasks,
@@ -242,6 +247,10 @@ def _stability_run(args) -> int:
     if len(set(names)) != 2 or not set(names) <= set(allowed):
         return usage(f"--grid needs two different names among {', '.join(allowed)} for --controller "
                      f"{args.controller}, got {' '.join(names)}")
+    for name, values in args.grid:
+        if name == "dt" and not values.min() > 0:
+            return usage(f"--grid dt={values[0]:g}:{values[-1]:g}:{values.size}: expected sample times > 0, got "
+                         f"min {values.min():g}")
     out = _writable_dir(args.out)
     from .. import plot
     from .._options import LoopOptions

@@ -37,8 +37,24 @@ def _number(cast, ok, expected: str):
     return parse
 
 
-_positive_int = _number(int, lambda v: v >= 1, "a positive integer")
-_nonneg_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+def _integer(text: str) -> int:
+    """An integer from its text: "100000000", or an exact integer in float notation ("1e8")."""
+    try:
+        return int(text)
+    except ValueError:
+        v = float(text)  # ValueError for anything else
+        if not (v.is_integer() and abs(v) <= 2**53):  # 2.5, inf, nan, or beyond exact float integers
+            raise ValueError(text) from None
+        return int(v)
+
+
+#: --seed: the task samplers take seeds in [0, MAX_SEED] (jax.random.PRNGKey takes 64-bit
+#: integers, numpy's generators non-negative ones; the validation sets use seed + 1000).
+MAX_SEED = 2**62
+
+_positive_int = _number(_integer, lambda v: v >= 1, "a positive integer")
+_nonneg_int = _number(_integer, lambda v: v >= 0, "an integer >= 0")
+_seed = _number(_integer, lambda v: 0 <= v <= MAX_SEED, "an integer in [0, 2**62]")
 _positive_float = _number(float, lambda v: 0 < v < float("inf"), "a positive number")
 _nonneg_float = _number(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
 

@@ -280,6 +280,21 @@ class DerivativeArrayCTC(Controller):
     determined also where an output's lower-order coupling is weak but nonzero.  With an exact
     model the servo error obeys the linear law above (up to the zero-order hold).  For r_i = 2 for all outputs it is `LagrangeCTC`.
 
+    What the state carries: the previous solution, Taylor-shifted to the new sample, is only
+    the Newton starting point.  Its u^(1..r-2) are zeroed, and with (q, q') measured the
+    differentiated (3.1) and (3.27) give q^(j+2), lam^(j) from u^(j) and the lower coefficients
+    (the hyper-matrix [[M, A^T], [A, 0]]).  So once the closure fixes u^(1..r-2), every unknown
+    is determined wherever u^(0) is (status SUCCESS), and no direction is held at its
+    prediction.  The new state is then a function of the measured (q, q', t) alone, to the
+    solver's tolerance: nothing is integrated from sample to sample, and at rest the state is
+    the rest solution.  This holds for any horizon and sample time (two cars joined by a
+    spring, r = 4: 10 s at 1 ms and 40 s at 4 ms, u^(1..2) exactly 0, servo error at round-off
+    at rest).  It was not so before issue 33, through the closure's own step: the minimum-norm
+    u^(1..r-2) came from the pseudo-inverse of a round-off matrix, so they took noise of the
+    size of the predictor's residual.  The Taylor shift fed that noise back, and it grew by
+    x1.01-1.09 per sample until it swamped u^(0).  `_taylor._step` now judges that block's
+    rank against its size before projection.
+
     Arguments:
         model, servo: the controller's model and the task.
         bandwidth: default gains: the coefficients of (s + bandwidth)^r_i (r_i poles at
@@ -307,6 +322,7 @@ class DerivativeArrayCTC(Controller):
     @classmethod
     def for_task(cls, model, servo, q0, qd0, t0=0.0, **kwargs) -> "DerivativeArrayCTC":
         """A controller with the relative degrees found at the concrete state (q0, qd0, t0)."""
+        checks.task(model, servo, jnp.asarray(q0), "DerivativeArrayCTC.for_task")  # the servo's shape (l,) first
         return cls(model, servo, relative_degree=cls._degrees_at(model, servo, q0, qd0, t0, kwargs.get("mode", "jet")),
                    **kwargs)
 
@@ -386,19 +402,19 @@ class DerivativeArrayCTC(Controller):
         return ControlOutput(u, DerivativeArrayState(sol.z, t, rdeg), sol.status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
-        """Eager checks before a run: warns on float32 data; raises ValueError when explicit
-        per-output gains do not have r_i entries each.
+        """Eager checks before a run: warns on float32 data; raises when the model or the task do
+        not fit q0 (`jaxctc._checks.controller_task`: the servo's shape (l,), the mass matrix and
+        the independence of the constraints at q0), when 'bandwidth' is not a positive scalar,
+        'alpha', 'beta' not scalars or (m,) vectors >= 0, or explicit per-output gains not l
+        vectors of r_i positive entries (`jaxctc._checks.per_output_gains`).
 
         Arguments:
-            q0: (n,) first state (qd0, t0, dt: accepted for the `Controller` protocol).
+            q0: (n,) first state; t0: its time (qd0, dt: accepted for the `Controller` protocol).
         """
         if jnp.asarray(q0).dtype != jnp.float64:
             warnings.warn("DerivativeArrayCTC: float32 state; the derivative array needs float64", stacklevel=2)
-        if self.relative_degree is not None and self.gains is not None and not hasattr(self.gains, "ndim"):
-            lens = tuple(len(k) for k in self.gains)
-            if lens != tuple(self.relative_degree):
-                raise ValueError(f"DerivativeArrayCTC: gains per output must have r_i = {self.relative_degree} "
-                                 f"entries, got {lens}")
+        dims = checks.controller_task(self, q0, t0, "DerivativeArrayCTC", matrix=())
+        checks.per_output_gains(self.gains, dims.l, self.relative_degree, "DerivativeArrayCTC")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ from .. import _checks as checks
 from .._controller import ControlOutput, Controller
 from .base import InverseDynamicsMethod
 from .._kinematics import constraint_jacobian, servo_levels
+from .._numerics.monitor import MONITOR_WINDOW, _stencil, _window_max, input_error_estimate
 from .._numerics.loops import entangle
 from .._model import Model, ServoConstraint
 from .._numerics.newton import _newton
@@ -55,17 +56,20 @@ def static_inputs(model: Model, q: Array, qd: Array, t) -> tuple[Array, Array]:
     return y[:m], y[m:]
 
 
-def _residual_parts(model: Model, servo_fn, qa, va, t_next, c, dims):
+def _residual_parts(model: Model, servo_fn, qa, va, t_next, c, dims, held=None):
     """z -> (F(z), A(q1), H(q1)): the residual of `_residual` with the constraint Jacobian and
-    the input matrix it used (each traced once)."""
+    the input matrix it used (each traced once).  held: None (the implicit schemes of
+    `Discretization`), or (qb, cb): phi and servo_fn are then imposed at qb + cb v_{k+1} instead
+    of at q_{k+1} (the held-input step of `DiscretizationCTC`); the dynamics rows stay at q_{k+1}."""
     n, m = dims.n, dims.m
 
     def parts(z):
         v1, lam, u = z[:n], z[n : n + m], z[n + m :]
         q1 = qa + c * v1
+        qs = q1 if held is None else held[0] + held[1] * v1
         A, H = constraint_jacobian(model, q1, t_next), model.H(q1)
         dyn = model.M(q1) @ (v1 - va) + c * (model.C(q1, v1, t_next) + A.T @ lam - H @ u)
-        return jnp.concatenate([dyn, model.phi(q1, t_next), servo_fn(q1, t_next)]), A, H
+        return jnp.concatenate([dyn, model.phi(qs, t_next), servo_fn(qs, t_next)]), A, H
 
     return parts
 
@@ -79,15 +83,16 @@ def _residual(model: Model, servo_fn, qa, va, t_next, c, dims):
     return lambda z: parts(z)[0]
 
 
-def _value_and_jac(model: Model, servo_fn, qa, va, t_next, c, dims):
+def _value_and_jac(model: Model, servo_fn, qa, va, t_next, c, dims, held=None):
     """z -> (F(z), dF/dz) for the residual F of `_residual`, using its structure: (lam, u) enter
     only the dynamics rows, linearly, through c (A(q1)^T lam - H(q1) u), so their Jacobian columns
     are [c A(q1)^T; 0; 0] and [-c H(q1); 0; 0] (q1 does not depend on them); only the n columns of
     v1 take a forward-mode pass (`jax.jacfwd`), which also returns F(z), A(q1) and H(q1).  Same
     residual and Jacobian as ``jax.jacfwd(F)`` (to round-off), with n instead of n + m + l
-    tangent directions."""
+    tangent directions.  held: as in `_residual_parts` (phi and servo_fn depend on v1 alone there
+    too)."""
     n, m = dims.n, dims.m
-    parts = _residual_parts(model, servo_fn, qa, va, t_next, c, dims)
+    parts = _residual_parts(model, servo_fn, qa, va, t_next, c, dims, held)
 
     def fj(z):
         lam, u = z[n : n + m], z[n + m :]
@@ -104,12 +109,14 @@ def _value_and_jac(model: Model, servo_fn, qa, va, t_next, c, dims):
     return lambda z: parts(z)[0], fj
 
 
-def implicit_step(model, servo_fn, qa, va, z_guess, t_next, c, dims, tol, max_iter):
+def implicit_step(model, servo_fn, qa, va, z_guess, t_next, c, dims, tol, max_iter, held=None):
     """One implicit step (`_residual`) by the scaled Newton of `newton` (Jacobian by
-    `_value_and_jac`); returns (q_{k+1}, NewtonSolution)."""
-    F, fj = _value_and_jac(model, servo_fn, qa, va, t_next, c, dims)
+    `_value_and_jac`); returns (q_{k+1}, NewtonSolution).  held: None, or (qb, cb) of
+    `_residual_parts`; q_{k+1} is then qb + cb v_{k+1}, where phi and the task were imposed."""
+    F, fj = _value_and_jac(model, servo_fn, qa, va, t_next, c, dims, held)
     sol = _newton(F, fj, z_guess, tol=tol, max_iter=max_iter)
-    return qa + c * sol.z[: dims.n], sol
+    v1 = sol.z[: dims.n]
+    return (qa + c * v1 if held is None else held[0] + held[1] * v1), sol
 
 
 def _history(bdf2, q, v, qp, vp, h):
@@ -118,52 +125,6 @@ def _history(bdf2, q, v, qp, vp, h):
     qa = jnp.where(bdf2, (4.0 * q - qp) / 3.0, q)
     va = jnp.where(bdf2, (4.0 * v - vp) / 3.0, v)
     return qa, va, jnp.where(bdf2, 2.0 * h / 3.0, h)
-
-
-def _stencil(u: Array, weights) -> Array:
-    """sum_i w_i u[k - c + i] along axis 0 (c the centre of the stencil), edge-padded to len(u)."""
-    c = (len(weights) - 1) // 2
-    up = jnp.pad(u, [(c, len(weights) - 1 - c)] + [(0, 0)] * (u.ndim - 1), mode="edge")
-    N = u.shape[0]
-    return sum(w * up[i : i + N] for i, w in enumerate(weights))
-
-
-def input_error_estimate(u: Array, scheme: str) -> tuple[Array, Array]:
-    """Estimated error of sampled inputs u (N, l): (truncation, noise), each (N, l).
-
-    Truncation, the leading error term of the scheme from the differences of u:
-    |u_{k+1} - u_{k-1}| / 2 (about h |u'|, the lag uncertainty of an aligned input) for backward
-    Euler (order 1); |u_{k+1} - 2 u_k + u_{k-1}| (about h^2 |u''|) for BDF2 (order 2).  Noise,
-    the high-frequency content |D4 u| / 16 (4th difference): O(h^4) for a smooth u, about the
-    standard deviation of round-off noise in u (docs/theory.md, section 4B).  The truncation
-    and noise estimates are spread by a sliding maximum over ``MONITOR_WINDOW`` samples each side;
-    the noise estimate, which does not depend on the local motion, is at least three times its
-    median over the grid.
-    """
-    trunc = jnp.abs(_stencil(u, (-1.0, 0.0, 1.0) if scheme == "be" else (1.0, -2.0, 1.0)))
-    # round-off noise in u is a 4th difference of the task's noise, so correlated: |D4 u| / 16 is
-    # about its standard deviation; x 4 (BE) or x 64 (BDF2, whose amplification is 4^r) covers its
-    # peaks (calibrated on the trolley crane against exact inputs, tests/test_discretization.py)
-    noise = jnp.abs(_stencil(u, (1.0, -4.0, 6.0, -4.0, 1.0))) * (0.25 if scheme == "be" else 4.0)
-    # round-off noise does not depend on the local motion (a kink of the task does): three times
-    # the median estimate over the grid is a floor everywhere
-    floor = 3.0 * jnp.median(noise, axis=0, keepdims=True)
-    return _window_max(trunc, MONITOR_WINDOW), jnp.maximum(_window_max(noise, MONITOR_WINDOW), floor)
-
-
-#: Half-width (samples) of the sliding maximum of the error estimates: the error of an input near
-#: a kink of the task or a burst of round-off spreads over a few samples, its estimate does not.
-MONITOR_WINDOW = 4
-
-
-def _window_max(x: Array, w: int) -> Array:
-    """max of x[k - w .. k + w] along axis 0 (edge-padded)."""
-    N = x.shape[0]
-    xp = jnp.pad(x, [(w, w)] + [(0, 0)] * (x.ndim - 1), mode="edge")
-    out = xp[:N]
-    for i in range(1, 2 * w + 1):
-        out = jnp.maximum(out, xp[i : i + N])
-    return out
 
 
 @jax.tree_util.register_dataclass
@@ -406,14 +367,20 @@ class DiscretizationCTC(Controller):
     """Direct-discretization computed torque control with PD-modified servo-constraints
     (docs/theory.md, section 4B).
 
-    At each sample, from the measured state (q, q') at t, one backward-Euler step over the sample
-    time dt is solved by Newton for (v, lam, u) such that the servo-constraints at t + dt equal the
-    servo error prescribed by the PD law  e'' + K_D e' + K_P e = 0  (discretised by backward Euler
-    from the measured e = sigma, e' = sigma'), i.e. q_c'' = q_c^d'' + K_D (q_c^d' - q_c') +
-    K_P (q_c^d - q_c) for the coordinate form.  Works for tangential problems, where `LagrangeCTC`
-    cannot, but differentiates the task numerically: below a few ms the input is dominated by
-    amplified round-off; the accuracy monitor then reports `Status.ACCURACY_LOST`
-    (`DerivativeArrayCTC` has no such floor).
+    At each sample, from the measured state (q, q') at t, one step over the sample time h = dt is
+    solved by Newton for (v1, lam, u) such that the servo-constraints at t + h equal the servo
+    error prescribed by the PD law  e'' + K_D e' + K_P e = 0  from the measured e = sigma,
+    e' = sigma', i.e. q_c'' = q_c^d'' + K_D (q_c^d' - q_c') + K_P (q_c^d - q_c) for the coordinate
+    form.  The step predicts what the plant does under the input held over [t, t + h) (the
+    zero-order hold of `closed_loop`): constant acceleration a = (v1 - q') / h, so the plant is at
+    q1 = q + h q' + h^2/2 a = q + h/2 (q' + v1) at t + h, where phi and the task are imposed (the
+    dynamics rows are backward Euler's, at q + h v1); the PD law is discretised with the same
+    held motion (`target_error`).  The servo error then vanishes with h (first order; it did not
+    with the backward-Euler position q + h v1 = q + h q' + h^2 a, which moves twice as far and
+    left a bias of about q_c^d''/(2 K_P) at every h: issue 33; docs/theory.md, section 4B,
+    "Feedback").  Works for tangential problems, where `LagrangeCTC` cannot, but differentiates
+    the task numerically: below a few ms the input is dominated by amplified round-off; the
+    accuracy monitor then reports `Status.ACCURACY_LOST` (`DerivativeArrayCTC` has no such floor).
 
     Arguments:
         model, servo: the controller's model and the task.
@@ -443,12 +410,15 @@ class DiscretizationCTC(Controller):
         )
 
     def target_error(self, q, qd, t, dt):
-        """Servo error at t + dt prescribed by backward Euler on e'' + K_D e' + K_P e = 0."""
+        """Servo error at t + dt prescribed by e'' + K_D e' + K_P e = 0 over one held-input sample:
+        a constant error acceleration a_e over [t, t + dt] (the zero-order hold, as the plant's
+        input), e1 = e + h e' + h^2/2 a_e, e1' = e' + h a_e, with a_e = -K_P e1 - K_D e1' (implicit,
+        at t + dt), i.e.  e1 = ((1 + h K_D) e + h (1 + h K_D / 2) e') / (1 + h K_D + h^2 K_P / 2)."""
         lv = servo_levels(self.servo, q, qd, t)
         h, kp, kd = dt, jnp.asarray(self.kp, q.dtype), jnp.asarray(self.kd, q.dtype)
-        # [1, -h; h kp, 1 + h kd] [e1; ed1] = [e; ed]
-        det = (1 + h * kd) + h * h * kp
-        return ((1 + h * kd) * lv.value + h * lv.vel) / det
+        # [1 + h^2 kp/2, h^2 kd/2; h kp, 1 + h kd] [e1; ed1] = [e + h ed; ed]
+        det = (1 + h * kd) + 0.5 * h * h * kp
+        return ((1 + h * kd) * lv.value + h * (1 + 0.5 * h * kd) * lv.vel) / det
 
     def step(self, state: _CTCState, q: Array, qd: Array, t, dt) -> ControlOutput:
         """Input for the coming sample from the measured state (q, qd) at time t."""
@@ -460,7 +430,11 @@ class DiscretizationCTC(Controller):
         def servo_fn(q1, t1):
             return servo(q1, t1) - e1
 
-        _, sol = implicit_step(self.model, servo_fn, q, qd, state.z, t + h, h, dims, self.tol, self.max_iter)
+        # the held-input (zero-order-hold) step: constant acceleration a = (v1 - qd) / h over the
+        # sample, so the plant is at q1 = q + h qd + h^2/2 a = (q + h/2 qd) + h/2 v1 at t + h, where
+        # phi and the task are imposed; the dynamics rows are backward Euler's, at q + h v1
+        _, sol = implicit_step(self.model, servo_fn, q, qd, state.z, t + h, h, dims, self.tol, self.max_iter,
+                               held=(q + 0.5 * h * qd, 0.5 * h))
         u = sol.z[dims.n + dims.m :]
         hist = jnp.concatenate([state.u_hist[1:], u[None]], axis=0)
         peak = jnp.maximum(state.peak, jnp.abs(u))
@@ -473,9 +447,9 @@ class DiscretizationCTC(Controller):
         return ControlOutput(u, _CTCState(sol.z, hist, peak, state.count + 1), status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
-        """Raise on a bad option (gains, dt, tol, max_iter, rtol) or a given `dt` that differs from
-        the sample time; warn on float32 data."""
-        checks.controller_gains(self, "DiscretizationCTC")
+        """Raise on a bad model, task or gain at q0 (`jaxctc._checks.controller_task`), a bad option
+        (dt, tol, max_iter, rtol) or a given `dt` that differs from the sample time; warn on float32."""
+        checks.controller_task(self, q0, t0, "DiscretizationCTC")  # model, servo (l,), gains, start
         checks.positive_int(self.max_iter, "max_iter", "DiscretizationCTC")
         checks.positive_tol(self.tol, "tol", "DiscretizationCTC")
         if self.rtol is not None:

@@ -324,7 +324,7 @@ class Multipliers(InverseDynamicsMethod):
 
     def check(self, model, servo, ts, q0, qd0, dims) -> None:
         checks.positive_int(self.substeps, "substeps", "Multipliers")
-        checks.controller_gains(self, "Multipliers")
+        checks.controller_gains(self, "Multipliers", dims)
 
     def solve(self, model, servo, ts, q0, qd0):
         ok = jnp.asarray(Status.SUCCESS, jnp.int32)
@@ -380,9 +380,11 @@ class LagrangeCTC(Controller):
         return ControlOutput(sol.u, state, sol.status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
-        """Raise if a gain is not positive (definite), or if acceleration-level CTC is impossible
-        at q0 (tangential realisation)."""
-        checks.controller_gains(self, "LagrangeCTC")
+        """Raise if the model or the task do not fit q0 (`jaxctc._checks.controller_task`: the
+        servo's shape (l,), the gains' shapes and signs, the mass matrix and the independence of
+        the constraints at q0), or if acceleration-level CTC is impossible at q0 (tangential
+        realisation)."""
+        checks.controller_task(self, q0, t0, "LagrangeCTC")
         if not all(checks.is_concrete(x) for x in jax.tree_util.tree_leaves((q0, t0, self.model, self.servo))):
             return  # under a trace the analysis could not raise: not traced into the caller's program
         cp = coupling(self.model, self.servo, q0, t0)

@@ -351,13 +351,17 @@ def _cols(opts: _Opts, k: int):
     return np.arange(a, b), np.concatenate([np.arange(0, a), np.arange(b, k)])
 
 
-def _min_norm(Js, b, w, svd=None):
+def _min_norm(Js, b, w, svd=None, scale=None):
     """x = Js^+ b + (I - Js^+ Js) w (SVD, truncated at _STEP_RCOND): the min-norm least-squares
     solution plus the part of w in the null space; and Q b -> the residual projector.  `svd`:
-    `_svd(Js)` if already computed."""
+    `_svd(Js)` if already computed.  `scale`: truncate at _STEP_RCOND x max(s_max, scale) instead
+    of _STEP_RCOND x s_max (for a projected matrix: its singular values are measured against the
+    size of the matrix before projection, so a block that the projection annihilates, leaving
+    round-off, has rank 0 and not the rank of its round-off)."""
     U, s, Vt = _svd(Js) if svd is None else svd
     mn = min(Js.shape)
-    keep = s > _STEP_RCOND * jnp.maximum(s[0], jnp.finfo(s.dtype).tiny)
+    ref = s[0] if scale is None else jnp.maximum(s[0], scale)
+    keep = s > _STEP_RCOND * jnp.maximum(ref, jnp.finfo(s.dtype).tiny)
     sinv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)[:mn]
     x = Vt[:mn].T @ (sinv * (U.T @ b)[:mn]) + w - Vt.T @ jnp.where(keep, Vt @ w, 0.0)
     Uk = jnp.where(keep[:mn][None, :], U[:, :mn], 0.0)
@@ -369,14 +373,24 @@ def _step(Js, b, w, opts: _Opts):
     among all solutions and then the rest of minimum norm (the free directions of the STATE stay
     at the guess, whatever the guess of the other unknowns); else plain minimum norm.  The
     components of w along the free directions are added (w = 0 in the iterations; the tangent
-    of the predictor in `_solve_jvp`)."""
+    of the predictor in `_solve_jvp`).
+
+    The first block's system Q Js_s xs = Q b (Q: the projector on the residuals that the other
+    unknowns cannot reach) is truncated relative to the size of Js_s, not of Q Js_s: where the
+    other unknowns reach every equation (the controller's array of a clean relative degree, whose
+    input derivatives u^(1..r-2) then reach nothing new), Q Js_s and Q b are round-off, and the
+    pseudo-inverse of round-off relative to itself gave an O(|b|) step of pure noise in the
+    first block (DerivativeArrayCTC, issue 33: through the Taylor-shifted predictor it grew by
+    x1.01-1.08 per sample until it swamped u^(0)).  Where Q Js_s is genuine (the inverse
+    dynamics' state block, reached by sigma^(0..1) and phi^(0..1) only) nothing changes."""
     if not opts.lex or opts.state_cols is None:
         return _min_norm(Js, b, w)[0]
     si, ri = _cols(opts, Js.shape[1])
     Jr = Js[:, ri]
     svd_r = _svd(Jr)  # once for both solves with Jr: the second SVD (of Q Js_s) follows it
     _, Q = _min_norm(Jr, b, jnp.zeros(ri.shape[0], b.dtype), svd_r)
-    xs = _min_norm(Q(Js[:, si]), Q(b), w[si])[0]
+    Jss = Js[:, si]
+    xs = _min_norm(Q(Jss), Q(b), w[si], scale=jnp.sqrt(jnp.sum(Jss * Jss)))[0]
     xr = _min_norm(Jr, b - Js[:, si] @ xs, w[ri], svd_r)[0]
     return jnp.concatenate([xs, xr])[np.argsort(np.concatenate([si, ri]))]  # a gather: transposable
 

@@ -41,8 +41,9 @@ class Example:
         structure: {task name: {"relative_degree": (r_1, ..., r_l), "realisation": "orthogonal" |
             "tangential" | "mixed"}}, the `jaxctc.task_structure` of each task at (q0, qd0, 0)
             stored as static metadata (no compilation to read it; tests/test_cli.py checks it
-            against `jaxctc.task_structure`).  `jaxctc models` prints it and
-            ``jaxctc evaluate --controller auto`` chooses from it (docs/theory.md, section 4D).
+            against `jaxctc.task_structure`).  `jaxctc models` prints it with the controller the
+            shared rule (`jaxctc._auto.rule`) picks from it; ``jaxctc evaluate --controller auto``
+            applies the same rule to `jaxctc.task_structure` at the start (docs/theory.md, section 4).
         cli_defaults: the command line's defaults for this model (`CLI_DEFAULT_KEYS`):
             "disturbance" and "noise" (std, generalised force / measurement), "horizon" and "dt"
             (s; horizon default: t_final) and "gains" ({controller: {gain name: value}}, controller
@@ -195,10 +196,7 @@ def example(
     q0, qd0 = _start(model, mechanism, q0, qd0, where)
     dims = model.dims(q0)  # checked by _start; kept with the model (later runs do not trace it again)
     for key, task in tasks.items():
-        try:
-            validate_servo(task, q0, dims)
-        except (TypeError, ValueError, IndexError) as e:
-            raise type(e)(f"{where}: task {key!r} (of 'tasks'/'servo'): {e}") from e
+        validate_servo(task, q0, dims, f"{where}: task {key!r} (of 'tasks'/'servo')")
     try:
         t_final = float(t_final)
     except (TypeError, ValueError):
@@ -313,16 +311,13 @@ def _rest_to_rest_params(start, target, T, **more) -> dict:
 
 def task_info(entry: Mapping[str, Any]) -> dict:
     """A `Example.structure` entry plus "controller", the one ``--controller auto`` picks
-    ("lagrange" for an orthogonal realisation, "derivative_array" otherwise), and "why" (one line)."""
+    ("lagrange" for an orthogonal realisation, "derivative_array" otherwise), and "why" (one line):
+    the shared rule `jaxctc._auto.rule` on the stored realisation (no compilation)."""
+    from .._auto import CLI_NAMES, rule
+
     info = dict(entry)
-    rd = tuple(info["relative_degree"])
-    if info["realisation"] == "orthogonal":
-        info["controller"] = "lagrange"
-        info["why"] = f"orthogonal realisation, relative degrees {rd}: acceleration-level CTC applies"
-    else:
-        info["controller"] = "derivative_array"
-        info["why"] = (f"{info['realisation']} realisation, relative degrees {rd}: sigma_q N H is singular, "
-                       "LagrangeCTC cannot produce the input")
+    _, controller, info["why"] = rule(info["realisation"], info["relative_degree"])
+    info["controller"] = CLI_NAMES[controller]
     return info
 
 

@@ -1,0 +1,176 @@
+"""Calibration of the statuses (issue 33, item 2): the fast subset of docs/calibration.py's table.
+
+Every inverse-dynamics method and controller on every reference problem at h = 16 and 4 ms over
+the long horizon (the move, then nine times as long at rest; 40 T at 16 ms, so that its grid has
+the 4 ms grid's length and the two cells share one compiled program), plus 1 and 0.25 ms on the
+short problems (`cal.suite_cells`).  Per cell: no sample says SUCCESS with a true error above
+rtol (silent wrong), and the run does not raise when every sample is within rtol / 3 (run-level
+false alarm).  The exact
+answers are computed in NumPy / SciPy (docs/calibration.py), independently of jaxctc.
+
+The cells that today's code fails are strict xfails naming the measured figures (issue 33); a fix
+that makes one pass turns it into an XPASS failure: remove its entry from `KNOWN` then.
+``python docs/calibration.py`` writes the full table (docs/calibration.md).
+"""
+
+import importlib.util
+import pathlib
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load():
+    """docs/calibration.py as a module (registered first: its dataclasses look their module up)."""
+    name = "jaxctc_docs_calibration"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "docs" / "calibration.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+cal = _load()
+
+#: (problem, method, h) -> reason: the suite's cells that today's code fails (strict xfails), with the
+#: figures measured by docs/calibration.py (true error: relative, see docs/calibration.md; rtol =
+#: 0.01).  ``python docs/calibration.py --known`` prints this table from a fresh run.
+KNOWN: dict = {
+    ('point_mass', 'Discretization (BE)', 0.004): (
+        'Discretization (BE) at 4 ms on point_mass: run-level false alarm: 120 of 1251 flagged (S 1131, '
+        'AL 120, t = 0.012..0.488 s) though every sample is within rtol/3 (max true error 5.4e-04)'
+    ),
+    ('point_mass', 'Discretization (BE)', 0.001): (
+        'Discretization (BE) at 1 ms on point_mass: run-level false alarm: 359 of 5001 flagged (S 4642, '
+        'AL 359, t = 0.06..0.44 s) though every sample is within rtol/3 (max true error 3.4e-05)'
+    ),
+    ('point_mass', 'Discretization (BE)', 0.00025): (
+        'Discretization (BE) at 0.25 ms on point_mass: run-level false alarm: 147 of 20001 flagged (S '
+        '19854, AL 147, t = 0.232..0.268 s) though every sample is within rtol/3 (max true error 2.1e-06)'
+    ),
+    ('point_mass', 'LagrangeCTC', 0.016): (
+        'LagrangeCTC at 16 ms on point_mass: 15 of 1251 samples SUCCESS with a true error above rtol (up '
+        'to 2.0e-02, t = 0.144..0.416 s)'
+    ),
+    ('point_mass', 'DiscretizationCTC', 0.001): (
+        'DiscretizationCTC at 1 ms on point_mass: run-level false alarm: 1 of 5001 flagged (S 5000, AL 1,'
+        ' t = 0.004..0.004 s) though every sample is within rtol/3 (max true error 4.1e-04)'
+    ),
+    ('point_mass', 'DiscretizationCTC', 0.00025): (
+        'DiscretizationCTC at 0.25 ms on point_mass: run-level false alarm: 1 of 20001 flagged (S 20000, '
+        'AL 1, t = 0.001..0.001 s) though every sample is within rtol/3 (max true error 1.0e-04)'
+    ),
+    ('point_mass', 'DerivativeArrayCTC', 0.016): (
+        'DerivativeArrayCTC at 16 ms on point_mass: 4 of 1251 samples SUCCESS with a true error above '
+        'rtol (up to 1.1e-02, t = 0.288..0.336 s)'
+    ),
+    ('two_cars', 'DiscretizationCTC', 0.016): (
+        'DiscretizationCTC at 16 ms on two_cars: 20 of 1251 samples SUCCESS with a true error above rtol '
+        '(up to 3.7e-02, t = 0.112..0.432 s)'
+    ),
+    ('two_cars', 'DiscretizationCTC', 0.00025): (
+        'DiscretizationCTC at 0.25 ms on two_cars: run-level false alarm: 267 of 20001 flagged (S 19734, '
+        'AL 267, t = 0.377..0.501 s) though every sample is within rtol/3 (max true error 4.1e-04)'
+    ),
+    ('three_cars', 'Discretization (BDF2)', 0.004): (
+        'Discretization (BDF2) at 4 ms on three_cars: 2 of 1251 samples SUCCESS with a true error above '
+        'rtol (up to 1.7e-02, t = 0.22..0.224 s)'
+    ),
+    ('three_cars', 'DerivativeArray', 0.016): (
+        'DerivativeArray at 16 ms on three_cars: run-level false alarm: 12 of 1251 flagged (S 1239, NC '
+        '12, t = 0.016..0.416 s) though every sample is within rtol/3 (max true error 1.4e-11)'
+    ),
+    ('three_cars', 'DerivativeArray', 0.004): (
+        'DerivativeArray at 4 ms on three_cars: run-level false alarm: 42 of 1251 flagged (S 1209, NC 42,'
+        ' t = 0.064..0.436 s) though every sample is within rtol/3 (max true error 1.4e-11)'
+    ),
+    ('three_cars', 'DiscretizationCTC', 0.016): (
+        'DiscretizationCTC at 16 ms on three_cars: 2 of 1251 samples SUCCESS with a true error above rtol'
+        ' (up to 3.1e-01, t = 0.144..0.304 s)'
+    ),
+    ('three_cars', 'DerivativeArrayCTC', 0.016): (
+        'DerivativeArrayCTC at 16 ms on three_cars: run-level false alarm: 13 of 1251 flagged (S 1238, NC'
+        ' 13, t = 0.032..0.48 s) though every sample is within rtol/3 (max true error 1.6e-03)'
+    ),
+    ('three_cars', 'DerivativeArrayCTC', 0.004): (
+        'DerivativeArrayCTC at 4 ms on three_cars: run-level false alarm: 57 of 1251 flagged (S 1194, NC '
+        '57, t = 0.012..0.492 s) though every sample is within rtol/3 (max true error 2.4e-04)'
+    ),
+    ('pendulum', 'LagrangeCTC', 0.016): (
+        'LagrangeCTC at 16 ms on pendulum: 14 of 1251 samples SUCCESS with a true error above rtol (up to'
+        ' 1.6e-02, t = 0.144..0.4 s)'
+    ),
+    ('pendulum', 'DiscretizationCTC', 0.016): (
+        'DiscretizationCTC at 16 ms on pendulum: 9 of 1251 samples SUCCESS with a true error above rtol '
+        '(up to 1.4e-02, t = 0.304..0.432 s)'
+    ),
+    ('cart_pendulum', 'Discretization (BDF2)', 0.016): (
+        'Discretization (BDF2) at 16 ms on cart_pendulum: 93 of 1251 samples SUCCESS with a true error '
+        'above rtol (up to 1.3e-02, t = 14.8..19.9 s)'
+    ),
+    ('cart_pendulum', 'LagrangeCTC', 0.016): (
+        'LagrangeCTC at 16 ms on cart_pendulum: 16 of 1251 samples SUCCESS with a true error above rtol '
+        '(up to 1.9e-02, t = 0.144..0.416 s)'
+    ),
+    ('cart_pendulum', 'DerivativeArrayCTC', 0.016): (
+        'DerivativeArrayCTC at 16 ms on cart_pendulum: 3 of 1251 samples SUCCESS with a true error above '
+        'rtol (up to 1.1e-02, t = 0.304..0.336 s)'
+    ),
+    ('trolley_crane', 'DiscretizationCTC', 0.016): (
+        'DiscretizationCTC at 16 ms on trolley_crane: run-level false alarm: 1 of 3751 flagged (S 3750, '
+        'AL 1, t = 0.08..0.08 s) though every sample is within rtol/3 (max true error 2.5e-03)'
+    ),
+}
+
+
+def _cells():
+    for problem, method, h in cal.suite_cells():
+        marks = ()
+        if (problem, method, h) in KNOWN:
+            marks = pytest.mark.xfail(strict=True, reason="issue 33: " + KNOWN[(problem, method, h)])
+        yield pytest.param(problem, method, h, marks=marks, id=f"{problem}-{method}-{h * 1e3:g}ms")
+
+
+@pytest.fixture(scope="module")
+def problems():
+    """The reference problems, built once for the module: the model and task callables are the same
+    objects in every cell, so each compiled program is built once (jit caches on them)."""
+    built = {}
+
+    def get(name):
+        if name not in built:
+            built[name] = cal.PROBLEMS[name]()
+        return built[name]
+
+    return get
+
+
+@pytest.mark.parametrize("problem, method, h", list(_cells()))
+def test_calibrated(problems, problem, method, h):
+    p = problems(problem)
+    c = cal.run_cell(p, method, h)
+    assert c.not_applicable is None, c.not_applicable
+    where = f"{problem}, {method}, h = {h * 1e3:g} ms: {cal.cell_text(c)}"
+    # a refusal is a correct answer only where acceleration-level CTC is impossible (a tangential task)
+    assert c.refused is None or (p.tangential and method in ("Multipliers", "LagrangeCTC")), f"{where}: {c.refused}"
+    assert c.silent_wrong == 0, f"{where}: {c.silent_wrong} samples SUCCESS with a true error above rtol"
+    assert not c.run_false_alarm, f"{where}: flagged although every sample is within rtol/3 (run-level false alarm)"
+
+
+def test_the_move_is_c6():
+    """The harness' move: s(0) = 0, s(1) = 1, degree 13, derivatives 1..6 zero at both ends (the
+    three-car chain needs p^(6)); its JAX form matches the NumPy one."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    s = cal.S13
+    assert s(0.0) == 0.0 and s(1.0) == 1.0 and s.degree() == 13
+    assert all(abs(s.deriv(k)(x)) < 1e-9 for k in range(1, 7) for x in (0.0, 1.0))
+    ts = np.linspace(-0.1, 0.6, 15)
+    ref = {"A": jnp.asarray(0.2), "T": jnp.asarray(0.5)}
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda t: cal.move(t, ref))(jnp.asarray(ts))),
+                               cal.move_np(ts, 0.2, 0.5), rtol=0, atol=1e-15)
