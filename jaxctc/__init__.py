@@ -53,10 +53,8 @@ from ._method.multipliers import (
     coupling as coupling,
     ctc_accelerations as ctc_accelerations,
 )
-from ._method.discretization import (
-    Discretization as Discretization,
-    DiscretizationCTC as DiscretizationCTC,
-)  # noqa: E402
+from ._method.discretization import Discretization as Discretization  # noqa: E402
+from ._method.discretization_ctc import DiscretizationCTC as DiscretizationCTC  # noqa: E402
 from ._method.fully_actuated import FullyActuated as FullyActuated  # noqa: E402
 from ._method.derivative_array import DerivativeArray as DerivativeArray  # noqa: E402
 from ._method.derivative_array import DerivativeArrayCTC as DerivativeArrayCTC, relative_degree as relative_degree

@@ -19,15 +19,13 @@ from ._dynamics import forward_dynamics
 from ._model import Model, ServoConstraint
 from ._numerics.newton import _value_and_jacfwd, equilibrate
 from ._numerics.taylor import (
-    DETERMINED_TOL,
     RELATIVE_DEGREE_RTOL,
-    _diagnostics,
     _first_appearance,
-    _Opts,
     _prepare,
     _sensitivities,
     _static_guess,
 )
+from ._numerics.gauss_newton import DETERMINED_TOL, _diagnostics, _Opts
 
 __all__ = ["TaskStructure", "task_structure", "NonMinimumPhaseWarning", "MINIMUM_PHASE_TOL", "PHASES"]
 

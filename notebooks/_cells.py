@@ -314,9 +314,10 @@ fig
 
 `DerivativeArrayCTC` solves, at every sample and at the *measured* state, the derivative array with
 $\sigma^{(4)} = 0$ replaced by $\sigma^{(4)} + K_3\sigma^{(3)} + \dots + K_0\sigma = 0$ (four poles at $-$`bandwidth`), the
-generalisation of (3.31) to relative degree 4 (docs/theory.md section 4D). `DiscretizationCTC` computes one
-backward-Euler step from the measured state, with the servo-constraint replaced by the PD law
-$\ddot e + K_D\dot e + K_P e = 0$ on the servo error (section 4B). Plant: tip mass 10 % heavier than the
+generalisation of (3.31) to relative degree 4 (docs/theory.md section 4D). `DiscretizationCTC` predicts one sample
+from the measured state with the motion the zero-order-hold plant makes (constant acceleration over the sample),
+with the servo-constraint replaced by the PD law $\ddot e + K_D\dot e + K_P e = 0$ on the servo error, discretised
+with the same held motion (section 4B). Plant: tip mass 10 % heavier than the
 controller's model.
 '''),
 ("code", r'''
@@ -395,10 +396,10 @@ fig
 The same trolley task in closed loop with an exact model and an exact start, sampled at 0.2 ms.
 `DerivativeArrayCTC` imposes the fourth-order error dynamics $e^{(4)} + K_3 e^{(3)} + \dots + K_0 e = 0$ (four poles
 at $-20$ rad/s) exactly, so with an exact model it stays on the exact input (the remaining error is the zero-order
-hold's). `DiscretizationCTC` imposes a backward-Euler step of the second-order PD law on the servo error, which a
-relative-degree-4 error cannot follow: on this fast (1 s) move its input is smooth but far from the exact one and
-the load lags by centimetres, at 1 ms and at 0.2 ms alike; its round-off monitor flags only a few samples (the
-count printed below: the input is nearly smooth), so the large servo error is the measurement that tells.
+hold's). `DiscretizationCTC` imposes one held-input step of the second-order PD law on the servo error; on a
+relative-degree-4 task it differentiates the sampled task numerically, so at small steps round-off in its input
+grows (about $2^r/h^r$) and its monitor flags the samples where that noise exceeds `rtol` (the count printed
+below); the servo error printed beside it shows how far the load is from the task.
 '''),
 ("code", r'''
 dt = 2e-4

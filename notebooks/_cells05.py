@@ -67,9 +67,9 @@ for mb in m_bars:
     cp = models.get("cartpole", m_bar=mb)
     s = jaxctc.task_structure(cp.model, cp.tasks["noncollocated"], cp.q0, cp.qd0)
     closed = np.sqrt(6 * (mb / 2 + m_tip) * L * g / (mb * L**2)) if mb > 0 else np.nan
-    rows.append((mb, s.relative_degree[0], s.internal_dimension, s.zero_dynamics_eigenvalues, s.minimum_phase, closed))
+    rows.append((mb, s.relative_degree[0], s.internal_dimension, s.zero_dynamics_eigenvalues, s.phase, closed))
     print(f"m_bar = {mb:5.2f}: relative degree {s.relative_degree}, internal dimension {s.internal_dimension}, "
-          f"eigenvalues {np.round(s.zero_dynamics_eigenvalues, 6)}, minimum phase {s.minimum_phase}, "
+          f"eigenvalues {np.round(s.zero_dynamics_eigenvalues, 6)}, phase {s.phase}, "
           f"closed form +-{closed:.6f}")
 fig = plot.figure((6.0, 3.4)); ax = fig.subplots()
 mb_ = np.array([r[0] for r in rows if r[0] > 0]); lam_ = np.array([r[3].real.max() for r in rows if r[0] > 0])

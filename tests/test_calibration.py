@@ -39,18 +39,6 @@ cal = _load()
 #: figures measured by docs/calibration.py (true error: relative, see docs/calibration.md; rtol =
 #: 0.01).  ``python docs/calibration.py --known`` prints this table from a fresh run.
 KNOWN: dict = {
-    ('point_mass', 'Discretization (BE)', 0.004): (
-        'Discretization (BE) at 4 ms on point_mass: run-level false alarm: 120 of 1251 flagged (S 1131, '
-        'AL 120, t = 0.012..0.488 s) though every sample is within rtol/3 (max true error 5.4e-04)'
-    ),
-    ('point_mass', 'Discretization (BE)', 0.001): (
-        'Discretization (BE) at 1 ms on point_mass: run-level false alarm: 359 of 5001 flagged (S 4642, '
-        'AL 359, t = 0.06..0.44 s) though every sample is within rtol/3 (max true error 3.4e-05)'
-    ),
-    ('point_mass', 'Discretization (BE)', 0.00025): (
-        'Discretization (BE) at 0.25 ms on point_mass: run-level false alarm: 147 of 20001 flagged (S '
-        '19854, AL 147, t = 0.232..0.268 s) though every sample is within rtol/3 (max true error 2.1e-06)'
-    ),
     ('point_mass', 'LagrangeCTC', 0.016): (
         'LagrangeCTC at 16 ms on point_mass: 15 of 1251 samples SUCCESS with a true error above rtol (up '
         'to 2.0e-02, t = 0.144..0.416 s)'
@@ -75,29 +63,9 @@ KNOWN: dict = {
         'DiscretizationCTC at 0.25 ms on two_cars: run-level false alarm: 267 of 20001 flagged (S 19734, '
         'AL 267, t = 0.377..0.501 s) though every sample is within rtol/3 (max true error 4.1e-04)'
     ),
-    ('three_cars', 'Discretization (BDF2)', 0.004): (
-        'Discretization (BDF2) at 4 ms on three_cars: 2 of 1251 samples SUCCESS with a true error above '
-        'rtol (up to 1.7e-02, t = 0.22..0.224 s)'
-    ),
-    ('three_cars', 'DerivativeArray', 0.016): (
-        'DerivativeArray at 16 ms on three_cars: run-level false alarm: 12 of 1251 flagged (S 1239, NC '
-        '12, t = 0.016..0.416 s) though every sample is within rtol/3 (max true error 1.4e-11)'
-    ),
-    ('three_cars', 'DerivativeArray', 0.004): (
-        'DerivativeArray at 4 ms on three_cars: run-level false alarm: 42 of 1251 flagged (S 1209, NC 42,'
-        ' t = 0.064..0.436 s) though every sample is within rtol/3 (max true error 1.4e-11)'
-    ),
     ('three_cars', 'DiscretizationCTC', 0.016): (
         'DiscretizationCTC at 16 ms on three_cars: 2 of 1251 samples SUCCESS with a true error above rtol'
         ' (up to 3.1e-01, t = 0.144..0.304 s)'
-    ),
-    ('three_cars', 'DerivativeArrayCTC', 0.016): (
-        'DerivativeArrayCTC at 16 ms on three_cars: run-level false alarm: 13 of 1251 flagged (S 1238, NC'
-        ' 13, t = 0.032..0.48 s) though every sample is within rtol/3 (max true error 1.6e-03)'
-    ),
-    ('three_cars', 'DerivativeArrayCTC', 0.004): (
-        'DerivativeArrayCTC at 4 ms on three_cars: run-level false alarm: 57 of 1251 flagged (S 1194, NC '
-        '57, t = 0.012..0.492 s) though every sample is within rtol/3 (max true error 2.4e-04)'
     ),
     ('pendulum', 'LagrangeCTC', 0.016): (
         'LagrangeCTC at 16 ms on pendulum: 14 of 1251 samples SUCCESS with a true error above rtol (up to'
@@ -106,10 +74,6 @@ KNOWN: dict = {
     ('pendulum', 'DiscretizationCTC', 0.016): (
         'DiscretizationCTC at 16 ms on pendulum: 9 of 1251 samples SUCCESS with a true error above rtol '
         '(up to 1.4e-02, t = 0.304..0.432 s)'
-    ),
-    ('cart_pendulum', 'Discretization (BDF2)', 0.016): (
-        'Discretization (BDF2) at 16 ms on cart_pendulum: 93 of 1251 samples SUCCESS with a true error '
-        'above rtol (up to 1.3e-02, t = 14.8..19.9 s)'
     ),
     ('cart_pendulum', 'LagrangeCTC', 0.016): (
         'LagrangeCTC at 16 ms on cart_pendulum: 16 of 1251 samples SUCCESS with a true error above rtol '

@@ -122,9 +122,10 @@ def test_redundant_constraints_singular():
                 jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=method, throw=throw)
         built = _input_sensitivity._cache_size()
         prepared = method.prepare(model, servo, ts, q0, qd0)
-        # the input's relative degree (Discretization's lag): the Taylor series of the motion is
-        # NaN from its first solve, so the search stops at the first truncation (not 2, 4, 6, 8)
-        assert _input_sensitivity._cache_size() - built == isinstance(method, jaxctc.Discretization)
+        # Discretization's two searches (the input's relative degree for its lag, and the task
+        # structure of its derivative-array check): the Taylor series of the motion is NaN from its
+        # first solve, so each stops at its first truncation (one trace each, not 2, 4, 6, 8)
+        assert _input_sensitivity._cache_size() - built == 2 * isinstance(method, jaxctc.Discretization)
         status = jax.jit(lambda q: jaxctc.inverse_dynamics(model, servo, ts, q, qd0, method=prepared,
                                                            throw=False).status)(q0)
         # the first failing step says why (multipliers: at t0 already; discretization: at the

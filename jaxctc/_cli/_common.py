@@ -64,7 +64,7 @@ def controller_class(name: str):
     names (--controller, `Example.task_info`'s "controller", the per-model gain defaults) to the
     objects of the Python API, which takes no names."""
     from .._method.derivative_array import DerivativeArrayCTC
-    from .._method.discretization import DiscretizationCTC
+    from .._method.discretization_ctc import DiscretizationCTC
     from .._method.multipliers import LagrangeCTC
 
     return {"lagrange": LagrangeCTC, "derivative_array": DerivativeArrayCTC, "discretization": DiscretizationCTC}[name]

@@ -42,19 +42,16 @@ from .._model import Model, ServoConstraint
 from .._numerics.arrays import _array_residual, _cold_guess, _Layout
 from .._numerics.loops import entangle
 from .._numerics.taylor import (
-    DETERMINED_TOL,
     MODES,
-    NULL_RCOND,
     RELATIVE_DEGREE_RTOL,
     _concrete,
     _dyn_series,
-    _Opts,
     _phi_series,
     _prepare,
     _sigma_series,
-    _solve,
     relative_degree,
 )
+from .._numerics.gauss_newton import DETERMINED_TOL, NULL_RCOND, _Opts, _solve
 from .._simulate import Trajectory
 from .._structure import task_structure
 from .base import InverseDynamicsMethod
@@ -183,7 +180,8 @@ def derivative_array_inverse_dynamics(
             (needs concrete arguments; pass `order` and `integrate` to use it under jit).
         integrate: RK4 on the free directions (default: when the internal dimension is > 0;
             True is always safe, only slower).
-        tol: tolerance on the max scaled residual; max_iter: Gauss-Newton iterations per solve.
+        tol: tolerance on the max scaled residual (a row also passes within its round-off floor, a few
+            eps x the size of its terms); max_iter: Gauss-Newton iterations per solve.
         mode: Taylor mode, "jet" or "jvp" (`taylor_derivatives`).
 
     Returns:
@@ -302,7 +300,8 @@ class DerivativeArrayCTC(Controller):
         gains: explicit gains: a sequence with, per output, the r_i coefficients K_{i,0..r_i-1},
             or an (l, r) array (row i: K_{i,0..r_i-1} in its first r_i entries).
         alpha, beta: Baumgarte gains of (3.27).
-        tol, max_iter: Gauss-Newton tolerance (scaled residual) and iteration bound (static).
+        tol, max_iter: Gauss-Newton tolerance (scaled residual; a row also passes within its
+            round-off floor, a few eps x the size of its terms) and iteration bound (static).
         relative_degree: the r_i as a tuple of ints (static); None: found by `relative_degree`
             at the first state in `init` (needs concrete values; `for_task` does it up front).
         mode: Taylor mode (static), "jet" or "jvp".
@@ -437,7 +436,8 @@ class DerivativeArray(InverseDynamicsMethod):
         order: the array order r; None (default) finds it with `task_structure` at the start
             (needs concrete arguments: under `jax.jit` pass `order` and `integrate`).
         integrate: integrate the internal dynamics (None: when the internal dimension is > 0).
-        tol: tolerance on the scaled residual; max_iter: Gauss-Newton iterations per solve.
+        tol: tolerance on the scaled residual (a row also passes within its round-off floor, a few
+            eps x the size of its terms); max_iter: Gauss-Newton iterations per solve.
         mode: Taylor mode, "jet" (`jax.experimental.jet`) or "jvp" (nested JVPs, for models
             using a primitive jet lacks).
 

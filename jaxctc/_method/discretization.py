@@ -8,9 +8,10 @@ position form (order 2; its first step is backward Euler).
 
 Imposing sigma = 0 on sampled values differentiates the task numerically r times (r the relative
 degree): round-off in sigma is amplified about 2^r / h^r, so below some step the inputs get worse
-as h shrinks.  An accuracy monitor estimates the input error (truncation, from the differences of
-u, plus the round-off noise, from the high-frequency content of u) and reports
-`Status.ACCURACY_LOST` where it exceeds `rtol` times the input's peak.  `DerivativeArray`
+as h shrinks.  An accuracy monitor compares the inputs with the exact ones of the derivative array
+on the same grid and reports `Status.ACCURACY_LOST` where they differ by more than `rtol` times the
+input's peak; where that check is unavailable it estimates the error (truncation, from the
+differences of u, plus the round-off noise, from the high-frequency content of u).  `DerivativeArray`
 (section 4D) has no such floor.
 """
 
@@ -18,24 +19,24 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import _checks as checks
-from .._controller import ControlOutput, Controller
 from .base import InverseDynamicsMethod
-from .._kinematics import constraint_jacobian, servo_levels
+from .._kinematics import constraint_jacobian
 from .._numerics.monitor import MONITOR_WINDOW, _stencil, _window_max, input_error_estimate
 from .._numerics.loops import entangle
 from .._model import Model, ServoConstraint
 from .._numerics.newton import _newton
 from .._simulate import Trajectory
+from .derivative_array import derivative_array_inverse_dynamics
 from .._status import Status
 
-__all__ = ["Discretization", "DiscretizationCTC", "static_inputs", "implicit_step", "SCHEMES"]
+__all__ = ["Discretization", "static_inputs", "implicit_step", "SCHEMES"]
 
 Array = jax.Array
 
@@ -142,17 +143,28 @@ class Discretization(InverseDynamicsMethod):
             (the lowest derivative of sigma in which u_j appears, `input_relative_degree`: 2
             when it acts at acceleration level, 4 for a force through a cable, 2k at the end of a
             chain of k springs).  BDF2 has no lag: nothing is shifted.
-        rtol: the accuracy monitor's tolerance: a step whose estimated input error (truncation +
-            round-off noise, `input_error_estimate`) exceeds rtol times the input's peak over the
-            grid (a lower bound of it: max |u| - estimated error) gets `Status.ACCURACY_LOST`; a
-            step whose estimate is unavailable (within two samples of a failed solve) takes that
-            failure's status; None: no monitor.
+        rtol: the accuracy monitor's tolerance: a step whose input differs from the exact one
+            of the derivative array on the same grid (`derivative_array_inverse_dynamics`,
+            section 4D: pointwise for a flat task, along its reference trajectory with internal
+            dynamics) by more than rtol times that input's peak gets `Status.ACCURACY_LOST`
+            (failed solves keep their status).  Where the check is unavailable (the array's solve
+            failed at that sample, neither Taylor mode gives the task structure, or the start is
+            traced) the estimates decide: a step whose estimated input error (truncation +
+            round-off noise, `input_error_estimate`; for BE the embedded |u_BE - u_BDF2| when no
+            sample is checked) exceeds rtol times a lower bound of the input's peak; a step within
+            two samples of a failed solve takes that failure's status.  None: no monitor.
+        check_array: (mode, order, integrate) of the checking derivative array, found by
+            `prepare` (`task_structure` at the concrete start, mode "jet", else "jvp"); ("none",
+            0, False): no check; None (traced start): no check.
         input_degrees: (l,) relative degree of each input (`input_relative_degree`), used by
             `align` (BE) and by BDF2's start; None (default): found at the start of the grid,
             eagerly by `inverse_dynamics` (`prepare`), or by the level-2 test under an outer jit.
 
-    Needs a uniform grid.  The stats hold the Newton iterations, the scaled pivot ratio and the
-    estimated input errors per step (`error_truncation`, `error_noise`, (N, l)).
+    Needs a uniform grid.  The stats hold the Newton iterations, the scaled pivot ratio, the
+    estimated input errors per step (`error_truncation`, `error_noise`, (N, l), for information
+    where the check decides), and with a monitor the check's |u - u*| (`error_check`, (N, l), NaN
+    where unavailable) and where it was used (`error_checked`, (N,) bool; all False when the
+    estimates decided throughout).
     """
 
     uniform_grid: ClassVar[bool] = True
@@ -164,6 +176,7 @@ class Discretization(InverseDynamicsMethod):
     align: bool = dataclasses.field(default=True, metadata=dict(static=True))
     rtol: Any = 0.01
     input_degrees: Any = None
+    check_array: Optional[tuple] = dataclasses.field(default=None, metadata=dict(static=True))
 
     def check(self, model, servo, ts, q0, qd0, dims) -> None:
         if self.scheme not in SCHEMES:
@@ -179,38 +192,78 @@ class Discretization(InverseDynamicsMethod):
     def prepare(self, model, servo, ts, q0, qd0) -> "Discretization":
         """The method with `input_degrees` found at the (concrete) start: the Taylor test of
         `input_relative_degree` runs here, once, not inside the compiled march."""
-        if self.input_degrees is not None or not (self.align or self.scheme == "bdf2"):
-            return self
-        return dataclasses.replace(self, input_degrees=input_relative_degree(model, servo, q0, qd0, ts[0]))
+        from .._numerics.taylor import _concrete
+
+        out = self
+        if self.input_degrees is None and (self.align or self.scheme == "bdf2"):
+            out = dataclasses.replace(out, input_degrees=input_relative_degree(model, servo, q0, qd0, ts[0]))
+        if self.rtol is not None and self.check_array is None and _concrete(q0, qd0, ts, model, servo):
+            out = dataclasses.replace(out, check_array=_check_array_options(model, servo, q0, qd0, ts[0]))
+        return out
 
     def solve(self, model, servo, ts, q0, qd0):
-        # backward Euler's error mixes lags of terms of different order, which the differences
-        # of u underestimate: with the monitor, take it from the BDF2 solution of the same
-        # equations (second order, so u_BE - u_BDF2 is BE's error to leading order; an embedded
+        checked = self.rtol is not None and self.check_array is not None and self.check_array[0] != "none"
+        # without the exact check, backward Euler's error (which mixes lags of terms of different
+        # order, so its differences underestimate it) is taken from the BDF2 solution of the same
+        # equations (second order: u_BE - u_BDF2 is BE's error to leading order; an embedded
         # estimate), marched beside it
-        embedded = self.scheme == "be" and self.rtol is not None
+        embedded = self.scheme == "be" and self.rtol is not None and not checked
         marches = _march(self, ("be", "bdf2") if embedded else (self.scheme,), model, servo, ts, q0, qd0)
         q, qd, u, lam, status, iters, rcond = marches[0]
         trunc, noise = input_error_estimate(u, self.scheme)
         if embedded:
             trunc = _window_max(jnp.maximum(trunc, jnp.abs(u - marches[1][2])), MONITOR_WINDOW)
         stats = dict(iterations=iters, rcond=rcond, error_truncation=trunc, error_noise=noise)
-        if self.rtol is not None:
-            # the estimates are meaningful only where every solve in their stencil succeeded
-            solved = _stencil((status == Status.SUCCESS).astype(u.dtype)[:, None], (1.0,) * 5)[:, 0] == 5.0
-            # the peak of the exact input is at least |u| - (estimated error) at every sample: a
-            # lower bound, so a noise-dominated u cannot inflate the reference of rtol
-            peak = jnp.max(jnp.where(solved[:, None], jnp.maximum(jnp.abs(u) - trunc - noise, 0.0), 0.0), axis=0)
-            used = jnp.max(jnp.abs(u), axis=0) > 0
-            lost = jnp.any((trunc + noise > self.rtol * peak[None, :]) & used[None, :], axis=1) & solved
-            # a sample next to a failed solve has no estimate (and its input, aligned or
-            # extrapolated, may come from that solve): never SUCCESS; it takes the failure's status
-            unknown = ~solved & (status == Status.SUCCESS)
-            cause = _window_max(status[:, None], 2)[:, 0]
-            status = jnp.where(unknown, cause, jnp.where(lost, Status.ACCURACY_LOST, status)).astype(jnp.int32)
+        if self.rtol is None:
+            return Trajectory(t=ts, q=q, qd=qd, u=u, lam=lam, status=status), stats
+        # the estimates are meaningful only where every solve in their stencil succeeded
+        solved = _stencil((status == Status.SUCCESS).astype(u.dtype)[:, None], (1.0,) * 5)[:, 0] == 5.0
+        # the peak of the exact input is at least |u| - (estimated error) at every sample: a
+        # lower bound, so a noise-dominated u cannot inflate the reference of rtol
+        peak = jnp.max(jnp.where(solved[:, None], jnp.maximum(jnp.abs(u) - trunc - noise, 0.0), 0.0), axis=0)
+        used = jnp.max(jnp.abs(u), axis=0) > 0
+        lost_est = jnp.any((trunc + noise > self.rtol * peak[None, :]) & used[None, :], axis=1) & solved
+        # a sample next to a failed solve has no estimate (and its input, aligned or
+        # extrapolated, may come from that solve): never SUCCESS; it takes the failure's status
+        unknown = ~solved & (status == Status.SUCCESS)
+        cause = _window_max(status[:, None], 2)[:, 0]
+        est_status = jnp.where(unknown, cause, jnp.where(lost_est, Status.ACCURACY_LOST, status))
+        if not checked:
+            stats["error_check"] = jnp.full_like(u, jnp.nan)
+            stats["error_checked"] = jnp.zeros(status.shape, bool)
+            return Trajectory(t=ts, q=q, qd=qd, u=u, lam=lam, status=est_status.astype(jnp.int32)), stats
+        # the exact check (docs/theory.md, section 4B): the inputs of the derivative array on the
+        # same grid, u*(t_k) exactly for a flat task, and along the reference trajectory (its
+        # internal dynamics integrated by RK4, O(h^4)) otherwise, so the error that accumulates
+        # through the internal dynamics is measured too
+        mode, order, integrate = self.check_array
+        _, _, u_ref, _, st_ref, _ = derivative_array_inverse_dynamics(
+            model, servo, ts, q0, qd0, order=order, integrate=integrate, mode=mode)
+        ok = st_ref == Status.SUCCESS
+        err = jnp.abs(u - u_ref)
+        peak_ref = jnp.max(jnp.where(ok[:, None], jnp.abs(u_ref), 0.0), axis=0)
+        lost = jnp.any(err > self.rtol * peak_ref[None, :], axis=1)
+        chk_status = jnp.where(status != Status.SUCCESS, status, jnp.where(lost, Status.ACCURACY_LOST, status))
+        # where the array is unavailable (its solve failed there), the estimates decide
+        status = jnp.where(ok, chk_status, est_status).astype(jnp.int32)
+        stats["error_check"] = jnp.where(ok[:, None], err, jnp.nan)
+        stats["error_checked"] = ok
         return Trajectory(t=ts, q=q, qd=qd, u=u, lam=lam, status=status), stats
 
 
+def _check_array_options(model, servo, q0, qd0, t0) -> tuple:
+    """(mode, order, integrate) of the derivative array that checks the inputs (`task_structure`
+    at the concrete start): Taylor mode "jet", or "jvp" where the model uses a primitive jet
+    lacks; ("none", 0, False) where neither gives the structure (the estimates decide then)."""
+    from .._structure import task_structure
+
+    for mode in ("jet", "jvp"):
+        try:
+            st = task_structure(model, servo, q0, qd0, t0, mode=mode)
+        except Exception:  # a primitive without a jet rule, or a structure that cannot be found
+            continue
+        return mode, int(st.order), bool(st.internal_dimension > 0)
+    return "none", 0, False
 
 
 def _march(opts: Discretization, schemes: tuple, model, servo, ts, q0, qd0) -> list:
@@ -349,115 +402,3 @@ def _shift(x: Array, s) -> Array:
         return x[jnp.minimum(k + s, N - 1)]
     idx = jnp.minimum(k[:, None] + jnp.broadcast_to(jnp.asarray(s), x.shape[1:2])[None, :], N - 1)
     return jnp.take_along_axis(x, idx, axis=0)
-
-
-class _CTCState(NamedTuple):
-    """DiscretizationCTC state: Newton warm start z = (v, lam, u), the last four inputs, the
-    running input peak and the number of samples so far (for the accuracy monitor)."""
-
-    z: Array
-    u_hist: Array
-    peak: Array
-    count: Array
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class DiscretizationCTC(Controller):
-    """Direct-discretization computed torque control with PD-modified servo-constraints
-    (docs/theory.md, section 4B).
-
-    At each sample, from the measured state (q, q') at t, one step over the sample time h = dt is
-    solved by Newton for (v1, lam, u) such that the servo-constraints at t + h equal the servo
-    error prescribed by the PD law  e'' + K_D e' + K_P e = 0  from the measured e = sigma,
-    e' = sigma', i.e. q_c'' = q_c^d'' + K_D (q_c^d' - q_c') + K_P (q_c^d - q_c) for the coordinate
-    form.  The step predicts what the plant does under the input held over [t, t + h) (the
-    zero-order hold of `closed_loop`): constant acceleration a = (v1 - q') / h, so the plant is at
-    q1 = q + h q' + h^2/2 a = q + h/2 (q' + v1) at t + h, where phi and the task are imposed (the
-    dynamics rows are backward Euler's, at q + h v1); the PD law is discretised with the same
-    held motion (`target_error`).  The servo error then vanishes with h (first order; it did not
-    with the backward-Euler position q + h v1 = q + h q' + h^2 a, which moves twice as far and
-    left a bias of about q_c^d''/(2 K_P) at every h: issue 33; docs/theory.md, section 4B,
-    "Feedback").  Works for tangential problems, where `LagrangeCTC` cannot, but differentiates
-    the task numerically: below a few ms the input is dominated by amplified round-off; the
-    accuracy monitor then reports `Status.ACCURACY_LOST` (`DerivativeArrayCTC` has no such floor).
-
-    Arguments:
-        model, servo: the controller's model and the task.
-        dt: discretisation step; None (default) uses the sample time that `closed_loop` passes.
-            When given, `check` raises if it differs from the sample time.
-        kp, kd: PD gains (scalars or (l,) vectors).
-        tol, max_iter: Newton settings.
-        rtol: accuracy monitor: ACCURACY_LOST when the high-frequency content of the input
-            (|D4 u| / 16 over the last five samples) exceeds rtol times its running peak (None: off).
-    """
-
-    model: Model
-    servo: ServoConstraint
-    dt: Any = None
-    kp: Any = 100.0
-    kd: Any = 20.0
-    tol: float = dataclasses.field(default=1e-10, metadata=dict(static=True))
-    max_iter: int = dataclasses.field(default=20, metadata=dict(static=True))
-    rtol: Any = 0.01
-
-    def init(self, q0: Array, qd0: Array, t0) -> _CTCState:
-        """Warm start (v, lam, u) from the least-squares static solve; empty monitor history."""
-        lam0, u0 = static_inputs(self.model, q0, qd0, t0)
-        l = u0.shape[0]
-        return _CTCState(
-            jnp.concatenate([qd0, lam0, u0]), jnp.zeros((4, l), q0.dtype), jnp.zeros((l,), q0.dtype), jnp.asarray(0)
-        )
-
-    def target_error(self, q, qd, t, dt):
-        """Servo error at t + dt prescribed by e'' + K_D e' + K_P e = 0 over one held-input sample:
-        a constant error acceleration a_e over [t, t + dt] (the zero-order hold, as the plant's
-        input), e1 = e + h e' + h^2/2 a_e, e1' = e' + h a_e, with a_e = -K_P e1 - K_D e1' (implicit,
-        at t + dt), i.e.  e1 = ((1 + h K_D) e + h (1 + h K_D / 2) e') / (1 + h K_D + h^2 K_P / 2)."""
-        lv = servo_levels(self.servo, q, qd, t)
-        h, kp, kd = dt, jnp.asarray(self.kp, q.dtype), jnp.asarray(self.kd, q.dtype)
-        # [1 + h^2 kp/2, h^2 kd/2; h kp, 1 + h kd] [e1; ed1] = [e + h ed; ed]
-        det = (1 + h * kd) + 0.5 * h * h * kp
-        return ((1 + h * kd) * lv.value + h * (1 + 0.5 * h * kd) * lv.vel) / det
-
-    def step(self, state: _CTCState, q: Array, qd: Array, t, dt) -> ControlOutput:
-        """Input for the coming sample from the measured state (q, qd) at time t."""
-        h = dt if self.dt is None else jnp.asarray(self.dt, q.dtype)
-        dims = self.model.dims(q)
-        e1 = self.target_error(q, qd, t, h)
-        servo = self.servo
-
-        def servo_fn(q1, t1):
-            return servo(q1, t1) - e1
-
-        # the held-input (zero-order-hold) step: constant acceleration a = (v1 - qd) / h over the
-        # sample, so the plant is at q1 = q + h qd + h^2/2 a = (q + h/2 qd) + h/2 v1 at t + h, where
-        # phi and the task are imposed; the dynamics rows are backward Euler's, at q + h v1
-        _, sol = implicit_step(self.model, servo_fn, q, qd, state.z, t + h, h, dims, self.tol, self.max_iter,
-                               held=(q + 0.5 * h * qd, 0.5 * h))
-        u = sol.z[dims.n + dims.m :]
-        hist = jnp.concatenate([state.u_hist[1:], u[None]], axis=0)
-        peak = jnp.maximum(state.peak, jnp.abs(u))
-        status = sol.status
-        if self.rtol is not None:
-            window = jnp.concatenate([state.u_hist, u[None]], axis=0)
-            noise = jnp.abs(window[0] - 4 * window[1] + 6 * window[2] - 4 * window[3] + window[4]) / 16.0
-            lost = (state.count >= 4) & jnp.any((noise > self.rtol * peak) & (peak > 0))
-            status = jnp.where((status == Status.SUCCESS) & lost, Status.ACCURACY_LOST, status).astype(jnp.int32)
-        return ControlOutput(u, _CTCState(sol.z, hist, peak, state.count + 1), status)
-
-    def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
-        """Raise on a bad model, task or gain at q0 (`jaxctc._checks.controller_task`), a bad option
-        (dt, tol, max_iter, rtol) or a given `dt` that differs from the sample time; warn on float32."""
-        checks.controller_task(self, q0, t0, "DiscretizationCTC")  # model, servo (l,), gains, start
-        checks.positive_int(self.max_iter, "max_iter", "DiscretizationCTC")
-        checks.positive_tol(self.tol, "tol", "DiscretizationCTC")
-        if self.rtol is not None:
-            checks.positive_tol(self.rtol, "rtol", "DiscretizationCTC")
-        if self.dt is not None and dt is not None and checks.is_concrete(dt) and checks.is_concrete(self.dt):
-            if not np.isclose(float(self.dt), float(dt), rtol=1e-9, atol=0.0):
-                raise ValueError(
-                    f"DiscretizationCTC: 'dt' = {float(self.dt):g} s differs from the sample time "
-                    f"{float(dt):g} s of the time grid; leave dt=None to use the sample time"
-                )
-        checks.warn_float32((q0,), "DiscretizationCTC")

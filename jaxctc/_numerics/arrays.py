@@ -12,7 +12,15 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from .. import _config
-from .taylor import _after, _dyn_series, _phi_series, _sigma_series, _state_series, _static_guess, taylor_shift
+from .taylor import (
+    _dyn_series,
+    _phi_series,
+    _sigma_series,
+    _state_series,
+    _static_guess,
+    taylor_shift,
+)
+from .gauss_newton import _after
 
 __all__ = ["_Layout", "_array_residual", "_cold_guess"]
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._method.discretization import DiscretizationCTC
+from .._method.discretization_ctc import DiscretizationCTC
 from .._method.multipliers import LagrangeCTC
 from .._options import LoopOptions
 from .._batch.losses import constraint_drift_loss, input_rate_loss, tracking_loss, weighted
