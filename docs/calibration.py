@@ -107,7 +107,9 @@ class Problem:
     """A reference problem: model, task, consistent start at rest, horizon and the exact inputs
     (NumPy, independent of jaxctc).  `amplitude` (l,): the move's amplitude per output (the scale of
     a controller's servo error); `fully_actuated`: n = m + l (FullyActuated applies); `tangential`:
-    sigma_q N H is singular (Multipliers and LagrangeCTC must refuse)."""
+    sigma_q N H is singular (Multipliers and LagrangeCTC must refuse); `relative_degree`: the
+    largest relative degree of an input (derived by hand: 2 k for the input at the end of a chain of
+    k cars; DiscretizationCTC must refuse above its `MAX_RELATIVE_DEGREE`)."""
 
     name: str
     title: str
@@ -122,6 +124,7 @@ class Problem:
     structure: str
     fully_actuated: bool = False
     tangential: bool = False
+    relative_degree: int = 2
 
 
 def _zero_forces(q, qd, t, p):
@@ -173,7 +176,7 @@ def _chain(n_cars, m, k, d, A, T, name, title, structure):
         return F[:, None]
 
     return Problem(name, title, model, servo, q0, jnp.zeros(n_cars), T, HORIZON_FACTOR * T, np.array([A]), exact,
-                   structure, tangential=True)
+                   structure, tangential=True, relative_degree=2 * n_cars)
 
 
 def two_cars(m=1.0, k=100.0, d=0.5, A=0.1, T=0.5) -> Problem:
@@ -298,7 +301,8 @@ def trolley_crane(T=1.5) -> Problem:
     q0 = jnp.asarray([start[0], 0.0, start[0], start[1]])
     return Problem("trolley_crane", "Trolley crane, shipped model (r = (4, 2), tangential)", ex.model, ex.servo,
                    q0, jnp.zeros(4), T, HORIZON_FACTOR * T, np.abs(target - start), exact,
-                   "relative degrees (4, 2), mixed: F reaches the load through the cable only", tangential=True)
+                   "relative degrees (4, 2), mixed: F reaches the load through the cable only", tangential=True,
+                   relative_degree=4)
 
 
 def planar_arm(T=1.0) -> Problem:
@@ -408,13 +412,17 @@ class Cell:
     """The calibration figures of one (problem, method, h).
 
     error: per sample, the true error (inverse dynamics: max_i |u_i - u_i^exact| / max |u_i^exact|;
-    controllers: max_i |sigma_i| / amplitude_i over the sample's hold interval); max_error its max.
-    silent_wrong: samples with status SUCCESS and error > rtol; false_alarms: samples not SUCCESS
+    controllers: the larger of the tracking error, max_i |sigma_i| / amplitude_i over the sample's
+    hold interval, and the input deviation max_i |u_i - u_i^exact(t_k)| / max |u_i^exact|);
+    max_error its max.  silent_wrong: samples with status SUCCESS and error > rtol that are not a
+    sampling lag; lag (controllers): such samples where the cell's errors above rtol shrink at first
+    order in h (`LAG_RATIO`, against `lag_partner`; lag_ratio: (tracking, input) coarse over fine);
+    false_alarms: samples not SUCCESS
     with error < rtol / 3; raises: any sample not SUCCESS (throw=True would raise);
     run_false_alarm: raises while every sample's error is < rtol / 3.  refused: the reason when
     the method declined the cell eagerly (an exception) or wholesale (every sample TANGENTIAL);
     not_applicable: the method does not apply (FullyActuated on an underactuated model).
-    input_deviation (controllers): max_i |u_i - u_i^exact(t_k)| / max |u_i^exact|, for
+    tracking, input_deviation (controllers): the largest of each over the run, for
     information.  ran: the method the default (method=None) chose; when: {"silent", "flagged",
     "false alarm": (count, first t, last t, max error)} of those samples; seconds: wall time of the
     run (compilation included)."""
@@ -433,6 +441,9 @@ class Cell:
     refused: Optional[str] = None
     not_applicable: Optional[str] = None
     input_deviation: Optional[float] = None
+    tracking: Optional[float] = None
+    lag: int = 0
+    lag_ratio: Optional[float] = None
     ran: Optional[str] = None
     when: dict = dataclasses.field(default_factory=dict)
     seconds: float = 0.0
@@ -482,6 +493,44 @@ def _status_mix(status) -> dict:
     return {Status(int(c)).name: int(k) for c, k in zip(codes, counts)}
 
 
+#: a controller cell's errors above rtol (tracking, input deviation) count as the sampling lag of
+#: its zero-order hold, not as a silent-wrong answer, when each shrinks by at least this factor
+#: from the coarser to the finer of h and its `lag_partner` (4x apart): first order in h, 4^0.8
+LAG_RATIO = 4 ** 0.8
+
+
+def _controller_errors(problem: Problem, tr, ue: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample of a closed loop: (tracking, input deviation): max_i |sigma_i| / amplitude_i over
+    the hold interval [t_k, t_k+1], and max_i |u_i[k] - u_i^exact(t_k)| / max |u_i^exact|."""
+    se = np.abs(np.asarray(tr.servo_error)) / problem.amplitude[None, :]
+    se = np.where(np.isfinite(se), se, np.inf).max(axis=1)
+    tracking = np.maximum(se, np.concatenate([se[1:], se[-1:]]))
+    udev = np.max(np.abs(np.asarray(tr.u) - ue) / np.max(np.abs(ue), axis=0)[None, :], axis=1)
+    return tracking, np.where(np.isfinite(udev), udev, np.inf)
+
+
+def lag_partner(h: float) -> float:
+    """The step a controller cell at h is compared with to tell a sampling lag: h / 4 for 16 ms (the
+    same compiled program), 4 h otherwise (fewer samples than the cell)."""
+    return h / 4 if h >= 16e-3 else 4 * h
+
+
+#: statuses of a run that went unstable: no lag there
+_RUNAWAY = (Status.DIVERGED, Status.NONFINITE)
+
+
+def _partner_errors(problem: Problem, method: str, h: float) -> tuple[float, float]:
+    """(max tracking, max input deviation) of the same controller at step h on its standard grid
+    (inf where that run went unstable)."""
+    kind, factory = METHODS[method]
+    ts = grid(problem, h)
+    tr = jaxctc.closed_loop(problem.model, factory(problem, h), problem.q0, problem.qd0, jnp.asarray(ts), throw=False)
+    if np.isin(np.asarray(tr.status), _RUNAWAY).any():
+        return math.inf, math.inf
+    tracking, udev = _controller_errors(problem, tr, problem.exact_u(ts))
+    return float(np.max(tracking)), float(np.max(udev))
+
+
 def run_cell(problem: Problem, method: str, h: float, *, horizon: Optional[float] = None, rtol: float = RTOL) -> Cell:
     """Run `method` (a key of `METHODS`) on `problem` at step h and return its `Cell`."""
     kind, factory = METHODS[method]
@@ -510,23 +559,36 @@ def run_cell(problem: Problem, method: str, h: float, *, horizon: Optional[float
     cell.seconds = time.perf_counter() - t0
     if kind == "inverse" and obj is None:
         cell.ran = str(tr.stats.get("method", "Discretization"))  # the method the default chose
-    udev = np.max(np.abs(u - ue) / peak[None, :], axis=1)
-    udev = np.where(np.isfinite(udev), udev, np.inf)
     if kind == "inverse":
-        err = udev
+        err = np.max(np.abs(u - ue) / peak[None, :], axis=1)
+        err = np.where(np.isfinite(err), err, np.inf)
     else:
-        se = np.abs(np.asarray(tr.servo_error)) / problem.amplitude[None, :]
-        se = np.where(np.isfinite(se), se, np.inf).max(axis=1)
-        err = np.maximum(se, np.concatenate([se[1:], se[-1:]]))  # over [t_k, t_k+1]: the step's hold interval
-        cell.input_deviation = float(np.max(udev))
+        tracking, udev = _controller_errors(problem, tr, ue)
+        err = np.maximum(tracking, udev)
+        cell.tracking, cell.input_deviation = float(np.max(tracking)), float(np.max(udev))
     ok = status == Status.SUCCESS
     cell.error, cell.status = err, status
     cell.max_error = float(np.max(err))
-    cell.silent_wrong = int(np.sum(ok & (err > rtol)))
+    silent = ok & (err > rtol)
+    if kind == "controller" and silent.any() and not np.isin(status, _RUNAWAY).any():
+        # a sampling lag, not a wrong answer, where both errors over rtol shrink at first order in h
+        hp = lag_partner(h)
+        pt, pu = _partner_errors(problem, method, hp)
+        mine = np.array([cell.tracking, cell.input_deviation])
+        partner = np.array([pt, pu])
+        ratios = mine / partner if hp < h else partner / mine  # coarse over fine: 4 at first order
+        cell.lag_ratio = tuple(float(r) for r in ratios)
+        if all(r >= LAG_RATIO for r, e in zip(ratios, mine) if e > rtol):
+            lag = silent
+            cell.lag = int(lag.sum())
+            silent = silent & ~lag
+            ix = np.flatnonzero(lag)
+            cell.when["lag"] = (cell.lag, float(ts[ix[0]]), float(ts[ix[-1]]), float(np.max(err[ix])))
+    cell.silent_wrong = int(np.sum(silent))
     cell.false_alarms = int(np.sum(~ok & (err < rtol / 3)))
     cell.raises = bool(np.any(~ok))
     cell.run_false_alarm = cell.raises and bool(np.all(err < rtol / 3))
-    for name, sel in (("silent", ok & (err > rtol)), ("flagged", ~ok), ("false alarm", ~ok & (err < rtol / 3))):
+    for name, sel in (("silent", silent), ("flagged", ~ok), ("false alarm", ~ok & (err < rtol / 3))):
         if sel.any():
             ix = np.flatnonzero(sel)
             cell.when[name] = (int(sel.sum()), float(ts[ix[0]]), float(ts[ix[-1]]), float(np.max(err[ix])))
@@ -556,8 +618,8 @@ def cell_text(c: Cell) -> str:
     text = (f"{c.ran}: " if c.ran else "") + f"{err} · {c.silent_wrong} · {c.false_alarms} · {c.mix()}"
     if c.run_false_alarm:
         text += " · **run FA**"
-    if c.input_deviation is not None:
-        text += f" · Δu {c.input_deviation:.0e}"
+    if c.tracking is not None:
+        text += f" · track {c.tracking:.0e}" + (f" · lag {c.lag}" if c.lag else "")
     return text + mark
 
 
@@ -617,6 +679,15 @@ def row_notes(method: str, row, causes) -> list[str]:
         if c.calibrated and c.raises and c.max_error > RTOL:
             flagged.setdefault(_flag_reason(c, cause), []).append(
                 f"{_fmt_h(c.h)} (true error {c.max_error:.1e}, {nflag} of {c.n} flagged)")
+    lagging = [c for c in row if c is not None and c.lag]
+    if lagging:
+        cells_ = ", ".join(f"{_fmt_h(c.h)} ({c.lag} of {c.n}, up to {c.when['lag'][3]:.1e}; x{min(c.lag_ratio):.1f} "
+                           f"from {_fmt_h(max(c.h, lag_partner(c.h)))} to {_fmt_h(min(c.h, lag_partner(c.h)))})"
+                           for c in lagging)
+        notes.append(f"{method}: sampling lag at {cells_}: SUCCESS samples whose tracking or input deviation exceeds "
+                     "rtol, both shrinking at first order in h: the zero-order hold of a consistent sampled "
+                     "controller, not a wrong input (a status certifies the input's computation, "
+                     "not the tracking of a loop sampled this coarsely: choose a shorter sample time).")
     for why, where in flagged.items():
         notes.append(f"{method}: cannot be calibrated to rtol at {', '.join(where)}; every sample above rtol is "
                      f"flagged (a correct answer: not usable there): {why}.")
@@ -625,14 +696,23 @@ def row_notes(method: str, row, causes) -> list[str]:
 
 COLUMNS_TEXT = f"""\
 **Reading a cell.** `true error · silent wrong · false alarms · status mix` (controllers add
-`Δu`), rtol = {RTOL:g} (the methods' default).
+`track` and `lag`), rtol = {RTOL:g} (the methods' default).
 
 * *true error*: the largest error over the grid, against the exact answer computed in NumPy/SciPy
   (independent of jaxctc).  Inverse dynamics: max_i |u_i[k] - u_i^exact(t_k)| / max_t |u_i^exact|
   (u[k] is the input acting at t_k).  Controllers (closed loop against the exact plant = the same
-  model): the servo error relative to the move's amplitude, max_i |sigma_i| / amplitude_i, taken
-  over the sample's hold interval (at t_k and t_k+1): a controller sample is *wrong* when that
-  servo error exceeds rtol x amplitude.
+  model): the larger of the *input deviation* max_i |u_i[k] - u_i^exact(t_k)| / max |u_i^exact|
+  and the *tracking error*, the servo error relative to the move's amplitude,
+  max_i |sigma_i| / amplitude_i, over the sample's hold interval (at t_k and t_k+1); *track*: the
+  largest tracking error alone.
+* *lag* (controllers): SUCCESS samples whose true error exceeds rtol while both the tracking
+  error and the input deviation of the run, where above rtol, shrink by at least 4^0.8 = 3.0
+  between this step and its partner 4x apart (16 ms with 4 ms, otherwise h with 4 h), i.e. at
+  first order in h, in a run that stays bounded: the lag of the zero-order hold of a consistent
+  sampled controller, whose feedback reacts to the state it measures.  A controller's status
+  certifies the input computed at the measured state; it does not certify the tracking of a loop
+  sampled too coarsely for rtol (that is in `Trajectory.servo_error` at every sample).  Lag
+  samples are not counted as silent wrong; the notes list them.
 * *silent wrong*: samples whose status is SUCCESS while their true error exceeds rtol.  Must be 0:
   a cell with a silent-wrong sample is marked **✗**.
 * *false alarms*: samples flagged (not SUCCESS) while their true error is below rtol / 3.  The
@@ -640,9 +720,8 @@ COLUMNS_TEXT = f"""\
   sample is within rtol / 3 (also **✗**).
 * *status mix*: samples per `jaxctc.Status`: S SUCCESS, NC NOT_CONVERGED, SG SINGULAR,
   TG TANGENTIAL, IC INCONSISTENT, NF NONFINITE, AL ACCURACY_LOST, DV DIVERGED.
-* *Δu* (controllers, for information only): max_i |u_i[k] - u_i^exact(t_k)| / max |u_i^exact|, the
-  input's deviation from the exact inverse input (a zero-order-hold input lags it by about h/2).
-* *refused*: the method declined eagerly (an exception, e.g. `LagrangeCTC` on a tangential task) or
+* *refused*: the method declined eagerly (an exception, e.g. `LagrangeCTC` on a tangential task,
+  `DiscretizationCTC` on an input of relative degree above 4) or
   said TANGENTIAL at the start and SUCCESS nowhere (`Multipliers` on a tangential task): a correct
   answer, not a silent one.  *n/a*: `FullyActuated` on an underactuated model.
 

@@ -208,6 +208,14 @@ def task_structure(model: Model, servo: ServoConstraint, q, qd, t=0.0, *, max_or
     _config.require_x64("task_structure")
     q, qd, t = _prepare(q, qd, t)
     D, scale = _sensitivities(model, servo, q, qd, t, max_order, None, mode)
+    if mode == "jet" and not (np.all(np.isfinite(np.asarray(D))) and np.all(np.isfinite(np.asarray(scale)))):
+        # some of JAX's Taylor rules give NaN where the function is smooth (arctan2 at x = 0):
+        # nested jvp differentiates the same function without them
+        mode = "jvp"
+        D, scale = _sensitivities(model, servo, q, qd, t, max_order, None, mode)
+    if not (np.all(np.isfinite(np.asarray(D))) and np.all(np.isfinite(np.asarray(scale)))):
+        raise ValueError("task_structure: the derivatives of the task along the motion are not finite at the start "
+                         "(a servo-constraint or a model callable not smooth there)")
     rd = _first_appearance(D, scale)
     if np.any(rd < 0):
         bad = [int(i) for i in np.flatnonzero(rd < 0)]

@@ -57,6 +57,15 @@ REDUNDANT = _pendulum_with(constraints=lambda q, t, p: jnp.array([q @ q - 1.0, q
 SINGULAR_MASS = _pendulum_with(mass=lambda q, p: jnp.diag(jnp.stack([2.0, 2.0 * q[0] ** 2])))
 Q_SINGULAR = jnp.array([0.0, -1.0])
 
+def _three_car_forces(q, qd, t, p):
+    """Springs (k = 100, rest length 0.5) between neighbouring cars: C = -(spring forces)."""
+    s = 100.0 * (q[1:] - q[:-1] - 0.5)
+    return -jnp.array([s[0], s[1] - s[0], -s[1]])
+
+
+THREE_CARS = jaxctc.Model(jnp.eye(3), _three_car_forces, jnp.array([[0.0], [0.0], [1.0]]))
+CAR_TASK = jaxctc.ServoConstraint(lambda q, t, p: q[:1] - 0.1 * t ** 7)
+
 _TRACER_HINT = r"jaxctc traces it with abstract arrays \(no values\)"
 _SCALAR = (r"{}: argument 'servo' \(fn = .*<lambda> \(test_messages.py:\d+\)\) must return a vector of shape \(1,\) "
            r"\(one servo-constraint per input, l = 1\), got shape \(\); it returns a scalar: index with a slice, "
@@ -217,6 +226,14 @@ MESSAGES = {
         lambda: jaxctc.inverse_dynamics(SINGULAR_MASS, jaxctc.ServoConstraint(lambda q, t, p: q[:1]), TS, Q_SINGULAR,
                                         QD0, method=jaxctc.Multipliers()),
         ValueError, _SINGULAR.format(r"inverse_dynamics: the mass matrix")),
+    # --- DiscretizationCTC on an input of relative degree 6 (a chain of three unit cars joined by
+    # springs, force on the last, output the first: u reaches x1 through x3'' -> x2'' -> x1'', two
+    # derivatives per car, so sigma^(6) is the first to see it; derived by hand)
+    "discretization_relative_degree_6": (
+        lambda: jaxctc.closed_loop(THREE_CARS, jaxctc.DiscretizationCTC(THREE_CARS, CAR_TASK), jnp.array([0.0, 0.5, 1.0]),
+                                   jnp.zeros(3), TS),
+        ValueError, r"DiscretizationCTC: input 'u0' reaches the task only through derivative 6 of sigma "
+                    r"\(relative degree 6 > 4\): the one-step inversion is unstable .*use DerivativeArrayCTC"),
 }
 
 

@@ -303,3 +303,25 @@ def test_test_session_build_level_changes_no_result():
         a, b = np.asarray(session_level[name]), np.asarray(default_level[name])
         assert a.shape == b.shape and np.all(np.isfinite(a)), name
         assert np.max(np.abs(a - b)) <= 1e-12 * max(np.max(np.abs(b)), 1e-300), (name, np.max(np.abs(a - b)))
+
+
+def test_jet_nan_falls_back_to_jvp():
+    """A task through arctan2 at x = 0 (a pendulum hanging straight down): JAX's jet rule for
+    arctan2 gives NaN there although the function is smooth, which made the default mode="jet"
+    report "see no input"; task_structure then takes nested jvp.  Expected by hand: the angle of a
+    pendulum pushed horizontally is a relative-degree-2 output (its input reaches theta'')."""
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.experimental import jet
+
+    import jaxctc
+
+    L = 0.4
+    q0 = jnp.array([0.0, -L])
+    _, (series,) = jet.jet(lambda x: jnp.arctan2(x[1], x[0]), (q0,), ((jnp.array([1.0, 0.0]),),))
+    assert not np.all(np.isfinite(np.asarray(series)))  # the cause: still NaN in JAX's rule?
+    model = jaxctc.Model(jnp.eye(2), lambda q, qd, t, p: jnp.array([0.0, 9.81]), jnp.array([[1.0], [0.0]]),
+                         lambda q, t, p: jnp.array([q @ q - L * L]))
+    servo = jaxctc.ServoConstraint(lambda q, t, p: jnp.array([jnp.arctan2(q[1], q[0]) + jnp.pi / 2 - 0.1 * t]))
+    ts = jaxctc.task_structure(model, servo, q0, jnp.zeros(2), 0.0)
+    assert tuple(ts.relative_degree) == (2,)

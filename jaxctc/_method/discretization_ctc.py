@@ -11,26 +11,39 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _checks as checks
+from .. import _checks as checks, _config
 from .._controller import ControlOutput, Controller
 from .._kinematics import servo_levels
 from .._model import Model, ServoConstraint
 from .._status import Status
-from .discretization import implicit_step, static_inputs
+from .._numerics.monitor import MONITOR_WINDOW
+from .._numerics.newton import equilibrate
+from .discretization import _value_and_jac, implicit_step, input_relative_degree, static_inputs
 
-__all__ = ["DiscretizationCTC"]
+__all__ = ["DiscretizationCTC", "MAX_RELATIVE_DEGREE"]
+
+#: the largest relative degree of an input (`input_relative_degree`) that `DiscretizationCTC` takes:
+#: its one-step inversion is calibrated up to 4 (docs/calibration.md) and diverges at 6
+MAX_RELATIVE_DEGREE = 4
+
+#: the 4th-difference stencil of the accuracy monitor
+_D4 = np.array([1.0, -4.0, 6.0, -4.0, 1.0])
 
 Array = jax.Array
 
 
 class _CTCState(NamedTuple):
-    """DiscretizationCTC state: Newton warm start z = (v, lam, u), the last four inputs, the
-    running input peak and the number of samples so far (for the accuracy monitor)."""
+    """DiscretizationCTC state: Newton warm start z = (v, lam, u); for the accuracy monitor the
+    last four inputs and measured servo errors and two 4th differences of u, the running input peak, the number of samples so
+    far and the samples since the monitor's last excess."""
 
     z: Array
     u_hist: Array
+    s_hist: Array
+    d4_hist: Array
     peak: Array
     count: Array
+    since: Array
 
 
 @jax.tree_util.register_dataclass
@@ -61,7 +74,10 @@ class DiscretizationCTC(Controller):
         kp, kd: PD gains (scalars or (l,) vectors).
         tol, max_iter: Newton settings.
         rtol: accuracy monitor: ACCURACY_LOST when the high-frequency content of the input
-            (|D4 u| / 16 over the last five samples) exceeds rtol times its running peak (None: off).
+            (|D4 u| / 16 over the last five samples) exceeds rtol times its running peak (None: off);
+            that content counts in full where it alternates in sign from sample to sample (a
+            growing sampled mode), elsewhere only up to the bound on the round-off of the step's
+            solve (`roundoff_bound`): the smooth start of an input from rest is no noise.
     """
 
     model: Model
@@ -78,7 +94,10 @@ class DiscretizationCTC(Controller):
         lam0, u0 = static_inputs(self.model, q0, qd0, t0)
         l = u0.shape[0]
         return _CTCState(
-            jnp.concatenate([qd0, lam0, u0]), jnp.zeros((4, l), q0.dtype), jnp.zeros((l,), q0.dtype), jnp.asarray(0)
+            jnp.concatenate([qd0, lam0, u0]), jnp.zeros((4, l), q0.dtype), jnp.zeros((4, l), q0.dtype),
+            jnp.zeros((2, l), q0.dtype),
+            jnp.zeros((l,), q0.dtype), jnp.asarray(0),
+            jnp.asarray(2 * MONITOR_WINDOW + 1),
         )
 
     def target_error(self, q, qd, t, dt):
@@ -105,22 +124,45 @@ class DiscretizationCTC(Controller):
         # the held-input (zero-order-hold) step: constant acceleration a = (v1 - qd) / h over the
         # sample, so the plant is at q1 = q + h qd + h^2/2 a = (q + h/2 qd) + h/2 v1 at t + h, where
         # phi and the task are imposed; the dynamics rows are backward Euler's, at q + h v1
+        held = (q + 0.5 * h * qd, 0.5 * h)
         _, sol = implicit_step(self.model, servo_fn, q, qd, state.z, t + h, h, dims, self.tol, self.max_iter,
-                               held=(q + 0.5 * h * qd, 0.5 * h))
+                               held=held)
         u = sol.z[dims.n + dims.m :]
         hist = jnp.concatenate([state.u_hist[1:], u[None]], axis=0)
         peak = jnp.maximum(state.peak, jnp.abs(u))
         status = sol.status
+        d4 = state.u_hist.T @ _D4[:4] + u * _D4[4]  # this sample's 4th difference (signed), (l,)
+        sigma = servo(q, t)  # the measured servo error
+        s_hist = jnp.concatenate([state.s_hist[1:], sigma[None]], axis=0)
+        since = state.since
         if self.rtol is not None:
-            window = jnp.concatenate([state.u_hist, u[None]], axis=0)
-            noise = jnp.abs(window[0] - 4 * window[1] + 6 * window[2] - 4 * window[3] + window[4]) / 16.0
-            lost = (state.count >= 4) & jnp.any((noise > self.rtol * peak) & (peak > 0))
+            # |D4 u| / 16 measures noise, but also the smooth input's own h^4 d4u/dt4: large next
+            # to the running peak where u starts from rest like a power of t, or where a coarse
+            # sample time resolves a swing in a few samples.  It counts in full where it has the
+            # signature of a sampled mode of the loop: alternating in sign over three samples (a
+            # mode near z = -1, where accumulated round-off lives) or more than doubling (an
+            # unstable one); elsewhere only up to the round-off this step's solve can put into u
+            # (`roundoff_bound`), which a smooth input cannot reach.  A sample within
+            # MONITOR_WINDOW samples after one over rtol is flagged too (the error of a noisy
+            # input spreads over a few samples, as in `input_error_estimate`).
+            fj = _value_and_jac(self.model, servo_fn, q, qd, t + h, h, dims, held)[1]
+            task_noise = jnp.abs(state.s_hist.T @ _D4[:4] + sigma * _D4[4]) / 16.0
+            bound = roundoff_bound(fj, sol.z, qd, held, dims, task_noise)
+            d1, d2 = state.d4_hist[1], state.d4_hist[0]  # the previous sample's, the one before
+            alternating = (d4 * d1 < 0) & (d1 * d2 < 0)
+            growing = jnp.abs(d4) > 2.0 * jnp.maximum(jnp.abs(d1), jnp.abs(d2))
+            noise = jnp.where(alternating | growing, jnp.abs(d4), jnp.minimum(jnp.abs(d4), 4.0 * bound)) / 4.0
+            over = (state.count >= 6) & jnp.any((noise > 0.5 * self.rtol * peak) & (peak > 0))
+            since = jnp.where(over, 0, state.since + 1)
+            lost = since <= 2 * MONITOR_WINDOW
             status = jnp.where((status == Status.SUCCESS) & lost, Status.ACCURACY_LOST, status).astype(jnp.int32)
-        return ControlOutput(u, _CTCState(sol.z, hist, peak, state.count + 1), status)
+        d4_hist = jnp.stack([state.d4_hist[1], d4])
+        return ControlOutput(u, _CTCState(sol.z, hist, s_hist, d4_hist, peak, state.count + 1, since), status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
-        """Raise on a bad model, task or gain at q0 (`jaxctc._checks.controller_task`), a bad option
-        (dt, tol, max_iter, rtol) or a given `dt` that differs from the sample time; warn on float32."""
+        """Raise on a bad model, task or gain at q0 (the checks every controller shares), a bad option
+        (dt, tol, max_iter, rtol), a given `dt` that differs from the sample time or an input of
+        relative degree above `MAX_RELATIVE_DEGREE`; warn on float32."""
         checks.controller_task(self, q0, t0, "DiscretizationCTC")  # model, servo (l,), gains, start
         checks.positive_int(self.max_iter, "max_iter", "DiscretizationCTC")
         checks.positive_tol(self.tol, "tol", "DiscretizationCTC")
@@ -132,4 +174,51 @@ class DiscretizationCTC(Controller):
                     f"DiscretizationCTC: 'dt' = {float(self.dt):g} s differs from the sample time "
                     f"{float(dt):g} s of the time grid; leave dt=None to use the sample time"
                 )
+        self._check_relative_degree(q0, qd0, t0)
         checks.warn_float32((q0,), "DiscretizationCTC")
+
+    def _check_relative_degree(self, q0, qd0, t0) -> None:
+        """Refuse a task with an input of relative degree above `MAX_RELATIVE_DEGREE` (at a
+        concrete start): the one-step inversion is unstable there."""
+        q0 = jnp.asarray(q0)
+        qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0)
+        if _config.staging() or not all(checks.is_concrete(x) for x in jax.tree_util.tree_leaves((q0, qd0, t0))):
+            return
+        rdeg = np.asarray(input_relative_degree(self.model, self.servo, q0, qd0, jnp.asarray(t0, q0.dtype)))
+        if rdeg.max() > MAX_RELATIVE_DEGREE:
+            j = int(np.argmax(rdeg))
+            name = self.model.name_of("u", rdeg.shape[0])[j]
+            raise ValueError(
+                f"DiscretizationCTC: input {name!r} reaches the task only through derivative {int(rdeg[j])} of "
+                f"sigma (relative degree {int(rdeg[j])} > {MAX_RELATIVE_DEGREE}): the one-step inversion is "
+                "unstable there (on a chain of three cars its inputs are off by 15-440 % from the first "
+                "sample and the loop diverges within 0.1 s at every sample time from 16 to 0.25 ms; "
+                "docs/calibration.md); use DerivativeArrayCTC"
+            )
+
+
+def roundoff_bound(fj, z: Array, va: Array, held, dims, task_noise: Array) -> Array:
+    """Bound (l,) on the round-off that the held-input step's solution z = (v1, lam, u) can carry
+    in u: |J^-1|_u (eps |terms| + |F(z)|), J = dF/dz at z (fj of `_value_and_jac`), where
+    eps |terms| bounds the rounding of each residual row (dynamics: |J_v| (|v1| + |va|) +
+    |J_(lam,u)| |(lam, u)|; phi and the task at qs = qb + cb v1: |F_q| |qs| = |J_v| |qs| / cb)
+    and |F(z)| is what the Newton left; the task rows add twice `task_noise` (l,), the measured
+    noise of the servo error (|D4 sigma| / 16 over the last five samples: the rounding of the
+    task's own evaluation, e.g. of a high-degree reference polynomial, which no Jacobian shows;
+    it enters both the task row and its PD target).  On the equilibrated system (`equilibrate`),
+    J^-1 = C Js^-1 R."""
+    n, m = dims.n, dims.m
+    F, J = fj(z)
+    eps = jnp.finfo(z.dtype).eps
+    qb, cb = held
+    av = jnp.abs(J[:, :n])
+    v1 = z[:n]
+    position = av[n:] @ jnp.abs(qb + cb * v1) / cb
+    dyn = av[:n] @ (jnp.abs(v1) + jnp.abs(va)) + jnp.abs(J[:n, n:]) @ jnp.abs(z[n:])
+    terms = jnp.concatenate([dyn, position])
+    measured = jnp.concatenate([jnp.zeros(n + m, z.dtype), 2.0 * task_noise])
+    r, c = equilibrate(J)
+    Js = r[:, None] * J * c[None, :]
+    E = jnp.eye(z.shape[0], dtype=z.dtype)[:, n + m :]
+    Y = jnp.linalg.solve(Js.T, E)  # (k, l): the u rows of Js^-1, transposed
+    return c[n + m :] * (jnp.abs(Y).T @ (r * (eps * terms + jnp.abs(F) + measured)))
