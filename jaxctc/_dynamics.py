@@ -120,7 +120,7 @@ class Formulation:
 
 @dataclasses.dataclass(frozen=True)
 class HyperMatrix(Formulation):
-    """The hyper-matrix (3.28): [[M, A^T], [A, 0]] [q''; lam] = [f; b], one dense solve."""
+    """The hyper-matrix (3.28): ``[[M, A^T], [A, 0]] [q''; lam] = [f; b]``, one dense solve."""
 
     schur: ClassVar[bool] = True
 

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _config
+from ._names import MODEL_KINDS, _Names, check_labels, fitting, labels, mapping  # noqa: F401 (_Names: re-exported)
 from ._callables import MODEL_SIGNATURES, callable_error, callable_signature, describe, describe_servo, \
     servo_signature_hint
 
@@ -81,8 +82,11 @@ class Model:
         params: any pytree, passed as the last argument of every callable.
         constant_mass: declare that a callable `mass` does not depend on q (natural coordinates);
             solvers then evaluate and factor it once per step instead of per stage.
-        names: optional metadata for plots and messages: a dict with keys "q", "u", "phi" mapping
-            to tuples of strings.
+        names: optional metadata for plots and messages: {"q": n names, "u": l, "phi": m}, e.g.
+            ``{"q": ("x_cart", "theta"), "u": ("F",)}`` (other keys, e.g. "cables", kept as given).
+        units: optional units of the same kinds, e.g. ``{"q": ("m", "rad"), "u": ("N",)}`` (SI, ""
+            if dimensionless): plots read "x_cart [m]" (velocities "/s" appended).  Both static
+            (pytree structure, not leaves); lengths checked against n, l, m by `dims`.
     """
 
     mass: Any
@@ -92,6 +96,7 @@ class Model:
     params: Any = None
     constant_mass: bool = False
     names: Any = None
+    units: Any = None
 
     def __post_init__(self):
         if not callable(self.forces):
@@ -138,8 +143,8 @@ class Model:
             )
         if not callable(self.mass) and not self.constant_mass:
             object.__setattr__(self, "constant_mass", True)
-        if self.names is not None and not isinstance(self.names, _Names):
-            object.__setattr__(self, "names", _Names(self.names))
+        object.__setattr__(self, "names", mapping(self.names, "Model", "names"))
+        object.__setattr__(self, "units", mapping(self.units, "Model", "units", tuple(MODEL_KINDS)))
 
     # --- pytree -------------------------------------------------------------------------------
     def tree_flatten(self):
@@ -152,12 +157,13 @@ class Model:
             self.constraints,
             self.constant_mass,
             self.names,
+            self.units,
         )
         return (mass_leaf, inputs_leaf, self.params), aux
 
     @classmethod
     def tree_unflatten(cls, aux, children):
-        mass_fn, forces, inputs_fn, constraints, constant_mass, names = aux
+        mass_fn, forces, inputs_fn, constraints, constant_mass, names, units = aux
         mass_leaf, inputs_leaf, params = children
         obj = object.__new__(cls)
         for k, v in dict(
@@ -168,6 +174,7 @@ class Model:
             params=params,
             constant_mass=constant_mass,
             names=names,
+            units=units,
         ).items():
             object.__setattr__(obj, k, v)
         return obj
@@ -215,25 +222,9 @@ class Model:
             return tuple(self.names.mapping[kind])
         return tuple(f"{kind}{i}" for i in range(n))
 
-
-class _Names:
-    """Hashable, static container of coordinate/input/constraint names."""
-
-    def __init__(self, mapping):
-        self.mapping = {k: tuple(v) for k, v in dict(mapping).items()}
-        self._key = tuple(sorted(self.mapping.items()))
-
-    def __hash__(self):
-        return hash(self._key)
-
-    def __eq__(self, other):
-        return isinstance(other, _Names) and self._key == other._key
-
-    def __getitem__(self, k):
-        return self.mapping[k]
-
-    def __repr__(self):
-        return f"names({self.mapping})"
+    def unit_of(self, kind: str, n: int) -> tuple[str, ...]:
+        """Units for plotting: kind in {"q", "u", "phi"}; "" for each of the n entries without one."""
+        return fitting(None if self.units is None else self.units.mapping.get(kind), n)
 
 
 def _check_spd(M: np.ndarray, what: str) -> None:
@@ -318,6 +309,10 @@ def validate_model(model: Model, q: Array) -> Dims:
             raise ValueError(f"Model: 'constraints' must return a vector (m,), got shape {ps}")
         m = ps[0]
     del p
+    for arg, meta in (("names", model.names), ("units", model.units)):  # lengths n, l, m (MODEL_KINDS)
+        for kind, (count, what) in dict(q=(n, "n, one per coordinate"), u=(hs[1], "l, one per input"),
+                                        phi=(m, "m, one per constraint")).items():
+            check_labels(None if meta is None else meta.mapping.get(kind), count, "Model", f"{arg}[{kind!r}]", what)
     return Dims(n=n, m=m, l=hs[1])
 
 
@@ -330,6 +325,10 @@ class ServoConstraint:
         fn: callable ``fn(q, t, params) -> (l,)``.
         params: any pytree, passed as the last argument of `fn` (reference parameters).
 
+        names, units: optional names and units of the l rows, e.g. ("x_tip", "z_tip") and ("m",
+            "m"), for plots and tables (default sigma1, ...); static (pytree structure, never
+            leaves), lengths checked against l where l is known (`validate_servo`).
+
     Use the constructors `ServoConstraint.output` (3.8) and `ServoConstraint.coordinates`
     (3.9)-(3.12) for the special forms; `kind` records which form was used, and `Sc` holds the
     selector matrix of the coordinate form (None otherwise).
@@ -339,6 +338,8 @@ class ServoConstraint:
     params: Any = None
     kind: str = "general"
     Sc: Any = None
+    names: Optional[tuple] = None
+    units: Optional[tuple] = None
 
     def __post_init__(self):
         if not callable(self.fn):
@@ -348,18 +349,31 @@ class ServoConstraint:
             )
         if not isinstance(self.fn, (_OutputFn, _CoordinateFn)):
             callable_signature(self.fn, "fn", "fn(q, t, params) -> (l,)", 3, "ServoConstraint", servo_signature_hint)
+        object.__setattr__(self, "names", labels(self.names, "ServoConstraint", "names"))
+        object.__setattr__(self, "units", labels(self.units, "ServoConstraint", "units"))
+        if self.names is not None and self.units is not None:
+            check_labels(self.units, len(self.names), "ServoConstraint", "units",
+                         f"one per entry of 'names' {self.names!r}")
 
     def tree_flatten(self):
-        return (self.params, self.Sc), (self.fn, self.kind)
+        return (self.params, self.Sc), (self.fn, self.kind, self.names, self.units)
 
     @classmethod
     def tree_unflatten(cls, aux, children):
         obj = object.__new__(cls)
-        fn, kind = aux
+        fn, kind, names, units = aux
         params, Sc = children
-        for k, v in dict(fn=fn, params=params, kind=kind, Sc=Sc).items():
+        for k, v in dict(fn=fn, params=params, kind=kind, Sc=Sc, names=names, units=units).items():
             object.__setattr__(obj, k, v)
         return obj
+
+    def name_of(self, l: int) -> tuple[str, ...]:
+        """The names of the l rows (default sigma1, ..., sigma_l)."""
+        return fitting(self.names, l, "sigma", 1)
+
+    def unit_of(self, l: int) -> tuple[str, ...]:
+        """The units of the l rows ("" where none are given)."""
+        return fitting(self.units, l)
 
     def __call__(self, q: Array, t) -> Array:
         """sigma(q, t), (l,)."""
@@ -371,26 +385,28 @@ class ServoConstraint:
         return dataclasses.replace(self, **changes)
 
     @classmethod
-    def output(cls, h: Callable, p: Callable, params=None) -> "ServoConstraint":
+    def output(cls, h: Callable, p: Callable, params=None, *, names=None, units=None) -> "ServoConstraint":
         """Output form sigma(q, t) = h(q, params) - p(t, params), eq. (3.8).
 
         Arguments:
             h: callable ``h(q, params) -> (l,)``, the system outputs.
             p: callable ``p(t, params) -> (l,)``, their desired values.
+            names, units: optional names and units of the l outputs (see the class).
         """
         if not callable(h) or not callable(p):
             raise TypeError("ServoConstraint.output: arguments 'h' and 'p' must both be callables")
         callable_signature(h, "h", "h(q, params) -> (l,)", 2, "ServoConstraint.output")
         callable_signature(p, "p", "p(t, params) -> (l,)", 2, "ServoConstraint.output")
-        return cls(_OutputFn(h, p), params, kind="output")
+        return cls(_OutputFn(h, p), params, kind="output", names=names, units=units)
 
     @classmethod
-    def coordinates(cls, Sc, qc_ref: Callable, params=None) -> "ServoConstraint":
+    def coordinates(cls, Sc, qc_ref: Callable, params=None, *, names=None, units=None) -> "ServoConstraint":
         """Coordinate form sigma(q, t) = Sc^T q - qc_ref(t, params), eqs. (3.9)-(3.12).
 
         Arguments:
             Sc: (n, l) selector matrix: q_c = Sc^T q (3.10).
             qc_ref: callable ``qc_ref(t, params) -> (l,)``, the desired controlled coordinates.
+            names, units: optional names and units of the l controlled coordinates (see the class).
         """
         Sc = jnp.asarray(Sc)
         if Sc.ndim != 2:
@@ -398,7 +414,7 @@ class ServoConstraint:
         if not callable(qc_ref):
             raise TypeError("ServoConstraint.coordinates: argument 'qc_ref' must be a callable qc_ref(t, params)")
         callable_signature(qc_ref, "qc_ref", "qc_ref(t, params) -> (l,)", 2, "ServoConstraint.coordinates")
-        return cls(_CoordinateFn(qc_ref), params, kind="coordinates", Sc=Sc)
+        return cls(_CoordinateFn(qc_ref), params, kind="coordinates", Sc=Sc, names=names, units=units)
 
 
 class _OutputFn:
@@ -437,7 +453,7 @@ def validate_servo(servo: ServoConstraint, q: Array, dims: Dims, where: str = "S
     """Check that sigma(q, t) is a floating-point vector of shape (l,), one entry per input (l =
     number of inputs), by shape evaluation at q; errors start with `where` (the entry point or
     controller), name the servo's function and the expected and actual shapes, and an exception
-    raised by the servo's function is re-raised chained (`jaxctc._callables.callable_error`)."""
+    raised by the servo's function is re-raised chained (its cause kept as `__cause__`)."""
     if not isinstance(servo, ServoConstraint):
         raise TypeError(f"{where}: argument 'servo' must be a jaxctc.ServoConstraint, got {type(servo).__name__}")
     q = jnp.asarray(q)
@@ -472,6 +488,8 @@ def validate_servo(servo: ServoConstraint, q: Array, dims: Dims, where: str = "S
             f"{s[0]} servo-constraints but the model has l = {l} inputs; computed torque control needs exactly "
             f"one servo-constraint per input"
         )
+    for arg in ("names", "units"):
+        check_labels(getattr(servo, arg), l, where, f"servo.{arg}", f"one per servo-constraint, l = {l}")
     done.add(key)
 
 

@@ -311,7 +311,7 @@ def closed_loop(
     step at t[k].  With ``options.save == "final"`` the history holds only the last sample
     (arrays with a leading axis of length 1) and its status is the worst of all steps.
 
-    A start that violates phi = 0, phi' = 0 by more than `jaxctc._checks.CONSISTENCY_TOL` raises
+    A start that violates phi = 0, phi' = 0 by more than the consistency tolerance (1e-6) raises
     ValueError when q0, qd0 are concrete; traced (under `evaluate` / `tune`'s vmap) it makes
     step 0 INCONSISTENT instead, so a batch runs on and only that task is flagged.
 

@@ -2,6 +2,7 @@
 
     python notebooks/build_notebooks.py            # write + execute all (full size), in place
     JAXCTC_SMALL=1 python notebooks/build_notebooks.py 02   # small size, one notebook
+    python notebooks/build_notebooks.py 06       # one notebook (06: _cells06.py, found by its name)
 
 The committed notebooks are the executed full-size ones (outputs included).  Each notebook reads
 JAXCTC_SMALL in its first code cell; the tests (tests/test_notebooks.py) execute them with

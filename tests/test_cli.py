@@ -30,7 +30,15 @@ def test_demo_end_to_end(tmp_path):
                      "--no-progress")
     assert out.returncode == 0, out.stderr
     assert "status: SUCCESS 6" in out.stdout and "servo_rms" in out.stdout
-    for f in ("result.npz", "servo_rms_hist.png", "servo_error_kept.png"):
+    # the scenario paragraph is read from the run: model, outputs, mismatch, disturbance, controller
+    scenario = " ".join(out.stdout[out.stdout.index("Scenario:"):out.stdout.index("compiling")].split())
+    for needle in ("6 tasks of crane", "x_C [m]", "m_payload", "(±10%)", "std 0.2 N", "LagrangeCTC (k_alpha = 20"):
+        assert needle in scenario, (needle, scenario)
+    head = next(line for line in out.stdout.splitlines() if line.startswith("metric (ok tasks)"))
+    assert head.split()[3:] == ["unit", "p0", "p50", "p90", "p99", "p100"]
+    assert "|F12| peak            N" in out.stdout and "settling_time" not in out.stdout
+    for f in ("result.npz", "servo_rms_hist.png", "servo_error_kept.png", "servo_outputs.png", "snapshots.png",
+              "animation.gif"):
         assert (tmp_path / f).stat().st_size > 0
     res = load(tmp_path / "result.npz")
     assert len(res) == 6 and res.meta["model"] == "crane" and res.meta["controller"]["name"] == "LagrangeCTC"

@@ -177,3 +177,18 @@ def test_public_figure(tmp_path):
     assert type(fig.canvas).__name__ == "FigureCanvasAgg" and fig.canvas.manager is None
     fig.subplots().plot([0, 1], [1, 0])
     _check_saves(fig, tmp_path, "figure")
+
+
+def test_names_and_units_of_the_example(crane, traj, rollout):
+    """An Example labels the servo errors with its task's names (x_C, ...) and the axes with SI
+    units; every Trajectory kind is accepted (inverse_dynamics, closed_loop)."""
+    for data in (traj, rollout):
+        fig = plot.plot_errors(data, crane)
+        assert fig.axes[0].get_ylabel() == "|σ| servo error [m]"
+        assert "|x_C|" in _legend_texts(fig) and fig.axes[1].get_ylabel() == "|φ| constraint error [m^2]"
+    fig = plot.plot_trajectory(rollout, crane, which=("q", "qd", "u"))
+    assert [ax.get_ylabel() for ax in fig.axes] == ["coordinates q [m]", "velocities q' [m/s]", "inputs u [N]"]
+    fig = plot.plot_servo_outputs([rollout], crane.servo)
+    assert [ax.get_ylabel() for ax in fig.axes] == ["Δx_C [m]", "Δz_C [m]", "Δh_cc [m]", "Δdz_34 [m]"]
+    fig = plot.plot_servo_outputs(rollout, crane.tasks["output"])  # output form: absolute h(q), p(t)
+    assert fig.axes[0].get_ylabel() == "x_C [m]"

@@ -112,12 +112,19 @@ class BatchResult:
         return Trajectory(**{name: self.trajectories[name][j] for name in Trajectory.ARRAYS})
 
     def summary(self) -> str:
-        """A text table: status counts, quantiles of the error metrics, peak inputs."""
-        lines = [f"{len(self)} tasks, {self.meta.get('model', '?')} / {self.meta.get('controller', {}).get('name', '?')}"]
+        """A text table: the shape (tasks, steps, time span), the task statuses by name with their
+        counts and the first failure (task, step, time), the worst servo and constraint residual
+        over all tasks (with the task), then quantiles of the error metrics over the successful
+        tasks and the peak inputs (the style of `jaxctc.Trajectory.summary`)."""
+        ts = np.asarray(self.ts)
+        span = f", t = {float(ts[0]):.6g} .. {float(ts[-1]):.6g} s" if ts.size else ""
+        lines = [f"{len(self)} tasks x {ts.size} steps{span}, {self.meta.get('model', '?')} / "
+                 f"{self.meta.get('controller', {}).get('name', '?')}"]
         lines.append("status: " + ", ".join(f"{k} {v}" for k, v in self.status_counts().items()))
+        lines += self._first_failure_and_worst(ts)
         ok = self.ok
         qs = (0.0, 0.5, 0.9, 0.99, 1.0)
-        head = f"{'metric (ok tasks)':<24}" + "".join(f"{'q' + format(q, 'g'):>12}" for q in qs)
+        head = f"{'metric (ok tasks)':<24}" + "".join(f"{'p' + format(100 * q, 'g'):>12}" for q in qs)
         lines += [head, "-" * len(head)]
         for name in ("servo_rms", "servo_max", "servo_final", "constraint_max", "settling_time"):
             if name not in self.metrics:
@@ -132,6 +139,28 @@ class BatchResult:
                 row = "".join(f"{x:>12.3e}" for x in np.quantile(up[:, i], qs, method="nearest"))
                 lines.append(f"{'|' + nm + '| peak':<24}{row}")
         return "\n".join(lines)
+
+    def _first_failure_and_worst(self, ts: np.ndarray) -> list[str]:
+        """`summary` lines: the first failure (earliest step, then lowest task) and the worst
+        servo_max / constraint_max over every task (NaN counts as worst)."""
+        lines = []
+        ff = np.asarray(self.metrics["first_failure"])
+        if np.any(ff >= 0):
+            failed = np.flatnonzero(ff >= 0)
+            i = int(failed[np.argmin(ff[failed])])  # the earliest step; among equal steps the lowest task
+            at = f" (t = {float(ts[ff[i]]):.6g} s)" if 0 <= ff[i] < ts.size else ""
+            lines.append(f"first failure: task {i} at step {int(ff[i])}{at} (task status "
+                         f"{Status(int(self.status[i])).name}); "
+                         f"{int(np.sum(~self.ok))} of {len(self)} tasks failed")
+        else:
+            lines.append("first failure: none")
+        for name, label in (("servo_max", "servo residual |sigma|"), ("constraint_max", "constraint residual |phi|")):
+            if name not in self.metrics or not len(self):
+                continue
+            v = np.asarray(self.metrics[name], np.float64)
+            i = int(np.argmax(np.where(np.isnan(v), np.inf, v)))
+            lines.append(f"worst {label}: {v[i]:.3e} (task {i}, all tasks)")
+        return lines
 
     # --- files ------------------------------------------------------------------------------------
     def _arrays(self) -> dict[str, np.ndarray]:

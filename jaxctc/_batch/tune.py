@@ -6,7 +6,7 @@ to the gains: the plant's Baumgarte gains alpha, beta (3.27), the servo gains K_
 4B).  `tune` runs `optax` on the batch-mean loss over a `jaxctc.TaskSet` (`jax.vmap` of
 `closed_loop` over tasks) and returns a `TuneResult`.  Losses: `losses`; shipped tuning
 problems: `jaxctc.models.baumgarte_problem`, `servo_problem`, `crane_servo_problem`; command
-line ``jaxctc tune``: `jaxctc._cli`; loss curves: `jaxctc.plot.plot_tuning`.
+line: ``jaxctc tune``; loss curves: `jaxctc.plot.plot_tuning`.
 
 How the gradient is computed
 ----------------------------
@@ -207,7 +207,7 @@ def tuning_objective(
 
 def _check_starts(plant, data, t0) -> None:
     """ValueError before any rollout when no train task has a usable start: every one is
-    inconsistent with phi = 0, phi' = 0 (beyond `jaxctc._checks.CONSISTENCY_TOL`) or not finite."""
+    inconsistent with phi = 0, phi' = 0 (beyond the consistency tolerance, 1e-6) or not finite."""
     q0, qd0, _, pp, _ = data
 
     def one(q, qd, pp_i):

@@ -4,6 +4,16 @@
     jaxctc evaluate --model NAME [--controller auto] --tasks N --seed S --out DIR [...]
     jaxctc models                                 the example models, their sizes and tasks
     jaxctc tune --model NAME --controller NAME --tasks N --steps K --out DIR   gradient gain tuning
+    jaxctc stability --model NAME --grid NAME=a:b:n NAME=a:b:n                 spectral-radius chart
+
+--model (evaluate, tune, stability) is a shipped model's name or a model of yours,
+FILE.py:FACTORY or package.module:FACTORY: a function with no arguments that returns a
+`jaxctc.models.Example` (`_user_model.load_model`; a missing file, attribute, a factory that
+raises or returns something else: one line, exit 2).  Its names and units
+(`Model(names=, units=)`, `ServoConstraint(names=, units=)`) label the tables and plots.
+evaluate and demo print a scenario paragraph, a table of quantiles p0 .. p100 with units and
+write result.npz and plots (servo outputs against their reference, mechanism snapshots, an
+animated GIF): `_report`.
 
 Every subcommand is one entry of `SUBCOMMANDS`: a help line, a function that adds its arguments
 to an `argparse` parser and a function that runs it (returns the exit code).  To add one, write
@@ -19,7 +29,7 @@ run (a solver error, out of memory) or a batch in which every task failed; 2 eve
 a controller the task cannot use, an unwritable or occupied output folder; argparse's own
 errors too).
 
-`--controller auto` applies the rule of `jaxctc.auto_controller` (`jaxctc._auto.choose`) to
+`--controller auto` applies the rule of `jaxctc.auto_controller` to
 `jaxctc.task_structure` at the example's start: LagrangeCTC for an orthogonal realisation,
 DerivativeArrayCTC otherwise, a non-minimum-phase task refused (exit 2); `jaxctc models` shows
 the same rule's choice from the structure stored with each example (`Example.structure`,

@@ -42,6 +42,11 @@ def _defaults_help(model_names=None) -> str:
         lines.append(f"  {name}: --disturbance {d['disturbance']:g} --noise {d['noise']:g} --dt {d['dt']:g}"
                      + (f" --horizon {d['horizon']:g}" if "horizon" in d else " --horizon t_final")
                      + (f"; gains {gains}" if gains else ""))
+    if model_names is None:
+        d = FALLBACK_DEFAULTS
+        lines.append(f"  a model of yours (--model FILE.py:FACTORY): its Example.cli_defaults, else --disturbance "
+                     f"{d['disturbance']:g} --noise {d['noise']:g} --dt {d['dt']:g} --horizon t_final and the "
+                     "controller's own gains; --controller auto computes jaxctc.task_structure at its start")
     return "\n".join(lines)
 
 
@@ -132,7 +137,7 @@ def _gain(text: str):
 
 def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, say=print):
     """The controller `name` for the task; "auto": the shared rule of `jaxctc.auto_controller` and
-    `inverse_dynamics` without method (`jaxctc._auto.choose`) on the task's structure at the
+    `inverse_dynamics` without method on the task's structure at the
     example's start."""
     import dataclasses
 
@@ -180,7 +185,12 @@ def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, sa
     return controller
 
 
-def _run_batch(args, *, model_name: str, controller_name: str, task_form: Optional[str] = None) -> int:
+def _run_batch(args, *, model: str, controller_name: str, task_form: Optional[str] = None) -> int:
+    """Sample --tasks tasks of the `Example` that `model` names (`load_model`: a shipped name,
+    FILE.py:FACTORY or module:FACTORY), evaluate them in closed loop, print the scenario and the
+    summary, write result.npz and the plots (`_report.write_plots`); the exit code.  The model is
+    built after `jax.distributed.initialize` (--distributed), which must come before any JAX
+    computation."""
     out = _writable_dir(args.out)
     from .._batch.results import check_overwrite
     from .._batch.checkpoint import checkpoint_run_id, remove_checkpoint
@@ -194,20 +204,20 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
 
     if args.distributed:
         _distributed_init(args)
+    from ._user_model import load_model
+
+    ex = load_model(model)
     import jax.numpy as jnp
 
-    import jaxctc
-    import jaxctc.models
     from .._batch.evaluate import evaluate
     from .._options import LoopOptions
     from .._simulate import Plant
     from .._batch.tasks import TaskSet
 
-    ex = jaxctc.models.get(model_name)
     servo = ex.servo
     if task_form is not None:
         if task_form not in ex.tasks:
-            raise UsageError(f"model {model_name!r} has no task {task_form!r}; tasks: {list(ex.tasks)}")
+            raise UsageError(f"model {ex.name!r} has no task {task_form!r}; tasks: {list(ex.tasks)}")
         servo = ex.tasks[task_form]
     task = _task_name(ex, servo)
     d = dict(FALLBACK_DEFAULTS, horizon=ex.t_final, **ex.cli_defaults)  # the model's defaults, then the options
@@ -222,6 +232,7 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
     controller = _make_controller(controller_name, ex, servo, task, dict(args.gain), dt, say)
     say(f"model {ex.name}/{task}: {args.tasks} tasks, horizon {horizon:g} s, dt {dt:g} s, disturbance {disturbance:g}, "
         f"noise {noise:g}, settle_tol {args.settle_tol:g}")
+    from . import _report
     ts = jnp.arange(samples, dtype=float) * dt  # (float: also under strict dtype promotion)
     t0 = time.perf_counter()
     if args.tasks >= SAMPLE_NOTICE:  # one compiled program over every task: say so before it runs
@@ -235,6 +246,8 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
         raise UsageError(f"--target-radius {args.target_radius:g}: {' '.join(str(e).split())}") from None
     if args.tasks >= SAMPLE_NOTICE:
         say(f"  sampled in {time.perf_counter() - t0:.1f} s", flush=True)
+    say(_report.scenario(ex, task, servo, controller, tasks, horizon=horizon, dt=dt, substeps=args.substeps,
+                         disturbance=disturbance, noise=noise))
     keep = list(range(n_keep))
     if jax.process_index() == 0:
         _Compiling.start(f"compiling the closed loop of {type(controller).__name__} on {ex.name} (first chunk)")
@@ -243,8 +256,8 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
             Plant(ex.model), controller, tasks, ts, substeps=args.substeps,
             options=LoopOptions(disturbance_std=disturbance, noise_std=noise), chunk_size=chunk, settle_tol=args.settle_tol, keep=keep, progress=not args.no_progress,
             checkpoint=ckdir, resume=args.resume,
-            metadata=dict(model=ex.name, task=task, seed=args.seed, command=" ".join(sys.argv[1:]) or None,
-                          input_names=list(ex.model.name_of("u", ex.dims.l))),
+            metadata=dict(model=ex.name, model_spec=getattr(args, "model", ex.name), task=task, seed=args.seed,
+                          command=" ".join(sys.argv[1:]) or None, **_report.servo_meta(ex, servo)),
             on_chunk=lambda i, n: _Compiling.stop())
     finally:
         _Compiling.stop()
@@ -253,12 +266,12 @@ def _run_batch(args, *, model_name: str, controller_name: str, task_form: Option
         return 0
     path = result.save(result_path, overwrite=args.overwrite)
     remove_checkpoint(ckdir)  # the result is written: the chunks are no longer needed
-    print(result.summary())
+    print(_report.summary_table(result, ex, servo))
     print(f"wall time {wall:.1f} s for {len(result)} tasks ({result.meta['devices']} device(s), "
           f"chunk {result.meta['chunk_size']})")
     print(f"result: {path}")
     if not args.no_plots:
-        for p in _plots(result, out):
+        for p in _report.write_plots(result, out, ex, servo, tasks):
             print(f"plot:   {p}")
     if not result.ok.any():
         sys.stderr.write(f"jaxctc: error: every task failed ({len(result)} of {len(result)}); see the status counts "
@@ -404,19 +417,16 @@ def _check_memory(samples: int, tasks: int, chunk: int, keep: int, dims, task_by
                      "or lower --chunk-size or --keep")
 
 
-def _check_tune_size(args, problem) -> None:
+def _check_tune_size(args, problem, ex) -> None:
     """`jaxctc tune`'s --t-final and --tasks against `MAX_SAMPLES` and the memory (`_check_tune_memory`)
     before the tuning problem (`problem`: `servo_problem` or `baumgarte_problem`, at its default dt)
-    is built or sampled."""
+    is built or sampled; `ex`: the `Example` of --model."""
     import inspect
-
-    import jaxctc.models
 
     dt = getattr(inspect.signature(problem).parameters.get("dt"), "default", None)
     if not isinstance(dt, float):  # not a shipped problem (a stand-in): nothing to estimate
         return
     samples = _samples(args.t_final, dt, ("--t-final", "dt"))
-    ex = jaxctc.models.get(args.model)
     _check_tune_memory(samples, args.tasks, ex.dims, _task_bytes(ex, ex.servo), args.t_final, dt)
 
 
@@ -444,40 +454,3 @@ def _task_name(ex, servo) -> str:
         if v is servo:
             return k
     return "custom"
-
-
-def _plots(result, out: str) -> list[str]:
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    paths = []
-    ok = result.ok
-    fig, ax = plt.subplots(figsize=(6, 4))
-    v = result["servo_rms"][ok]
-    if v.size:
-        ax.hist(v, bins=min(40, max(5, v.size // 5)), color="C0")
-    ax.set_xlabel("RMS servo error |sigma| (task units)")
-    ax.set_ylabel("tasks")
-    ax.set_title(f"{result.meta.get('model')} / {result.meta['controller']['name']}: {int(ok.sum())} of {len(result)} ok")
-    fig.tight_layout()
-    paths.append(os.path.join(out, "servo_rms_hist.png"))
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
-    if result.kept.size:
-        fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-        for j, task in enumerate(result.kept):
-            r = result.trajectory(int(task))
-            axes[0].semilogy(r.t, np.maximum(np.linalg.norm(r.servo_error, axis=-1), 1e-16), label=f"task {task}")
-            axes[1].plot(r.t, r.u[:, 0], color=f"C{j % 10}")
-        axes[0].axhline(result.meta["settle_tol"], color="k", ls=":", lw=0.8,
-                        label=f"settling threshold {result.meta['settle_tol']:g}")
-        axes[0].set_ylabel("|servo error|")
-        axes[0].legend(fontsize=7)
-        names = result.meta.get("input_names") or ["u0"]
-        axes[1].set_ylabel(f"input {names[0]}")
-        axes[1].set_xlabel("t (s)")
-        fig.tight_layout()
-        paths.append(os.path.join(out, "servo_error_kept.png"))
-        fig.savefig(paths[-1], dpi=100)
-        plt.close(fig)
-    return paths

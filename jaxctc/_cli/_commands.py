@@ -11,6 +11,7 @@ import time
 from ._common import EXIT_USAGE, UsageError, _nonneg_int, _positive_float, _positive_int, _seed, controller_class
 from ._batch import (CONTROLLERS, _Compiling, _add_run_options, _check_tune_size, _defaults_help, _run_batch,
                      _task_name, _writable_dir)
+from ._user_model import MODEL_HELP, load_model
 
 
 # ------------------------------------------------------------------------------------------------
@@ -26,11 +27,11 @@ def _demo_args(p):
 
 def _demo_run(args) -> int:
     """Crane of the source text (Fig. 3.1) under LagrangeCTC, with a mismatched, disturbed plant."""
-    return _run_batch(args, model_name="crane", controller_name="lagrange")
+    return _run_batch(args, model="crane", controller_name="lagrange")
 
 
 def _evaluate_args(p):
-    p.add_argument("--model", required=True, help="example model (see 'jaxctc models')")
+    p.add_argument("--model", required=True, help=MODEL_HELP)
     p.add_argument("--controller", default="auto", choices=CONTROLLERS,
                    help="controller (default auto, the rule of jaxctc.auto_controller: lagrange (LagrangeCTC) when "
                         "the task's realisation is orthogonal, derivative_array (DerivativeArrayCTC) otherwise, a "
@@ -42,11 +43,7 @@ def _evaluate_args(p):
 
 
 def _evaluate_run(args) -> int:
-    import jaxctc.models
-
-    if args.model not in jaxctc.models.available():
-        raise UsageError(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
-    return _run_batch(args, model_name=args.model, controller_name=args.controller, task_form=args.task)
+    return _run_batch(args, model=args.model, controller_name=args.controller, task_form=args.task)
 
 
 def _models_args(p):
@@ -83,8 +80,21 @@ def _models_run(args) -> int:
     return 0
 
 
+def _structure_info(ex) -> dict:
+    """`Example.task_info` of the default task: stored for the shipped models, else computed with
+    `jaxctc.task_structure` at the example's start (a model of yours)."""
+    from ..models._base import task_info
+
+    if ex.default_task in ex.structure:
+        return ex.task_info()
+    from .._structure import task_structure
+
+    st = task_structure(ex.model, ex.servo, ex.q0, ex.qd0, 0.0)
+    return task_info({"relative_degree": tuple(st.relative_degree), "realisation": st.realisation})
+
+
 def _tune_args(p):
-    p.add_argument("--model", default="crane", help="example model (see 'jaxctc models'; default crane)")
+    p.add_argument("--model", default="crane", help=MODEL_HELP + " (default crane)")
     p.add_argument("--controller", default="auto", choices=("auto", "lagrange", "discretization", "baumgarte"),
                    help="'lagrange' (K_alpha, K_beta), 'discretization' (K_P, K_D), or 'baumgarte' "
                         "(plant alpha, beta; crane only, tuning problem 1); default auto: lagrange for an orthogonal "
@@ -105,10 +115,6 @@ def _tune_args(p):
 
 def _tune_run(args) -> int:
     """Gradient tuning (`jaxctc.tune`) of a shipped problem: gains.json, history.json, history.csv, loss.png."""
-    import jaxctc.models
-
-    if args.model not in jaxctc.models.available():
-        raise UsageError(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
     out = _writable_dir(args.out)  # checked (created, probe file written and removed) before any work
     if not args.overwrite:
         from .._batch.results import ResultFileError
@@ -117,6 +123,7 @@ def _tune_run(args) -> int:
             if os.path.lexists(os.path.join(out, name)):
                 raise ResultFileError(os.path.join(out, name), "holds the result of an earlier tuning run; pass "
                                                                "--overwrite to replace it, or use another --out")
+    ex = load_model(args.model)
     import json
 
     import numpy as np
@@ -126,20 +133,22 @@ def _tune_run(args) -> int:
     from ..models import baumgarte_problem, servo_problem
 
     if args.controller == "auto":
-        from ..models._base import task_info
-
-        mod = __import__(f"jaxctc.models.{args.model}", fromlist=["STRUCTURE"])
-        info = task_info(mod.STRUCTURE[mod.DEFAULT_TASK])
+        info = _structure_info(ex)
         args.controller = "lagrange" if info["controller"] == "lagrange" else "discretization"
-        print(f"controller: auto -> {args.controller} ({args.model}/{mod.DEFAULT_TASK}: {info['why']})")
+        print(f"controller: auto -> {args.controller} ({ex.name}/{ex.default_task}: {info['why']})")
     if args.controller == "baumgarte" and args.model != "crane":
         raise UsageError("--controller baumgarte is defined for --model crane only")
-    _check_tune_size(args, baumgarte_problem if args.controller == "baumgarte" else servo_problem)  # exit 2: too large
+    _check_tune_size(args, baumgarte_problem if args.controller == "baumgarte" else servo_problem, ex)  # exit 2
     if args.controller == "baumgarte":
         prob = baumgarte_problem(n_train=args.tasks, n_val=args.tasks, t_final=args.t_final, seed=args.seed)
     else:
-        prob = servo_problem(args.model, controller_class(args.controller), n_train=args.tasks, n_val=args.tasks,
-                             t_final=args.t_final, seed=args.seed)
+        try:
+            prob = servo_problem(ex, controller_class(args.controller), n_train=args.tasks, n_val=args.tasks,
+                                 t_final=args.t_final, seed=args.seed)
+        except ValueError as e:  # a model of yours whose default task TaskSet.sample cannot perturb
+            if "TaskSet.sample" not in str(e):
+                raise
+            raise UsageError(f"--model {args.model}: {' '.join(str(e).split())}") from None
     from tqdm.auto import tqdm
 
     _Compiling.start("tune: compiling (validation forward pass, then the gradient step)")
@@ -159,7 +168,7 @@ def _tune_run(args) -> int:
     finally:
         _Compiling.stop()
         bar.close()
-    summary = dict(model=args.model, controller=args.controller, problem=prob.description,
+    summary = dict(model=ex.name, model_spec=args.model, controller=args.controller, problem=prob.description,
                    params_to_tune=list(prob.params_to_tune), loss=repr(prob.loss), **res.to_dict())
     with open(os.path.join(out, "gains.json"), "w") as f:
         json.dump(dict(gains=summary["gains"], initial_gains=summary["initial_gains"]), f, indent=2)
@@ -208,7 +217,7 @@ def _grid_axis(text: str):
 
 
 def _stability_args(p):
-    p.add_argument("--model", default="crane", help="example model (see 'jaxctc models'; default crane)")
+    p.add_argument("--model", default="crane", help=MODEL_HELP + " (default crane)")
     p.add_argument("--controller", default="lagrange", choices=tuple(STABILITY_GAINS), help="controller (default lagrange)")
     p.add_argument("--task", default=None, help="task form of the model (default: its default task)")
     p.add_argument("--grid", nargs=2, type=_grid_axis, metavar="NAME=a:b:n",
@@ -231,17 +240,13 @@ def _stability_run(args) -> int:
     stability_chart.png and stability_chart.npz in OUT."""
     import functools
 
-    import jaxctc.models
-
     def usage(msg):  # a mistake in the arguments: one line, exit 2, as argparse does
         sys.stderr.write(f"jaxctc stability: error: {msg} (see 'jaxctc stability --help')\n")
         return EXIT_USAGE
 
-    if args.model not in jaxctc.models.available():
-        return usage(f"unknown model {args.model!r}; available: {', '.join(jaxctc.models.available())}")
-    ex = jaxctc.models.get(args.model)
+    ex = load_model(args.model)
     if args.task is not None and args.task not in ex.tasks:
-        return usage(f"model {args.model!r} has no task {args.task!r}; tasks: {', '.join(ex.tasks)}")
+        return usage(f"model {ex.name!r} has no task {args.task!r}; tasks: {', '.join(ex.tasks)}")
     names = [n for n, _ in args.grid]
     allowed = STABILITY_GAINS[args.controller] + ("dt",)
     if len(set(names)) != 2 or not set(names) <= set(allowed):
@@ -263,12 +268,12 @@ def _stability_run(args) -> int:
                             substeps=args.substeps)
     wall = time.perf_counter() - t
     chart.save(os.path.join(out, "stability_chart.npz"))
-    plot.plot_stability_chart(chart, title=f"{args.model}, {args.controller}, "
+    plot.plot_stability_chart(chart, title=f"{ex.name}, {args.controller}, "
                                            + ("" if chart.dt is None else f"dt = {chart.dt:g} s, ")
                                            + f"delay {args.delay}").savefig(os.path.join(out, "stability_chart.png"),
                                                                             dpi=100)
     r = chart.spectral_radius
-    print(f"jaxctc stability: {args.model} ({_task_name(ex, servo)}), {args.controller}, {r.size} grid points in "
+    print(f"jaxctc stability: {ex.name} ({_task_name(ex, servo)}), {args.controller}, {r.size} grid points in "
           f"{wall:.1f} s: {int(chart.stable.sum())} stable (spectral radius < 1), radius {r.min():.4g} .. {r.max():.4g}")
     print(f"  wrote {out}/stability_chart.png, stability_chart.npz")
     return 0

@@ -402,10 +402,10 @@ class DerivativeArrayCTC(Controller):
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
         """Eager checks before a run: warns on float32 data; raises when the model or the task do
-        not fit q0 (`jaxctc._checks.controller_task`: the servo's shape (l,), the mass matrix and
+        not fit q0 (the checks every controller shares: the servo's shape (l,), the mass matrix and
         the independence of the constraints at q0), when 'bandwidth' is not a positive scalar,
         'alpha', 'beta' not scalars or (m,) vectors >= 0, or explicit per-output gains not l
-        vectors of r_i positive entries (`jaxctc._checks.per_output_gains`).
+        vectors of r_i positive entries.
 
         Arguments:
             q0: (n,) first state; t0: its time (qd0, dt: accepted for the `Controller` protocol).

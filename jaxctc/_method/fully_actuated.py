@@ -27,7 +27,7 @@ __all__ = ["FullyActuated"]
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class FullyActuated(InverseDynamicsMethod):
-    """Newton on [phi; sigma](q, t) = 0 at every time of the grid (docs/theory.md, section 4C).
+    """Newton on ``[phi; sigma](q, t) = 0`` at every time of the grid (docs/theory.md, section 4C).
 
     Arguments:
         tol, max_iter: Newton tolerance on the scaled residual and iteration bound (static).

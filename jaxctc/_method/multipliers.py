@@ -380,7 +380,7 @@ class LagrangeCTC(Controller):
         return ControlOutput(sol.u, state, sol.status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
-        """Raise if the model or the task do not fit q0 (`jaxctc._checks.controller_task`: the
+        """Raise if the model or the task do not fit q0 (the checks every controller shares: the
         servo's shape (l,), the gains' shapes and signs, the mass matrix and the independence of
         the constraints at q0), or if acceleration-level CTC is impossible at q0 (tangential
         realisation)."""

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from .._model import Model, ServoConstraint, validate_servo
 from ..natural import Mechanism
 
-__all__ = ["Example", "example", "smoothstep9", "rest_to_rest", "CLI_DEFAULT_KEYS"]
+__all__ = ["Example", "example", "smoothstep9", "rest_to_rest", "CLI_DEFAULT_KEYS", "si_units"]
 
 #: keys of `Example.cli_defaults` (each optional; the command line has a fallback for each)
 CLI_DEFAULT_KEYS = ("disturbance", "noise", "horizon", "dt", "gains")
@@ -42,7 +42,7 @@ class Example:
             "tangential" | "mixed"}}, the `jaxctc.task_structure` of each task at (q0, qd0, 0)
             stored as static metadata (no compilation to read it; tests/test_cli.py checks it
             against `jaxctc.task_structure`).  `jaxctc models` prints it with the controller the
-            shared rule (`jaxctc._auto.rule`) picks from it; ``jaxctc evaluate --controller auto``
+            shared rule (that of `jaxctc.auto_controller`) picks from it; ``jaxctc evaluate --controller auto``
             applies the same rule to `jaxctc.task_structure` at the start (docs/theory.md, section 4).
         cli_defaults: the command line's defaults for this model (`CLI_DEFAULT_KEYS`):
             "disturbance" and "noise" (std, generalised force / measurement), "horizon" and "dt"
@@ -301,6 +301,17 @@ def _check_cli_defaults(cli_defaults, where):
                          f"among {list(CLI_CONTROLLERS)}, got {bad}")
 
 
+def si_units(mechanism: Mechanism, model: Optional[Model] = None) -> Model:
+    """The model of a natural-coordinate `mechanism` (default ``mechanism.build()``) with SI units
+    (`Model.units`): coordinates (point positions) in m, forces and cable tensions in N, torques
+    in N m, bar / distance constraints (|P2 - P1|^2 - L^2) in m^2 and sliders in m."""
+    model = mechanism.build() if model is None else model
+    inputs = {"cable": "N", "force": "N", "torque": "N m"}
+    constraints = {"bar": "m^2", "distance": "m^2", "slider": "m"}
+    return model.replace(units={"q": ("m",) * mechanism.n, "u": tuple(inputs.get(k, "") for k, _ in mechanism._inputs),
+                                "phi": tuple(constraints.get(k, "") for k, _ in mechanism._constraints)})
+
+
 def _rest_to_rest_params(start, target, T, **more) -> dict:
     """Servo params {"start", "target", "T", **more} of a `rest_to_rest` reference, as float arrays
     (the form `TaskSet.sample` perturbs)."""
@@ -312,7 +323,7 @@ def _rest_to_rest_params(start, target, T, **more) -> dict:
 def task_info(entry: Mapping[str, Any]) -> dict:
     """A `Example.structure` entry plus "controller", the one ``--controller auto`` picks
     ("lagrange" for an orthogonal realisation, "derivative_array" otherwise), and "why" (one line):
-    the shared rule `jaxctc._auto.rule` on the stored realisation (no compilation)."""
+    the shared rule of `jaxctc.auto_controller` on the stored realisation (no compilation)."""
     from .._auto import CLI_NAMES, rule
 
     info = dict(entry)

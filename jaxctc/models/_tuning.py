@@ -31,6 +31,7 @@ from .._batch.losses import constraint_drift_loss, input_rate_loss, tracking_los
 from .._simulate import Plant, consistent_initial_conditions
 from .._batch.tasks import TaskSet
 from .._batch.tune import TuneResult, tune
+from ._base import Example
 from ._registry import get
 
 __all__ = ["TuningProblem", "baumgarte_problem", "servo_problem", "crane_servo_problem"]
@@ -126,7 +127,7 @@ def _push(magnitude: float, t_on: float, n: int, idx: Sequence[int]):
 
 
 def servo_problem(
-    model: str = "crane",
+    model: "str | Example" = "crane",
     controller: type = LagrangeCTC,
     *,
     n_train: int = 6,
@@ -152,12 +153,19 @@ def servo_problem(
     Loss: 1e4 * (`tracking_loss` + rate_weight * `input_rate_loss`).
 
     Arguments:
-        model: a `jaxctc.models` name; controller: the controller class, `jaxctc.LagrangeCTC`
+        model: a `jaxctc.models` name, or an `Example` (a model of yours, whose default task is a
+            rest-to-rest reference `TaskSet.sample` can perturb); controller: the controller class, `jaxctc.LagrangeCTC`
             (tunes K_alpha, K_beta) or `jaxctc.DiscretizationCTC` (tunes K_P, K_D).
     Returns:
         `TuningProblem`.
     """
-    ex = get(model)
+    if isinstance(model, Example):
+        ex, model = model, model.name
+    elif isinstance(model, str):
+        ex = get(model)
+    else:
+        raise TypeError(f"servo_problem: argument 'model' must be a jaxctc.models name or a jaxctc.models.Example, "
+                        f"got {type(model).__name__}")
     plant = Plant(ex.model)
     if controller is LagrangeCTC:
         ctrl = LagrangeCTC(ex.model, ex.servo)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, _rest_to_rest_params, example, rest_to_rest
+from ._base import Example, _rest_to_rest_params, example, rest_to_rest, si_units
 
 __all__ = ["cartpole", "sigma_cart", "sigma_tip"]
 
@@ -85,8 +85,9 @@ def cartpole(
     mech.bar("cart", "tip", mass=m_bar, length=L, name="pendulum")
     mech.force("cart", (1.0, 0.0), name="F")
     ref = _rest_to_rest_params([start], [target], T)
-    tasks = {"collocated": ServoConstraint(sigma_cart, ref), "noncollocated": ServoConstraint(sigma_tip, ref)}
+    tasks = {"collocated": ServoConstraint(sigma_cart, ref, names=("x_cart",), units=("m",)),
+             "noncollocated": ServoConstraint(sigma_tip, ref, names=("x_tip",), units=("m",))}
     q0 = jnp.asarray([start, 0.0, start, L if upright else -L], jnp.result_type(float))
-    return example(mech, DEFAULT_TASK, q0, None, t_final, tasks=tasks, structure=STRUCTURE, cli_defaults=CLI_DEFAULTS,
+    return example(si_units(mech), DEFAULT_TASK, q0, None, t_final, mechanism=mech, tasks=tasks, structure=STRUCTURE, cli_defaults=CLI_DEFAULTS,
                    description="Cart on a rail (slider z = 0) with a pendulum bar to a tip point mass; one horizontal "
                    "force on the cart; n = 4, m = 2, l = 1.  Default task: cart position (collocated).")

@@ -8,7 +8,7 @@ import numpy as np
 
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, _rest_to_rest_params, example, rest_to_rest
+from ._base import Example, _rest_to_rest_params, example, rest_to_rest, si_units
 
 __all__ = ["crane", "Sc", "Su", "configuration", "reference", "h", "p", "qc_ref", "sigma_general"]
 
@@ -148,13 +148,15 @@ def crane(
     mech.cable("P2", "P4", name="F24")
     mech.thruster("payload", (1.0, 0.0), frame="bar", name="FT")
     ref = _rest_to_rest_params(start, target, T, L34=L34)
+    out = dict(names=("x_C", "z_C", "h_cc", "dz_34"), units=("m", "m", "m", "m"))  # (3.16)-(3.18)
     tasks = {
-        "general": ServoConstraint(sigma_general, ref),
-        "output": ServoConstraint.output(h, p, ref),
-        "coordinates": ServoConstraint.coordinates(Sc, qc_ref, ref),
+        "general": ServoConstraint(sigma_general, ref, **out),
+        "output": ServoConstraint.output(h, p, ref, **out),
+        "coordinates": ServoConstraint.coordinates(Sc, qc_ref, ref, names=("z2", "x3", "z3", "z4"), units=("m",) * 4),
     }
     q0 = jax.jit(configuration)(ref["start"], ref["L34"])  # one program, not one per operation
-    return example(mech, DEFAULT_TASK, q0, None, t_final, tasks=tasks, structure=STRUCTURE, cli_defaults=CLI_DEFAULTS,
+    return example(si_units(mech), DEFAULT_TASK, q0, None, t_final, mechanism=mech, tasks=tasks, structure=STRUCTURE,
+                   cli_defaults=CLI_DEFAULTS,
                    extras={"Sc": Sc, "Su": Su, "configuration": configuration, "reference": reference},
                    description="Crane-like robot of Fig. 3.1 (planar Acroboter): connector P2 on a cable from the "
                    "ceiling point P1, payload bar P3-P4 on two cables from P2, fan thrust along the bar; "

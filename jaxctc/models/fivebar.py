@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, _rest_to_rest_params, circle_intersection, example, rest_to_rest
+from ._base import Example, _rest_to_rest_params, circle_intersection, example, rest_to_rest, si_units
 
 __all__ = ["fivebar", "sigma_coupler", "inverse_kinematics"]
 
@@ -86,7 +86,8 @@ def fivebar(
     mech.torque("BD", name="tauB")
     ref = _rest_to_rest_params(start, target, T)
     q0 = inverse_kinematics(ref["start"], (0.0, 0.0), (base, 0.0), crank, distal)
-    return example(mech, DEFAULT_TASK, q0, None, t_final, tasks={"coupler": ServoConstraint(sigma_coupler, ref)},
+    return example(si_units(mech), DEFAULT_TASK, q0, None, t_final, mechanism=mech,
+                   tasks={"coupler": ServoConstraint(sigma_coupler, ref, names=("x_E", "z_E"), units=("m", "m"))},
                    structure=STRUCTURE, cli_defaults=CLI_DEFAULTS, extras={"inverse_kinematics": inverse_kinematics},
                    description="Closed-loop five-bar linkage with torques on the two grounded cranks; n = 6, m = 4, "
                    "l = 2 (fully actuated).  Task: coupler point E.")

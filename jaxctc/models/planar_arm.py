@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, _rest_to_rest_params, circle_intersection, example, rest_to_rest
+from ._base import Example, _rest_to_rest_params, circle_intersection, example, rest_to_rest, si_units
 
 __all__ = ["planar_arm", "sigma_tip", "inverse_kinematics"]
 
@@ -79,7 +79,8 @@ def planar_arm(
     mech.torque("link2", reaction="link1", name="tau2")
     ref = _rest_to_rest_params(start, target, T)
     q0 = inverse_kinematics(ref["start"], L1, L2)
-    return example(mech, DEFAULT_TASK, q0, None, t_final, tasks={"tip": ServoConstraint(sigma_tip, ref)},
+    return example(si_units(mech), DEFAULT_TASK, q0, None, t_final, mechanism=mech,
+                   tasks={"tip": ServoConstraint(sigma_tip, ref, names=("x_tip", "z_tip"), units=("m", "m"))},
                    structure=STRUCTURE, cli_defaults=CLI_DEFAULTS, extras={"inverse_kinematics": inverse_kinematics},
                    description="Two-link arm (base fixed, elbow and tip free points, two bars) with joint torques; "
                    "n = 4, m = 2, l = 2 (fully actuated).  Task: tip position.")

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from .. import _config
 from .._model import ServoConstraint
 from ..natural import Mechanism
-from ._base import Example, _rest_to_rest_params, example, rest_to_rest
+from ._base import Example, _rest_to_rest_params, example, rest_to_rest, si_units
 
 __all__ = ["trolley_crane", "sigma_load", "exact_solution", "exact_inputs", "ExactSolution"]
 
@@ -139,10 +139,10 @@ def trolley_crane(
     mech.slider("trolley", axis=(1.0, 0.0), origin=(0.0, 0.0), name="rail")
     mech.force("trolley", (1.0, 0.0), name="F")
     mech.cable("trolley", "load", name="T")
-    model = mech.build()
+    model = si_units(mech)
     ref = _rest_to_rest_params(start, target, T)
     ex0 = _config.jit(exact_solution)(0.0, model.params, ref)
-    return example(model, DEFAULT_TASK, ex0.q, ex0.qd, t_final, tasks={"load": ServoConstraint(sigma_load, ref)},
+    return example(model, DEFAULT_TASK, ex0.q, ex0.qd, t_final, tasks={"load": ServoConstraint(sigma_load, ref, names=("x_p", "z_p"), units=("m", "m"))},
                    mechanism=mech, structure=STRUCTURE, cli_defaults=CLI_DEFAULTS,
                    extras={"exact_solution": exact_solution, "exact_inputs": exact_inputs},
                    description="Gantry crane: trolley on a rail (slider z = 0) driven by F, load point mass on a "

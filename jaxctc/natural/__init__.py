@@ -36,8 +36,8 @@ differentiated.  Parameter keys: ``"g"``; ``"m_<point>"`` (point mass); ``"m_<ba
 ``"L_<bar>"``, ``"com_<bar>"`` (centre-of-mass fraction), ``"J_<bar>"``; ``"r_<fixed point>"``;
 ``"d_<thruster>"``, ``"s_<thruster>"`` (application fraction along its bar); ``"k_<spring>"``,
 ``"l0_<spring>"``; ``"c_<damper>"`` (damper coefficient); ``"L_<distance>"``; ``"axis_<slider>"``,
-``"origin_<slider>"``.  (The builder state is here; the records of a built mechanism (`Drawing`)
-and its model functions are in `jaxctc.natural._functions`.)
+``"origin_<slider>"``.  ``Mechanism.drawing()`` returns the records of a built mechanism (`Drawing`)
+for plots.
 """
 
 from __future__ import annotations

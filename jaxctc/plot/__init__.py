@@ -7,8 +7,10 @@ Figure for your own plots.  matplotlib is imported lazily, on the first call, so
 ``import jaxctc`` does not pay for it.
 
 - time histories: `plot_trajectory` (q, q', u, lam, errors of a `Trajectory`, labelled with
-  the model's coordinate, input and constraint names), `plot_errors` (servo error sigma (3.3) and
-  constraint error phi (3.2) of a `Trajectory`, log scale);
+  the model's coordinate, input and constraint names and units, `Model.names` / `Model.units`),
+  `plot_errors` (servo error sigma (3.3), named after `ServoConstraint.names`, and constraint
+  error phi (3.2) of a `Trajectory`, log scale), `plot_servo_outputs` (reference and actual
+  servo outputs of one or more Trajectories);
 - batch views of a `jaxctc.BatchResult`: `plot_error_distribution`, `plot_status_counts`,
   `plot_error_vs_parameter`; of a `jaxctc.TuneResult` (`jaxctc.tune`): `plot_tuning`;
 - mechanism drawings of natural-coordinate models (`jaxctc.natural.Drawing`, from
@@ -21,13 +23,16 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .._names import with_unit
 from ._figure import _np, figure
 from ._mechanism import animate, draw_mechanism, plot_snapshots
+from ._servo import plot_servo_outputs
 
 __all__ = [
     "figure",
     "plot_trajectory",
     "plot_errors",
+    "plot_servo_outputs",
     "plot_error_distribution",
     "plot_status_counts",
     "plot_error_vs_parameter",
@@ -57,6 +62,11 @@ def _model_of(model):
     return getattr(model, "model", model) if not hasattr(model, "name_of") else model
 
 
+def _servo_of(model, servo):
+    """The task whose names and units label the servo errors: `servo`, else an Example's default task."""
+    return servo if servo is not None else getattr(model, "servo", None)
+
+
 def _names(model, kind: str, count: int) -> tuple[str, ...]:
     if model is None:
         return tuple(f"{kind}{i}" for i in range(count))
@@ -66,21 +76,67 @@ def _names(model, kind: str, count: int) -> tuple[str, ...]:
     return names
 
 
-def _labels(model, which: str, count: int) -> tuple[str, ...]:
-    """Legend labels of the columns of field `which`, from the model's names."""
-    if which == "q":
-        return _names(model, "q", count)
+def _units(model, kind: str, count: int) -> tuple[str, ...]:
+    unit_of = getattr(_model_of(model), "unit_of", None) if model is not None else None
+    return tuple(unit_of(kind, count)) if unit_of is not None else ("",) * count
+
+
+def _series(model, which: str, count: int, servo=None) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(legend names, units) of the columns of field `which`, from the model's (and the task's) names
+    and units."""
+    if which in ("q", "u"):
+        return _names(model, which, count), _units(model, which, count)
     if which == "qd":
-        return tuple(f"{n}'" for n in _names(model, "q", count))
-    if which == "u":
-        return _names(model, "u", count)
+        return (tuple(f"{n}'" for n in _names(model, "q", count)),
+                tuple(f"{u}/s" if u else "" for u in _units(model, "q", count)))
     if which in ("lam", "constraint_error"):
         sym = "λ" if which == "lam" else "φ"
-        return tuple(f"{sym}[{n}]" for n in _names(model, "phi", count))
+        units = _units(model, "phi", count) if which == "constraint_error" else ("",) * count
+        return tuple(f"{sym}[{n}]" for n in _names(model, "phi", count)), units
     if which == "servo_error":
-        # one servo-constraint per input: name them after the input they are paired with
-        return tuple(f"σ{i + 1}" for i in range(count))
+        servo = _servo_of(model, servo)
+        if servo is None or not hasattr(servo, "name_of"):
+            return tuple(f"σ{i + 1}" for i in range(count)), ("",) * count
+        names = tuple(servo.name_of(count))
+        return (tuple(f"σ{n[5:]}" if n.startswith("sigma") and n[5:].isdigit() else n for n in names),
+                tuple(servo.unit_of(count)))
     raise ValueError(f"unknown field {which!r}")
+
+
+def _labels(model, which: str, count: int, servo=None) -> tuple[str, ...]:
+    """Legend labels of the columns of field `which`, from the model's names."""
+    return _series(model, which, count, servo)[0]
+
+
+def _axis(long: str, names, units) -> tuple[str, list[str]]:
+    """(y label, legend labels): one shared unit goes on the axis ("coordinates q [m]"), several
+    on each legend entry ("x_C [m]", "alpha [rad]")."""
+    shared = set(units)
+    if len(shared) == 1:
+        return with_unit(long, units[0] if units else ""), list(names)
+    return long, [with_unit(n, u) for n, u in zip(names, units)]
+
+
+def _require_trajectory(traj, where: str) -> None:
+    if hasattr(traj, "trajectory") and hasattr(traj, "metrics"):
+        raise TypeError(f"{where}: argument 'traj' must be a jaxctc.Trajectory, got a BatchResult; pass one of its "
+                        "kept tasks, result.trajectory(i), or use the batch views (plot_error_distribution, ...)")
+    if not hasattr(traj, "t") or not hasattr(traj, "q"):
+        raise TypeError(f"{where}: argument 'traj' must be a jaxctc.Trajectory (simulate, closed_loop, "
+                        f"inverse_dynamics, BatchResult.trajectory), got {type(traj).__name__}")
+
+
+def _require_batch(result, where: str) -> None:
+    if not hasattr(result, "metrics"):
+        raise TypeError(f"{where}: argument 'result' must be a jaxctc.BatchResult (jaxctc.evaluate, jaxctc.load), "
+                        f"got {type(result).__name__}" + ("; for one Trajectory use plot_errors / plot_trajectory"
+                                                          if hasattr(result, "q") else ""))
+
+
+def _result_unit(result) -> str:
+    """The shared unit of a batch's servo errors (the command line stores "servo_units"), else ""."""
+    units = set((getattr(result, "meta", None) or {}).get("servo_units") or ())
+    return units.pop() if len(units) == 1 else ""
 
 
 def _mark_failures(ax, t: np.ndarray, status) -> None:
@@ -108,7 +164,7 @@ def _finish(fig, axes, title):
 
 
 def plot_trajectory(traj, model=None, *, which: Sequence[str] = ("q", "u", "lam"), title: Optional[str] = None,
-                    figsize=None):
+                    figsize=None, servo=None):
     """Time histories of a `jaxctc.Trajectory`, one panel per field.
 
     Arguments:
@@ -120,9 +176,14 @@ def plot_trajectory(traj, model=None, *, which: Sequence[str] = ("q", "u", "lam"
         which: fields to plot, any of "q", "qd", "u", "lam", "servo_error", "constraint_error";
             fields with no columns (e.g. lam of an unconstrained model) are skipped.
         title: optional figure title.
+        servo: the `ServoConstraint` whose names and units label "servo_error" (default: the
+            Example's default task when `model` is an Example; else sigma1, ...).
     Returns:
-        the `matplotlib.figure.Figure` (x axes: time t in s; legends: the model's names).
+        the `matplotlib.figure.Figure` (x axes: time t in s; legends: the model's names; the
+        units of `Model.units` / `ServoConstraint.units` on the axis when shared, else on
+        each legend entry, e.g. "x_tip [m]").
     """
+    _require_trajectory(traj, "plot_trajectory")
     which = (which,) if isinstance(which, str) else tuple(which)
     t = _np(traj.t)
     panels = []
@@ -143,25 +204,30 @@ def plot_trajectory(traj, model=None, *, which: Sequence[str] = ("q", "u", "lam"
     status = getattr(traj, "status", None)
     for ax, (w, y) in zip(axes, panels):
         sym, long = _TITLES[w]
-        for j, lab in enumerate(_labels(model, w, y.shape[1])):
+        ylabel, labels = _axis(long, *_series(model, w, y.shape[1], servo))
+        for j, lab in enumerate(labels):
             ax.plot(t, y[:, j], label=lab, lw=1.4)
-        ax.set_ylabel(long)
+        ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
         ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
         _mark_failures(ax, t, status)
     return _finish(fig, axes, title)
 
 
-def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.5, 5.0)):
+def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.5, 5.0), servo=None):
     """Servo error |sigma_i(q, t)| (3.3) and constraint error |phi_j(q, t)| (3.2) on a log scale.
 
     Arguments:
         rollout: a `Trajectory` (servo_error (N, l), constraint_error (N, m)); one of `simulate`
             without a task has no servo error columns.
         model: the `Model` / `Example` for the constraint names (None: phi0, ...).
+        servo: the `ServoConstraint` whose names and units label the servo errors (default: an
+            Example's default task; else sigma1, ...).
     Returns:
-        the Figure: |error| floored at `ERROR_FLOOR`, time in s; failed steps shaded.
+        the Figure: |error| floored at `ERROR_FLOOR`, time in s; failed steps shaded; legends
+        the servo's and constraints' names, units on the axis (shared) or each entry.
     """
+    _require_trajectory(rollout, "plot_errors")
     t = _np(rollout.t)
     se = np.abs(_np(rollout.servo_error)).reshape(t.shape[0], -1)
     ce = np.abs(_np(rollout.constraint_error)).reshape(t.shape[0], -1)
@@ -170,15 +236,17 @@ def plot_errors(rollout, model=None, *, title: Optional[str] = None, figsize=(7.
     status = getattr(rollout, "status", None)
     for ax, e, w, long in ((axes[0], se, "servo_error", "|σ| servo error"),
                            (axes[1], ce, "constraint_error", "|φ| constraint error")):
-        for j, lab in enumerate(_labels(model, w, e.shape[1])):
+        names, units = _series(model, w, e.shape[1], servo)
+        ylabel, labels = _axis(long, [f"|{n}|" for n in names], units)
+        for j, lab in enumerate(labels):
             ax.semilogy(t, np.maximum(np.where(np.isfinite(e[:, j]), e[:, j], np.nan), ERROR_FLOOR),
-                        label=f"|{lab}|", lw=1.2)
+                        label=lab, lw=1.2)
         if e.shape[1] == 0:
             ax.text(0.5, 0.5, "no task" if w == "servo_error" else "no constraints", transform=ax.transAxes,
                     ha="center")
         else:
             ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
-        ax.set_ylabel(long)
+        ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
         _mark_failures(ax, t, status)
     return _finish(fig, axes, title)
@@ -216,6 +284,7 @@ def plot_error_distribution(result, *, metrics: Sequence[str] = ("servo_rms", "s
     Returns:
         the Figure.
     """
+    _require_batch(result, "plot_error_distribution")
     metrics = [m for m in ((metrics,) if isinstance(metrics, str) else metrics) if m in result.metrics]
     if not metrics:
         raise ValueError(f"plot_error_distribution: none of the metrics is in the result ({sorted(result.metrics)})")
@@ -229,7 +298,8 @@ def plot_error_distribution(result, *, metrics: Sequence[str] = ("servo_rms", "s
         med = np.median(v) if v.size else np.nan
         ax.hist(v, bins=edges, alpha=0.55, label=f"{m} (median {med:.2e})")
     ax.set_xscale("log")
-    ax.set_xlabel("servo error |σ| (task units)")
+    ax.set_xlabel(with_unit("servo error |σ|", _result_unit(result)) if _result_unit(result)
+                  else "servo error |σ| (task units)")
     ax.set_ylabel("number of tasks")
     n_bad = int((~ok).sum())
     ax.set_title(title or f"{len(result)} tasks, {ok.sum()} successful" + (f", {n_bad} failed (not shown)" if n_bad else ""))
@@ -282,6 +352,7 @@ def plot_error_vs_parameter(result, values, name: str, *, metric: str = "servo_r
     Returns:
         the Figure; failed tasks are drawn as red crosses at the top of the scatter.
     """
+    _require_batch(result, "plot_error_vs_parameter")
     x = np.asarray(values, np.float64).reshape(-1)
     y = np.asarray(result.metrics[metric], np.float64).reshape(len(result), -1)
     y = np.sqrt(np.sum(y**2, axis=1)) if y.shape[1] > 1 else y[:, 0]
@@ -300,7 +371,7 @@ def plot_error_vs_parameter(result, values, name: str, *, metric: str = "servo_r
         ax.legend(fontsize=8)
     ax.set_yscale("log")
     ax.set_xlabel(name)
-    ax.set_ylabel(metric)
+    ax.set_ylabel(with_unit(metric, _result_unit(result)) if metric.startswith("servo_") else metric)
     ax.grid(True, which="both", alpha=0.3)
     if two:
         x2 = np.asarray(values2, np.float64).reshape(-1)
