@@ -899,7 +899,9 @@ def glance_mark(c: Optional[Cell]) -> str:
         return "–"
     if not c.calibrated:
         return "✗"
-    return "✓" if c.usable else "⚑"
+    if c.usable:
+        return "✓"
+    return "≈" if c.lag and c.raises is False else "⚑"
 
 
 def glance(problems, cells: dict, steps) -> list[str]:
@@ -907,7 +909,9 @@ def glance(problems, cells: dict, steps) -> list[str]:
     lines = ["## At a glance", "",
              f"One mark per step ({', '.join(_fmt_h(h) for h in steps)}): **✓** trustworthy and accurate (every "
              "sample SUCCESS and within rtol); **⚑** trustworthy, with flags (SUCCESS only where the answer is "
-             "within rtol; flagged samples are inaccurate, or harmless false alarms); **✗** not calibrated (a "
+             "within rtol; flagged samples are inaccurate, or harmless false alarms); **≈** a controller sampled too "
+             "coarsely for rtol (no flag, a sampling lag: its errors above rtol shrink at first order in h); "
+             "**✗** not calibrated (a "
              "silent-wrong sample, or a run-level false alarm); **–** refused (a correct answer) or not applicable.",
              "", "| method | " + " | ".join(f"`{p.name}`" for p in problems) + " |", "|---|" + "---|" * len(problems)]
     for method in METHODS:

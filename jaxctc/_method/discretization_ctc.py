@@ -192,7 +192,7 @@ class DiscretizationCTC(Controller):
                 f"DiscretizationCTC: input {name!r} reaches the task only through derivative {int(rdeg[j])} of "
                 f"sigma (relative degree {int(rdeg[j])} > {MAX_RELATIVE_DEGREE}): the one-step inversion is "
                 "unstable there (on a chain of three cars its inputs are off by 15-440 % from the first "
-                "sample and the loop diverges within 0.1 s at every sample time from 16 to 0.25 ms; "
+                "samples and the loop diverges, after 0.4 s at a 16 ms sample time, 0.02 s at 0.25 ms; "
                 "docs/calibration.md); use DerivativeArrayCTC"
             )
 
