@@ -419,7 +419,8 @@ class Cell:
     order in h (`LAG_RATIO`, against `lag_partner`; lag_ratio: (tracking, input) coarse over fine);
     false_alarms: samples not SUCCESS
     with error < rtol / 3; raises: any sample not SUCCESS (throw=True would raise);
-    run_false_alarm: raises while every sample's error is < rtol / 3.  refused: the reason when
+    run_false_alarm: raises while every flagged sample's error is < rtol / 3 (it raises on false
+    flags alone; in particular when every sample is within rtol / 3).  refused: the reason when
     the method declined the cell eagerly (an exception) or wholesale (every sample TANGENTIAL);
     not_applicable: the method does not apply (FullyActuated on an underactuated model).
     tracking, input_deviation (controllers): the largest of each over the run, for
@@ -587,7 +588,7 @@ def run_cell(problem: Problem, method: str, h: float, *, horizon: Optional[float
     cell.silent_wrong = int(np.sum(silent))
     cell.false_alarms = int(np.sum(~ok & (err < rtol / 3)))
     cell.raises = bool(np.any(~ok))
-    cell.run_false_alarm = cell.raises and bool(np.all(err < rtol / 3))
+    cell.run_false_alarm = cell.raises and bool(np.all(err[~ok] < rtol / 3))  # it raises on false flags alone
     for name, sel in (("silent", silent), ("flagged", ~ok), ("false alarm", ~ok & (err < rtol / 3))):
         if sel.any():
             ix = np.flatnonzero(sel)
@@ -673,9 +674,9 @@ def row_notes(method: str, row, causes) -> list[str]:
                          f"error above rtol (up to {e:.1e} there, at t = {_span(t0, t1)}).")
         if c.run_false_alarm:
             n, t0, t1, e = c.when.get("flagged", (nflag, math.nan, math.nan, c.max_error))
-            notes.append(f"{where}: **NOT CALIBRATED**: run-level false alarm: every sample is within rtol/3 "
-                         f"(max {c.max_error:.1e}) but {nflag} {'is' if nflag == 1 else 'are'} flagged ({c.mix()}, "
-                         f"at t = {_span(t0, t1)}).")
+            notes.append(f"{where}: **NOT CALIBRATED**: run-level false alarm: {nflag} "
+                         f"{'sample is' if nflag == 1 else 'samples are'} flagged ({c.mix()}, at t = {_span(t0, t1)}), "
+                         f"every one within rtol/3 (up to {e:.1e}; run max {c.max_error:.1e}).")
         if c.calibrated and c.raises and c.max_error > RTOL:
             flagged.setdefault(_flag_reason(c, cause), []).append(
                 f"{_fmt_h(c.h)} (true error {c.max_error:.1e}, {nflag} of {c.n} flagged)")
@@ -716,8 +717,8 @@ COLUMNS_TEXT = f"""\
 * *silent wrong*: samples whose status is SUCCESS while their true error exceeds rtol.  Must be 0:
   a cell with a silent-wrong sample is marked **✗**.
 * *false alarms*: samples flagged (not SUCCESS) while their true error is below rtol / 3.  The
-  target is 0 at run level: **run FA** marks a run that would raise with `throw=True` although every
-  sample is within rtol / 3 (also **✗**).
+  target is 0 at run level: **run FA** marks a run that would raise with `throw=True` on false
+  flags alone, every flagged sample being within rtol / 3 (as when every sample is; also **✗**).
 * *status mix*: samples per `jaxctc.Status`: S SUCCESS, NC NOT_CONVERGED, SG SINGULAR,
   TG TANGENTIAL, IC INCONSISTENT, NF NONFINITE, AL ACCURACY_LOST, DV DIVERGED.
 * *refused*: the method declined eagerly (an exception, e.g. `LagrangeCTC` on a tangential task,
@@ -828,7 +829,7 @@ def known_failures(cells: dict) -> dict:
         if c.run_false_alarm:
             n, t0, t1, e = c.when["flagged"]
             parts.append(f"run-level false alarm: {n} of {c.n} flagged ({c.mix()}, t = {t0:.3g}..{t1:.3g} s) "
-                         f"though every sample is within rtol/3 (max true error {c.max_error:.1e})")
+                         f"every flagged sample within rtol/3 (up to {e:.1e}; run max {c.max_error:.1e})")
         out[key] = f"{c.method} at {_fmt_h(c.h)} on {c.problem}: " + "; ".join(parts)
     return out
 

@@ -34,12 +34,11 @@ Array = jax.Array
 
 class _CTCState(NamedTuple):
     """DiscretizationCTC state: Newton warm start z = (v, lam, u); for the accuracy monitor the
-    last four inputs and measured servo errors and two 4th differences of u, the running input peak, the number of samples so
+    last four inputs and two 4th differences of u, the running input peak, the number of samples so
     far and the samples since the monitor's last excess."""
 
     z: Array
     u_hist: Array
-    s_hist: Array
     d4_hist: Array
     peak: Array
     count: Array
@@ -94,8 +93,7 @@ class DiscretizationCTC(Controller):
         lam0, u0 = static_inputs(self.model, q0, qd0, t0)
         l = u0.shape[0]
         return _CTCState(
-            jnp.concatenate([qd0, lam0, u0]), jnp.zeros((4, l), q0.dtype), jnp.zeros((4, l), q0.dtype),
-            jnp.zeros((2, l), q0.dtype),
+            jnp.concatenate([qd0, lam0, u0]), jnp.zeros((4, l), q0.dtype), jnp.zeros((2, l), q0.dtype),
             jnp.zeros((l,), q0.dtype), jnp.asarray(0),
             jnp.asarray(2 * MONITOR_WINDOW + 1),
         )
@@ -132,8 +130,6 @@ class DiscretizationCTC(Controller):
         peak = jnp.maximum(state.peak, jnp.abs(u))
         status = sol.status
         d4 = state.u_hist.T @ _D4[:4] + u * _D4[4]  # this sample's 4th difference (signed), (l,)
-        sigma = servo(q, t)  # the measured servo error
-        s_hist = jnp.concatenate([state.s_hist[1:], sigma[None]], axis=0)
         since = state.since
         if self.rtol is not None:
             # |D4 u| / 16 measures noise, but also the smooth input's own h^4 d4u/dt4: large next
@@ -146,7 +142,11 @@ class DiscretizationCTC(Controller):
             # MONITOR_WINDOW samples after one over rtol is flagged too (the error of a noisy
             # input spreads over a few samples, as in `input_error_estimate`).
             fj = _value_and_jac(self.model, servo_fn, q, qd, t + h, h, dims, held)[1]
-            task_noise = jnp.abs(state.s_hist.T @ _D4[:4] + sigma * _D4[4]) / 16.0
+            # the rounding of the task's own evaluation: its 4th difference over five times h/1024
+            # apart at the measured q (the q-dependent part cancels, the smooth time-dependent part
+            # is (h/1024)^4 d4p/dt4, negligible: what is left is the rounding of the reference)
+            times = t + (h / 1024.0) * jnp.arange(5, dtype=q.dtype)
+            task_noise = jnp.abs(jax.vmap(lambda tk: servo(q, tk))(times).T @ _D4) / 16.0
             bound = roundoff_bound(fj, sol.z, qd, held, dims, task_noise)
             d1, d2 = state.d4_hist[1], state.d4_hist[0]  # the previous sample's, the one before
             alternating = (d4 * d1 < 0) & (d1 * d2 < 0)
@@ -157,7 +157,7 @@ class DiscretizationCTC(Controller):
             lost = since <= 2 * MONITOR_WINDOW
             status = jnp.where((status == Status.SUCCESS) & lost, Status.ACCURACY_LOST, status).astype(jnp.int32)
         d4_hist = jnp.stack([state.d4_hist[1], d4])
-        return ControlOutput(u, _CTCState(sol.z, hist, s_hist, d4_hist, peak, state.count + 1, since), status)
+        return ControlOutput(u, _CTCState(sol.z, hist, d4_hist, peak, state.count + 1, since), status)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
         """Raise on a bad model, task or gain at q0 (the checks every controller shares), a bad option
@@ -202,10 +202,10 @@ def roundoff_bound(fj, z: Array, va: Array, held, dims, task_noise: Array) -> Ar
     in u: |J^-1|_u (eps |terms| + |F(z)|), J = dF/dz at z (fj of `_value_and_jac`), where
     eps |terms| bounds the rounding of each residual row (dynamics: |J_v| (|v1| + |va|) +
     |J_(lam,u)| |(lam, u)|; phi and the task at qs = qb + cb v1: |F_q| |qs| = |J_v| |qs| / cb)
-    and |F(z)| is what the Newton left; the task rows add twice `task_noise` (l,), the measured
-    noise of the servo error (|D4 sigma| / 16 over the last five samples: the rounding of the
-    task's own evaluation, e.g. of a high-degree reference polynomial, which no Jacobian shows;
-    it enters both the task row and its PD target).  On the equilibrated system (`equilibrate`),
+    and |F(z)| is what the Newton left; the task rows add twice `task_noise` (l,), the rounding of
+    the task's own evaluation (|D4| / 16 of sigma(q, t) over five times h/1024 apart at the
+    measured q, e.g. of a high-degree reference polynomial, which no Jacobian shows; it enters
+    both the task row and its PD target).  On the equilibrated system (`equilibrate`),
     J^-1 = C Js^-1 R."""
     n, m = dims.n, dims.m
     F, J = fj(z)
