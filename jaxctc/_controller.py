@@ -26,12 +26,15 @@ Array = jax.Array
 @dataclasses.dataclass(frozen=True)
 class ControlOutput:
     """What `Controller.step` returns: the input for the coming sample, the new controller state,
-    and an int32 `jaxctc.Status` (0 = success).  A frozen dataclass pytree (read the fields by
-    name: ``out.u``, ``out.state``, ``out.status``)."""
+    and an int32 `jaxctc.Status` (0 = success), optionally `saturated`: (l,) bool, the inputs
+    held at a bound (None, the default: none; docs/theory.md, section "Input bounds: saturation as
+    temporary underactuation").  A frozen dataclass pytree (read the fields by name: ``out.u``,
+    ``out.state``, ``out.status``, ``out.saturated``)."""
 
     u: Array
     state: Any
     status: Array
+    saturated: Any = None
 
 
 class Controller(abc.ABC):

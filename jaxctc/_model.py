@@ -87,6 +87,9 @@ class Model:
         units: optional units of the same kinds, e.g. ``{"q": ("m", "rad"), "u": ("N",)}`` (SI, ""
             if dimensionless): plots read "x_cart [m]" (velocities "/s" appended).  Both static
             (pytree structure, not leaves); lengths checked against n, l, m by `dims`.
+        input_bounds: optional `jaxctc.InputBounds` of the inputs (the `natural.Mechanism` builder
+            bounds its cables below by 0); a pytree leaf (differentiable); used by a method with
+            ``bounds="model"``.
     """
 
     mass: Any
@@ -97,6 +100,7 @@ class Model:
     constant_mass: bool = False
     names: Any = None
     units: Any = None
+    input_bounds: Any = None
 
     def __post_init__(self):
         if not callable(self.forces):
@@ -143,6 +147,8 @@ class Model:
             )
         if not callable(self.mass) and not self.constant_mass:
             object.__setattr__(self, "constant_mass", True)
+        if self.input_bounds is not None and type(self.input_bounds).__name__ != "InputBounds":  # no import cycle
+            raise TypeError(f"Model: argument 'input_bounds' must be a jaxctc.InputBounds or None, got {self.input_bounds!r}")
         object.__setattr__(self, "names", mapping(self.names, "Model", "names"))
         object.__setattr__(self, "units", mapping(self.units, "Model", "units", tuple(MODEL_KINDS)))
 
@@ -159,22 +165,17 @@ class Model:
             self.names,
             self.units,
         )
-        return (mass_leaf, inputs_leaf, self.params), aux
+        return (mass_leaf, inputs_leaf, self.params, self.input_bounds), aux
 
     @classmethod
     def tree_unflatten(cls, aux, children):
         mass_fn, forces, inputs_fn, constraints, constant_mass, names, units = aux
-        mass_leaf, inputs_leaf, params = children
+        mass_leaf, inputs_leaf, params, input_bounds = children
         obj = object.__new__(cls)
         for k, v in dict(
-            mass=mass_fn if mass_fn is not None else mass_leaf,
-            forces=forces,
-            inputs=inputs_fn if inputs_fn is not None else inputs_leaf,
-            constraints=constraints,
-            params=params,
-            constant_mass=constant_mass,
-            names=names,
-            units=units,
+            mass=mass_fn if mass_fn is not None else mass_leaf, forces=forces,
+            inputs=inputs_fn if inputs_fn is not None else inputs_leaf, constraints=constraints, params=params,
+            constant_mass=constant_mass, names=names, units=units, input_bounds=input_bounds,
         ).items():
             object.__setattr__(obj, k, v)
         return obj

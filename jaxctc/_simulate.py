@@ -319,7 +319,8 @@ def closed_loop(
         `Trajectory` on the control grid: q, qd the true plant state at t[k], u the input applied
         on [t[k], t[k+1]), lam the plant's multipliers, servo_error sigma(q[k], t[k]) of the
         controller's task at the true state, constraint_error phi(q[k], t[k]) of the plant,
-        status[k] the controller's or the plant's `Status`, stats empty.
+        status[k] the controller's or the plant's `Status`, saturated[k] the inputs the
+        controller held at a bound (`ControlOutput.saturated`; all False without), stats empty.
     """
     plant = Plant.of(plant, "closed_loop")
     if not isinstance(controller, Controller):
@@ -410,8 +411,11 @@ def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, di
         else:
             qm, qdm, f_rand = q, qd, None
         out = controller.step(cstate, qm, qdm, t, dt)
-        u_now, carry = (u_held, (out.state, out.u)) if delay else (out.u, out.state)
-        record = (u_now, servo(q, t), model.phi(q, t))
+        sat = jnp.zeros(out.u.shape, bool) if out.saturated is None else out.saturated  # held at a bound
+        if delay:
+            u_held, sat_held = u_held
+        u_now, sat_now, carry = (u_held, sat_held, (out.state, (out.u, sat))) if delay else (out.u, sat, out.state)
+        record = (u_now, servo(q, t), model.phi(q, t), sat_now)
         return Sample(q, qd, (u_now, f_rand), carry, out.status, record)
 
     def accel(q, qd, t, hold):
@@ -422,8 +426,9 @@ def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, di
                            sigma_ref=amax_over(lambda t: servo(q0, t), ts) if divergence is not None else None)
     diverged = None if test is None else (lambda t, dt, q, qd, rec: test(dt, q, qd, sigma=rec[1], phi=rec[2]))
     if delay:
-        c0 = (c0, controller.step(c0, q0, qd0, ts[0], dt0).u)
-    q, qd, (u, se, ce), lam, st = time_loop(
+        out0 = controller.step(c0, q0, qd0, ts[0], dt0)
+        c0 = (c0, (out0.u, jnp.zeros(out0.u.shape, bool) if out0.saturated is None else out0.saturated))
+    q, qd, (u, se, ce, sat), lam, st = time_loop(
         ts, q0, qd0, c0, sample, accel, substeps=substeps, diverged=diverged, checkpoint=checkpoint, unroll=unroll,
         final_only=final_only,
     )
@@ -431,4 +436,4 @@ def _closed_loop(plant: Plant, controller: Controller, c0, q0, qd0, ts, keys, di
     # final_only, the run's worst status) says so
     st = st.at[0].max(checks.consistency_status(model, q0, qd0, ts[0]))
     return Trajectory(t=ts[-1:] if final_only else ts, q=q, qd=qd, u=u, lam=lam, status=st, servo_error=se,
-                      constraint_error=ce)
+                      constraint_error=ce, saturated=sat)

@@ -33,6 +33,10 @@ class Trajectory:
         servo_error: (N, l) sigma(q[k], t[k]) of the task at the state of the history ((N, 0)
             from `simulate` without a task).
         constraint_error: (N, m) phi(q[k], t[k]) (3.2) at the state of the history.
+        saturated: (N, l) bool, the inputs held at a bound by a bounded controller or method
+            (`jaxctc.InputBounds`; all False without bounds; None from `simulate`).  Saturation
+            is not a failure: a saturated step whose solve succeeded has status SUCCESS.  Not in
+            `ARRAYS` (result files keep their format).
         stats: dict of per-step diagnostics of the method that produced it (Newton iterations,
             condition estimates, ...; empty for `simulate` and `closed_loop`).
 
@@ -52,6 +56,7 @@ class Trajectory:
     status: Array
     servo_error: Array = None
     constraint_error: Array = None
+    saturated: Array = None
     stats: dict = dataclasses.field(default_factory=dict)
 
     @property
@@ -71,7 +76,8 @@ class Trajectory:
         with its time and status (for a batch: the earliest one, with its task index and the
         number of failed histories); the worst |servo residual| (`servo_error`) and |constraint
         residual| (`constraint_error`) with the time, step and component where each occurs (NaN
-        counts as worst, reported with its first step); the method and the reason for it when
+        counts as worst, reported with its first step); the share of samples each input spent
+        at a bound when any did (`saturated`); the method and the reason for it when
         `stats` holds "method" / "method_reason" (as `inverse_dynamics` records them); the other
         stats keys.  Under a trace (`jax.jit`, `jax.vmap`) or for shapes only (`jax.eval_shape`)
         only what the shapes and the static stats tell.  Plain numpy on concrete arrays: call it
@@ -198,4 +204,8 @@ def _trajectory_summary(tr: "Trajectory") -> str:
         lines.append("first failure: none")
     lines.append(_worst("servo residual", tr.servo_error, t, batch_ndim))
     lines.append(_worst("constraint residual", tr.constraint_error, t, batch_ndim))
+    sat = None if tr.saturated is None else np.asarray(tr.saturated)
+    if sat is not None and sat.size and sat.any():  # held inputs (not failures): share of samples per input
+        share = sat.reshape(-1, sat.shape[-1]).mean(axis=0)
+        lines.append("saturated (share of samples per input): " + ", ".join(f"u{i} {s:.1%}" for i, s in enumerate(share)))
     return "\n".join(lines + _stats_lines(tr))

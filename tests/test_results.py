@@ -13,7 +13,7 @@ import pytest
 import jaxctc
 from jaxctc import models
 
-FIELDS = ("t", "q", "qd", "u", "lam", "status", "servo_error", "constraint_error", "stats")
+FIELDS = ("t", "q", "qd", "u", "lam", "status", "servo_error", "constraint_error", "saturated", "stats")
 N = 600
 
 
@@ -60,6 +60,10 @@ def test_every_producer_returns_a_trajectory(crane, histories):
         assert tr.status.shape == (k,) and np.all(np.asarray(tr.status) == 0)
         assert tr.constraint_error.shape == (k, m)
         assert tr.servo_error.shape == ((k, 0) if name == "simulate" else (k, l))
+        if name.startswith("simulate"):  # no controller: nothing to saturate (issue 36)
+            assert tr.saturated is None
+        else:  # no bounds: all False
+            assert tr.saturated.shape == (k, l) and tr.saturated.dtype == bool and not np.asarray(tr.saturated).any()
         assert isinstance(tr.stats, dict)
         assert (len(tr.stats) > 0) == (name == "inverse_dynamics"), name
     assert "coupling_rcond" in histories["inverse_dynamics"].stats

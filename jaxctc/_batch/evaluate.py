@@ -52,6 +52,7 @@ from .._controller import Controller
 from .._model import Model
 from .results import FORMAT_VERSION, TRAJECTORY, BatchResult, ResultFileError, json_default, load, new_run_id
 from .checkpoint import open_checkpoint, save_chunk
+from .saturation import SATURATION_METRICS
 from .._options import LoopOptions
 from .._simulate import Plant, Trajectory, closed_loop
 from .._stepping import DEFAULT_DIVERGENCE
@@ -153,6 +154,7 @@ METRICS: dict[str, tuple[Callable, str]] = {
                         "step is TANGENTIAL (the structural cause)"),
     "first_failure": (_first_failure, "index of the first failing step (-1: none)"),
 }
+METRICS.update(SATURATION_METRICS)  # saturated_share, u_min, servo_max_saturated (input bounds)
 _ALWAYS = ("status", "first_failure")
 
 # ------------------------------------------------------------------------------------------------

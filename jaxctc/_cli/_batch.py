@@ -91,6 +91,9 @@ def _add_run_options(p: argparse.ArgumentParser, *, tasks: int, horizon: Optiona
     p.add_argument("--settle-tol", type=_positive_float, default=DEFAULT_SETTLE_TOL,
                    help=f"settling threshold on |servo error| (default {DEFAULT_SETTLE_TOL:g}, task units; "
                         "jaxctc.DEFAULT_SETTLE_TOL)")
+    p.add_argument("--bounds", choices=("model", "none"), default="model",
+                   help="input bounds of LagrangeCTC: 'model' (default: the model's input_bounds, e.g. the crane's "
+                        "cables only pull) or 'none' (unbounded)")
     p.add_argument("--keep", type=_nonneg_int, default=keep, help=f"tasks whose trajectories are stored (default {keep})")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT/checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace an OUT/result.npz written by another run")
@@ -135,7 +138,7 @@ def _gain(text: str):
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE (e.g. k_alpha=30), got {text!r}") from None
 
 
-def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, say=print):
+def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, say=print, bounds: str = "none"):
     """The controller `name` for the task; "auto": the shared rule of `jaxctc.auto_controller` and
     `inverse_dynamics` without method on the task's structure at the
     example's start."""
@@ -166,13 +169,15 @@ def _make_controller(name: str, ex, servo, task: str, gains: dict, dt: float, sa
         raise UsageError(f"--gain {', '.join(bad)}: not a gain of {cls.__name__}")
     if name == "discretization":
         kw["dt"] = dt
+    if bounds == "model" and "bounds" in fields and getattr(ex.model, "input_bounds", None) is not None:
+        kw["bounds"] = "model"  # --bounds model: the model's input limits (issue 36)
     if name == "derivative_array" and info is not None:
         kw["relative_degree"] = tuple(int(r) for r in info["relative_degree"])
     try:  # a bad --gain value (negative, zero where not allowed, not finite): a usage error, before any work
         if name == "derivative_array" and info is None:
             controller = cls.for_task(ex.model, servo, ex.q0, ex.qd0, 0.0, **kw)
         else:
-            controller = cls(ex.model, servo, **{k: (float(v) if not isinstance(v, (tuple, int)) else v)
+            controller = cls(ex.model, servo, **{k: (float(v) if not isinstance(v, (tuple, int, str)) else v)
                                                  for k, v in kw.items()})
         from .. import _checks
 
@@ -229,7 +234,7 @@ def _run_batch(args, *, model: str, controller_name: str, task_form: Optional[st
     chunk, n_keep = min(args.tasks, args.chunk_size or 64), min(args.keep, args.tasks)
     _check_memory(samples, args.tasks, chunk, n_keep, ex.dims, _task_bytes(ex, servo), horizon, dt)
     say = print if jax.process_index() == 0 else (lambda *a, **k: None)
-    controller = _make_controller(controller_name, ex, servo, task, dict(args.gain), dt, say)
+    controller = _make_controller(controller_name, ex, servo, task, dict(args.gain), dt, say, bounds=args.bounds)
     say(f"model {ex.name}/{task}: {args.tasks} tasks, horizon {horizon:g} s, dt {dt:g} s, disturbance {disturbance:g}, "
         f"noise {noise:g}, settle_tol {args.settle_tol:g}")
     from . import _report

@@ -11,6 +11,7 @@ import dataclasses
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 
 from .. import _config, _checks as checks
 from .._model import Model, ServoConstraint, validate_servo
@@ -70,7 +71,9 @@ def _solve_complete(method, model, servo, ts, q0, qd0) -> Trajectory:
     traj, stats = method.solve(model, servo, ts, q0, qd0)
     servo_error = jax.vmap(servo)(traj.q, traj.t)
     constraint_error = jax.vmap(model.phi)(traj.q, traj.t)
-    return dataclasses.replace(traj, servo_error=servo_error, constraint_error=constraint_error, stats=dict(stats))
+    saturated = jnp.zeros(traj.u.shape, bool) if traj.saturated is None else traj.saturated  # no bounds: none held
+    return dataclasses.replace(traj, servo_error=servo_error, constraint_error=constraint_error, saturated=saturated,
+                               stats=dict(stats))
 
 
 def inverse_dynamics(

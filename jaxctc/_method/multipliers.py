@@ -24,6 +24,8 @@ import jax.numpy as jnp
 
 from .. import _config, _checks as checks
 from .._numerics import small as _small
+from .._numerics.bounded import MAX_INPUTS, box_least_squares
+from .._bounds import InputBounds, bounds_field, resolve_bounds
 from .._controller import ControlOutput, Controller
 from .._dynamics import dynamics_terms, mass_inverse
 from .base import InverseDynamicsMethod
@@ -143,13 +145,15 @@ def _coupling_at(model: Model, servo: ServoConstraint, q: Array, t: Array) -> Co
 @dataclasses.dataclass(frozen=True)
 class CTCSolution:
     """One solve of the extended hyper-matrix: q'' (n,), lam (m,), u (l,), status, coupling rcond
-    (None when not computed: `ctc_accelerations(..., with_rcond=False)`)."""
+    (None when not computed: `ctc_accelerations(..., with_rcond=False)`), saturated ((l,) bool,
+    the inputs held at a bound; None without bounds)."""
 
     qdd: Array
     lam: Array
     u: Array
     status: Array
     rcond: Array
+    saturated: Array = None
 
 
 def ctc_accelerations(
@@ -164,6 +168,8 @@ def ctc_accelerations(
     alpha=DEFAULT_ALPHA,
     beta=DEFAULT_BETA,
     with_rcond: bool = True,
+    bounds: InputBounds | None = None,
+    priority: tuple | None = None,
 ) -> CTCSolution:
     """Solve the extended hyper-matrix of docs/theory.md, section 4A at one state for (q'', lam, u).
 
@@ -180,6 +186,12 @@ def ctc_accelerations(
             unrolled singular values were about 85 % of the traced step (7 000 of 8 200 equations
             on the crane) although XLA then removed them as dead code, so every trace,
             transformation and compile paid for them.
+        bounds: optional `InputBounds` (or "model": the model's `input_bounds`): the input is then the bounded least-squares (or, with
+            `priority`, lexicographic) best realisation of the servo accelerations
+            (`jaxctc._numerics.bounded`; docs/theory.md, section "Input bounds: saturation as
+            temporary underactuation"), bitwise the unbounded one when that lies in the box; q''
+            and lam follow from the bounded u.  Needs l <= 6.
+        priority: tuple of servo-constraint row indices, highest first (static; with bounds).
 
     Returns:
         `CTCSolution`; status TANGENTIAL when sigma_q N H is singular (then u is not meaningful),
@@ -192,6 +204,11 @@ def ctc_accelerations(
     b_sigma = baumgarte_rhs(sl, k_alpha, k_beta)
     A, S, H, M = terms.phi.jac, sl.jac, terms.H, terms.M
     m, l = A.shape[0], H.shape[1]
+    bounds = resolve_bounds(bounds_field(bounds, "ctc_accelerations"), model)
+    if bounds is not None:  # shapes only: static under jit
+        bounds.check(l, "ctc_accelerations")
+        if l > MAX_INPUTS:
+            raise ValueError(f"ctc_accelerations: bounds need l <= {MAX_INPUTS} inputs, got l = {l}")
     if max(m, l) > _small.UNROLL_MAX:
         sol = _ctc_accelerations_lapack(terms, sl, b_sigma)
         return sol if with_rcond else dataclasses.replace(sol, rcond=None)
@@ -211,15 +228,25 @@ def ctc_accelerations(
         Pinv_AMH, Pinv_r1 = X[:, :l], X[:, l]
         NH = Minv_H - mm(Minv_At, Pinv_AMH)
         G = mm(S, NH)
-        u, piv_G = _small.solve_pivots(G, mm(S, mm(Minv_At, Pinv_r1)) - r2)
+        rhs = mm(S, mm(Minv_At, Pinv_r1)) - r2
+        u, piv_G = _small.solve_pivots(G, rhs)
         lam = Pinv_r1 + mm(Pinv_AMH, u)
         singular_P = _small.pivots_singular(piv_P, 1e-13)
     else:
         G = mm(S, Minv_H)
-        u, piv_G = _small.solve_pivots(G, -r2)
+        rhs = -r2
+        u, piv_G = _small.solve_pivots(G, rhs)
         lam = jnp.zeros((0,), q.dtype)
         singular_P = jnp.asarray(False)
+        Pinv_r1 = Pinv_AMH = None
     qdd = mm(Minv_H, u) - Minv_C - mm(Minv_At, lam)
+    saturated = None
+    if bounds is not None:  # G u - rhs = sigma'' - v: the servo acceleration error, affine in u
+        u_b, saturated = box_least_squares(G, rhs, u, *bounds.arrays(l), priority)
+        lam_b = Pinv_r1 + mm(Pinv_AMH, u_b) if m > 0 else lam
+        qdd_b = mm(Minv_H, u_b) - Minv_C - mm(Minv_At, lam_b)
+        held = jnp.any(saturated)  # False exactly when u lies in the box: the unbounded values, bitwise
+        u, lam, qdd = (jnp.where(held, b, a) for a, b in ((u, u_b), (lam, lam_b), (qdd, qdd_b)))
     # status from the pivots of the eliminations just done (a few comparisons); rcond keeps its
     # singular-value definition and is traced only when asked for
     tangential = _pivot_tangential(piv_G, S, H, Minv, model.constant_mass)
@@ -230,7 +257,7 @@ def ctc_accelerations(
         singular_P, Status.SINGULAR,
         jnp.where(tangential, Status.TANGENTIAL, jnp.where(finite, Status.SUCCESS, Status.NONFINITE)),
     ).astype(jnp.int32)
-    return CTCSolution(qdd, lam, u, status, rcond)
+    return CTCSolution(qdd, lam, u, status, rcond, saturated)
 
 
 def _min(xs):
@@ -314,6 +341,9 @@ class Multipliers(InverseDynamicsMethod):
         k_alpha, k_beta: servo gains of (3.31) (scalars or l x l positive definite matrices).
         alpha, beta: Baumgarte gains of the geometric constraint (3.27).
         substeps: RK4 steps per grid interval (static).
+        bounds, priority: input bounds and servo-row priority as for `LagrangeCTC`: the history
+            then realises the task only as far as the bounded inputs can (`Trajectory.saturated`
+            says where an input is held).
     """
 
     k_alpha: Any = 20.0
@@ -321,10 +351,17 @@ class Multipliers(InverseDynamicsMethod):
     alpha: Any = DEFAULT_ALPHA
     beta: Any = DEFAULT_BETA
     substeps: int = dataclasses.field(default=1, metadata=dict(static=True))
+    bounds: Any = None
+    priority: Any = dataclasses.field(default=None, metadata=dict(static=True))
+
+    def __post_init__(self):
+        object.__setattr__(self, "bounds", bounds_field(self.bounds, "Multipliers"))
+        object.__setattr__(self, "priority", _priority_field(self.priority, "Multipliers"))
 
     def check(self, model, servo, ts, q0, qd0, dims) -> None:
         checks.positive_int(self.substeps, "substeps", "Multipliers")
         checks.controller_gains(self, "Multipliers", dims)
+        _check_bounds(resolve_bounds(self.bounds, model), self.priority, dims.l, "Multipliers")
 
     def solve(self, model, servo, ts, q0, qd0):
         ok = jnp.asarray(Status.SUCCESS, jnp.int32)
@@ -332,9 +369,12 @@ class Multipliers(InverseDynamicsMethod):
         def sample(k, t, dt, q, qd, carry):
             return Sample(q, qd, (), carry, ok, ())
 
+        bounds = resolve_bounds(self.bounds, model)
+
         def accel(q, qd, t, hold):
             sol = ctc_accelerations(model, servo, q, qd, t, k_alpha=self.k_alpha, k_beta=self.k_beta,
-                                    alpha=self.alpha, beta=self.beta, with_rcond=False)
+                                    alpha=self.alpha, beta=self.beta, with_rcond=False, bounds=bounds,
+                                    priority=self.priority)
             return sol.qdd, sol
 
         q, qd, _, sol, st = time_loop(
@@ -343,7 +383,9 @@ class Multipliers(InverseDynamicsMethod):
         # the diagnostic once per sample, outside the loop (vectorised LAPACK SVDs, not traced into
         # every RK4 stage)
         rcond = jax.vmap(lambda q_, t_: coupling(model, servo, q_, t_).rcond)(q, ts)
-        return Trajectory(t=ts, q=q, qd=qd, u=sol.u, lam=sol.lam, status=st), dict(coupling_rcond=rcond)
+        saturated = jnp.zeros(sol.u.shape, bool) if sol.saturated is None else sol.saturated
+        return (Trajectory(t=ts, q=q, qd=qd, u=sol.u, lam=sol.lam, status=st, saturated=saturated),
+                dict(coupling_rcond=rcond))
 
 
 @jax.tree_util.register_dataclass
@@ -360,6 +402,17 @@ class LagrangeCTC(Controller):
         servo: the task.
         k_alpha, k_beta: servo gains of (3.31) (scalars or l x l positive definite matrices).
         alpha, beta: Baumgarte gains of the controller's geometric constraint (3.27).
+        bounds: input limits: None (default: unbounded, the model's `input_bounds` are NOT taken
+            implicitly), an `InputBounds`, or "model" (the controller model's `input_bounds`).
+            With bounds each step applies the input within the box whose servo-constraint
+            accelerations come closest to the stabilised target (3.31) in least squares
+            (docs/theory.md, section "Input bounds: saturation as temporary underactuation"; exact
+            active-set enumeration, `jaxctc._numerics.bounded`): an input held at its bound is one
+            input fewer, the task is relaxed.  Bitwise the unbounded input when that lies within
+            the bounds; `ControlOutput.saturated` marks the held inputs.  Needs l <= 6.
+        priority: with bounds, a tuple of servo-constraint row indices, highest first (static):
+            lexicographic instead of least squares, the first row's error minimised first, then
+            the next one's keeping it, ... (rows not listed follow in index order).
     """
 
     model: Model
@@ -368,6 +421,12 @@ class LagrangeCTC(Controller):
     k_beta: Any = 100.0
     alpha: Any = DEFAULT_ALPHA
     beta: Any = DEFAULT_BETA
+    bounds: Any = None
+    priority: Any = dataclasses.field(default=None, metadata=dict(static=True))
+
+    def __post_init__(self):
+        object.__setattr__(self, "bounds", bounds_field(self.bounds, "LagrangeCTC"))
+        object.__setattr__(self, "priority", _priority_field(self.priority, "LagrangeCTC"))
 
     def init(self, q0: Array, qd0: Array, t0) -> Any:
         """Controller state (none for LagrangeCTC)."""
@@ -376,8 +435,9 @@ class LagrangeCTC(Controller):
     def step(self, state, q: Array, qd: Array, t, dt) -> ControlOutput:
         """Input for the coming sample from the measured state (q, qd) at time t."""
         sol = ctc_accelerations(self.model, self.servo, q, qd, t, k_alpha=self.k_alpha, k_beta=self.k_beta,
-                                alpha=self.alpha, beta=self.beta, with_rcond=False)
-        return ControlOutput(sol.u, state, sol.status)
+                                alpha=self.alpha, beta=self.beta, with_rcond=False,
+                                bounds=resolve_bounds(self.bounds, self.model), priority=self.priority)
+        return ControlOutput(sol.u, state, sol.status, sol.saturated)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
         """Raise if the model or the task do not fit q0 (the checks every controller shares: the
@@ -385,6 +445,7 @@ class LagrangeCTC(Controller):
         the constraints at q0), or if acceleration-level CTC is impossible at q0 (tangential
         realisation)."""
         checks.controller_task(self, q0, t0, "LagrangeCTC")
+        _check_bounds(resolve_bounds(self.bounds, self.model), self.priority, self.model.dims(q0).l, "LagrangeCTC")
         if not all(checks.is_concrete(x) for x in jax.tree_util.tree_leaves((q0, t0, self.model, self.servo))):
             return  # under a trace the analysis could not raise: not traced into the caller's program
         cp = coupling(self.model, self.servo, q0, t0)
@@ -396,3 +457,26 @@ class LagrangeCTC(Controller):
                 "DiscretizationCTC (inverse dynamics: method=jaxctc.DerivativeArray() or jaxctc.Discretization())."
             )
 
+
+
+def _priority_field(priority, where: str):
+    """priority as a static tuple of ints (hashable), or None."""
+    if priority is None:
+        return None
+    try:
+        return tuple(int(i) for i in priority)
+    except (TypeError, ValueError):
+        raise TypeError(f"{where}: argument 'priority' must be None or a tuple of row indices, got {priority!r}") from None
+
+
+def _check_bounds(bounds, priority, l: int, where: str) -> None:
+    """The bounds fit l inputs (l <= MAX_INPUTS) and priority lists distinct rows 0..l-1."""
+    if bounds is not None:
+        bounds.check(l, where)
+        if l > MAX_INPUTS:
+            raise ValueError(f"{where}: argument 'bounds' needs l <= {MAX_INPUTS} inputs (active-set enumeration), got l = {l}")
+    if priority is not None:
+        if bounds is None:
+            raise ValueError(f"{where}: argument 'priority' only applies with 'bounds' (got bounds=None)")
+        if len(set(priority)) != len(priority) or any(not 0 <= i < l for i in priority):
+            raise ValueError(f"{where}: argument 'priority' must list distinct servo rows in 0..{l - 1}, got {priority!r}")

@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._bounds import InputBounds
 from .._model import Model, mass_matrix
 from ._functions import (
     BarSpec,
@@ -129,6 +130,7 @@ class Mechanism:
         self._springs: list[SpringSpec] = []
         self._dampers: list[DamperSpec] = []
         self._inputs: list[tuple[str, str]] = []  # (kind, name) in input order
+        self._limits: list[tuple[float, float]] = []  # (lower, upper) per input, in input order
         self._constraints: list[tuple[str, str]] = []  # (kind, name) in constraint order
         self._n = 0
 
@@ -304,13 +306,23 @@ class Mechanism:
 
     def cable(self, p1: str, p2: str, name: Optional[str] = None) -> str:
         """A cable (winch) between p1 and p2: an input whose value is the tension (positive pulls
-        the points together).  Input column: -d l / d q, l = |r2 - r1| (by autodiff)."""
+        the points together).  Input column: -d l / d q, l = |r2 - r1| (by autodiff).  A cable only
+        pulls: the built model's `input_bounds` hold its tension >= 0."""
         name = f"T_{p1}_{p2}" if name is None else name
         self._two_points(p1, p2, "cable")
         self._claim(name, "cable")
         self._cables.append(CableSpec(name, p1, p2, len(self._inputs)))
         self._inputs.append(("cable", name))
+        self._limits.append((0.0, np.inf))
         return name
+
+    def _limit(self, lower, upper, name: str, where: str) -> None:
+        """Record the (lower, upper) limits of the input just declared (None: unbounded)."""
+        lo = -np.inf if lower is None else float(_scalar(lower, f"Mechanism.{where}: 'lower' of {name!r}"))
+        up = np.inf if upper is None else float(_scalar(upper, f"Mechanism.{where}: 'upper' of {name!r}"))
+        if np.isnan(lo) or np.isnan(up) or lo > up:
+            raise ValueError(f"Mechanism.{where}: expected lower <= upper for {name!r}, got lower={lo!r}, upper={up!r}")
+        self._limits.append((lo, up))
 
     def thruster(
         self,
@@ -320,6 +332,8 @@ class Mechanism:
         frame: str = "global",
         at: Optional[float] = None,
         name: Optional[str] = None,
+        lower: Optional[float] = None,
+        upper: Optional[float] = None,
     ) -> str:
         """A force input of magnitude u along a unit direction (a ducted fan, a motor force).
 
@@ -330,6 +344,7 @@ class Mechanism:
             at: for a bar target, the fraction from p1 of the point of application (default: the
                 bar's centre of mass fraction).
             name: input name (default "F_<target>").
+            lower, upper: optional limits of the input (saturation; the model's `input_bounds`).
         Column: J_p^T d, J_p = d r_p / d q (autodiff), r_p the point of application.
         """
         name = f"F_{target}" if name is None else name
@@ -360,15 +375,19 @@ class Mechanism:
         self._params[f"d_{name}"] = d
         self._forces.append(spec)
         self._inputs.append(("force", name))
+        self._limit(lower, upper, name, "thruster")
         return name
 
-    def force(self, point: str, direction: Sequence[float] = (1.0, 0.0), name: Optional[str] = None) -> str:
+    def force(self, point: str, direction: Sequence[float] = (1.0, 0.0), name: Optional[str] = None,
+              lower: Optional[float] = None, upper: Optional[float] = None) -> str:
         """A force input at a point along a fixed global direction (`thruster` with frame="global")."""
         self._pt(point, "force")
-        return self.thruster(point, direction, frame="global", name=name)
+        return self.thruster(point, direction, frame="global", name=name, lower=lower, upper=upper)
 
-    def torque(self, bar: str, reaction: Optional[str] = None, name: Optional[str] = None) -> str:
-        """A torque input (a motor) acting on `bar` and reacting on bar `reaction` (None: ground).
+    def torque(self, bar: str, reaction: Optional[str] = None, name: Optional[str] = None,
+               lower: Optional[float] = None, upper: Optional[float] = None) -> str:
+        """A torque input (a motor) acting on `bar` and reacting on bar `reaction` (None: ground);
+        optional `lower` / `upper` limits (saturation; the model's `input_bounds`).
 
         Column: d theta_bar / d q - d theta_reaction / d q with theta = atan2(z2 - z1, x2 - x1),
         the generalised force of the couple by virtual work (autodiff).  Positive = counter-
@@ -383,6 +402,7 @@ class Mechanism:
         self._claim(name, "torque")
         self._torques.append(TorqueSpec(name, bar, reaction, len(self._inputs)))
         self._inputs.append(("torque", name))
+        self._limit(lower, upper, name, "torque")
         return name
 
     def spring(self, p1: str, p2: str, k: float, rest_length: float = 0.0, name: Optional[str] = None) -> str:
@@ -430,10 +450,16 @@ class Mechanism:
             constraints=self.constraint_names,
         )
 
+    def input_bounds(self) -> Optional[InputBounds]:
+        """The `InputBounds` of the inputs (cables >= 0, thruster / torque limits), or None if none."""
+        lo, up = (np.asarray([b[i] for b in self._limits], float).reshape(-1) for i in (0, 1))
+        return InputBounds(lo, up) if np.isfinite(lo).any() or np.isfinite(up).any() else None
+
     def build(self, params: Optional[dict] = None) -> Model:
         """The `jaxctc.Model` (3.1)-(3.2): constant mass matrix (callable of params, declared
         constant_mass=True), forces C by autodiff of the potential and Rayleigh function, input
-        matrix H, constraints phi, params and names {"q", "u", "phi"}.
+        matrix H, constraints phi, params, names {"q", "u", "phi"}, `input_bounds` (cables >= 0;
+        None when no input is limited; ``model.replace(input_bounds=...)`` overrides).
 
         Arguments:
             params: optional replacement values for some parameters (keys as in `self.params`).
@@ -459,6 +485,7 @@ class Mechanism:
             constant_mass=True,
             names={"q": self.coordinate_names, "u": self.input_names, "phi": self.constraint_names,
                    "cables": tuple(c.name for c in self._cables)},  # unilateral inputs (tension >= 0)
+            input_bounds=self.input_bounds(),
         )
         M = np.asarray(mass_matrix(model, jnp.zeros(self._n, _float())))
         diag = np.diag(M)
