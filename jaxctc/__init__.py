@@ -58,6 +58,7 @@ from ._method.discretization_ctc import DiscretizationCTC as DiscretizationCTC  
 from ._method.fully_actuated import FullyActuated as FullyActuated  # noqa: E402
 from ._method.derivative_array import DerivativeArray as DerivativeArray  # noqa: E402
 from ._method.derivative_array import DerivativeArrayCTC as DerivativeArrayCTC, relative_degree as relative_degree
+from ._method.stable_inversion import stable_inversion as stable_inversion  # noqa: E402
 from ._structure import TaskStructure as TaskStructure, task_structure as task_structure  # noqa: E402
 from ._structure import NonMinimumPhaseWarning as NonMinimumPhaseWarning  # noqa: E402
 from ._auto import auto_controller as auto_controller  # noqa: E402
@@ -70,6 +71,8 @@ from ._stability import (
 
 # controllers
 from ._controller import ControlOutput as ControlOutput, Controller as Controller  # noqa: E402
+from ._feedforward import FeedforwardCTC as FeedforwardCTC  # noqa: E402
+from ._bounds import InputBounds as InputBounds  # noqa: E402
 
 # batches and tuning
 from ._batch.tasks import TaskSet as TaskSet  # noqa: E402
@@ -105,8 +108,10 @@ __all__ = [
     "Example",
     "Float64Error",
     "Formulation",
+    "FeedforwardCTC",
     "FullyActuated",
     "HyperMatrix",
+    "InputBounds",
     "InverseDynamicsMethod",
     "LagrangeCTC",
     "Levels",
@@ -156,6 +161,7 @@ __all__ = [
     "servo_levels",
     "simulate",
     "stability_chart",
+    "stable_inversion",
     "task_structure",
     "tracking_loss",
     "tune",

@@ -6,7 +6,7 @@
 The rule, at a concrete start (q0, qd0, t0):
 
     zero dynamics non-minimum phase     ValueError naming the unstable eigenvalue (causal
-                                        inversion diverges; stable inversion is not available)
+                                        inversion diverges; it points to jaxctc.stable_inversion)
     orthogonal, fully actuated n = m + l   FullyActuated()   / LagrangeCTC
     orthogonal (all r_i = 2, regular)      Multipliers()     / LagrangeCTC
     tangential or mixed (some r_i > 2)     DerivativeArray() / DerivativeArrayCTC
@@ -94,9 +94,11 @@ def _choose(model, servo, q0, qd0, t0, where: str):
             f"{where}: the task is non-minimum phase at the start: its zero dynamics (the internal motion "
             f"with sigma = 0) have the unstable eigenvalue {_fmt([top])} 1/s (largest real part; unstable: "
             f"[{_fmt(ev)}]), so causal inversion (inverse dynamics by any method, computed torque control) "
-            f"integrates an internal motion growing like exp({top.real:.4g} t) and diverges. Stable "
-            f"(non-causal) inversion is not available in jaxctc yet: change the task (output), e.g. to one "
-            f"whose zero dynamics are stable (jaxctc.task_structure; docs/theory.md, section 8)")
+            f"integrates an internal motion growing like exp({top.real:.4g} t) and diverges. Use stable "
+            f"(non-causal) inversion, jaxctc.stable_inversion(model, servo, ts, q0, qd0, preview=...), which "
+            f"solves the whole move as one boundary-value problem (the input acts before the output moves), "
+            f"or change the task (output) to one whose zero dynamics are stable (jaxctc.task_structure; "
+            f"docs/theory.md, section 8 and \"Stable inversion\")")
     method, ctrl, why = rule(st.realisation, st.relative_degree, fully_actuated=dims.n == dims.m + dims.l)
     objects = {"Multipliers": Multipliers, "FullyActuated": FullyActuated, "DerivativeArray": DerivativeArray}
     controllers = {"LagrangeCTC": LagrangeCTC, "DerivativeArrayCTC": DerivativeArrayCTC}

@@ -136,7 +136,7 @@ def massive_cartpole():
 def test_non_minimum_phase_task_is_refused(massive_cartpole):
     """The cart-pole tip with a massive rod: lambda = sqrt(6 S g / (m_bar L^2)), S = (m_bar/2 +
     m_tip) L; the default inverse dynamics, auto_controller and --controller auto raise, naming
-    it and saying that causal inversion diverges and stable inversion is not available."""
+    it, saying that causal inversion diverges and pointing to jaxctc.stable_inversion."""
     from jaxctc._cli._batch import _make_controller
     from jaxctc._cli._common import UsageError
 
@@ -144,7 +144,7 @@ def test_non_minimum_phase_task_is_refused(massive_cartpole):
     servo = ex.tasks["noncollocated"]
     lam = np.sqrt(6 * (m_bar / 2 + m_tip) * L * g / (m_bar * L**2))
     msg = (rf"non-minimum phase.*unstable eigenvalue {lam:.4g} 1/s.*diverges.*"
-           r"[Ss]table \(non-causal\) inversion is not available")
+           r"[Ss]table \(non-causal\) inversion, jaxctc\.stable_inversion\(")
     with pytest.raises(ValueError, match=r"inverse_dynamics\(method=None\): the task is " + msg):
         jaxctc.inverse_dynamics(ex.model, servo, jnp.linspace(0.0, 0.1, 5), ex.q0, ex.qd0)
     with pytest.raises(ValueError, match=r"auto_controller: .*" + msg):
