@@ -65,9 +65,33 @@ def scenario(ex, task: str, servo, controller, tasks, *, horizon: float, dt: flo
     text = (f"Scenario: {len(tasks)} tasks of {ex.name} ({first}{sizes}). Task {task!r}: the outputs "
             f"{outputs} follow a rest-to-rest reference, {target}. Mismatch: {mismatch}. Disturbance: {push}; "
             + (f"measurement noise of std {noise:g} on q and q'" if noise else "no measurement noise")
-            + f". Controller {type(controller).__name__} ({_gains(controller)}), sampled every {dt:g} s with "
-            f"{substeps} RK4 plant step(s) per sample, over {horizon:g} s.")
+            + f". Controller {type(controller).__name__} ({_gains(controller)}){_limits(ex, controller)}, sampled "
+            f"every {dt:g} s with {substeps} RK4 plant step(s) per sample, over {horizon:g} s.")
     return textwrap.fill(text, 110)
+
+
+def _limits(ex, controller) -> str:
+    """", inputs bounded: F12 >= 0, ..." when the controller applies input bounds (--bounds model)."""
+    bounds = getattr(controller, "bounds", None)
+    if bounds is None:
+        return ""
+    if isinstance(bounds, str) or not hasattr(bounds, "lower"):  # "model": the model's own limits
+        bounds = getattr(ex.model, "input_bounds", None)
+    if bounds is None:
+        return ""
+    l = ex.dims.l
+    lo, hi = np.broadcast_to(np.asarray(bounds.lower, float), (l,)), np.broadcast_to(np.asarray(bounds.upper, float), (l,))
+    names, units = ex.model.name_of("u", l), ex.model.unit_of("u", l)
+    parts = []
+    for name, unit, a, b in zip(names, units, lo, hi):
+        u = f" {unit}" if unit else ""
+        if np.isfinite(a) and np.isfinite(b):
+            parts.append(f"{a:g}{u} <= {name} <= {b:g}{u}")
+        elif np.isfinite(a):
+            parts.append(f"{name} >= {a:g}{u}")
+        elif np.isfinite(b):
+            parts.append(f"{name} <= {b:g}{u}")
+    return f", inputs bounded ({', '.join(parts)}; a held input counts as saturated)" if parts else ""
 
 
 def _row(name: str, unit: str, v: np.ndarray) -> str:
