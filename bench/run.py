@@ -1,7 +1,8 @@
 """`python -m bench [--smoke] [--out DIR]`: W1 closed loop, W2 direct discretization, W3 gradient,
 W4 tangential inverse dynamics at equal accuracy (bench/w4.py), W5 stability chart
 (bench/stability.py), W6 derivative-array controller and inverse dynamics (bench/w6.py), W7 build
-time and start-up (bench/startup.py), compile times, horizon scaling; jaxctc vs CasADi generated C
+time and start-up (bench/startup.py), W8 stable inversion at N = 10 000 (bench/w8.py), compile
+times, horizon scaling; jaxctc vs CasADi generated C
 vs batched NumPy, side by side.
 
 The top of bench/'s imports: this module imports the workload modules, which import only
@@ -23,7 +24,7 @@ import jax.numpy as jnp
 
 import jaxctc
 
-from . import stability as w5_mod, startup as w7_mod, w4 as w4_mod, w6 as w6_mod
+from . import stability as w5_mod, startup as w7_mod, w4 as w4_mod, w6 as w6_mod, w8 as w8_mod
 from ._report import batch_timing, best_of as _best, compiled_timing, fmt as _fmt, rel
 from .numpy_impl import CraneNumpy
 from .workloads import (DT, W1_UNROLL, batch_states, crane, crane_numbers, crane_tuning, gradient_mode, jax_w1,
@@ -263,6 +264,7 @@ def main(argv=None):
     # W6: the derivative-array controller and inverse dynamics
     res["W6"] = w6_mod.run(smoke, reps, failures, w1=dict(N=N, rows=w1["jaxctc"], finals=w1_finals))
     res["W7"] = w7_mod.run(smoke, reps, failures)  # W7: build time and start-up in fresh processes
+    res["W8"] = w8_mod.run(smoke, reps, failures)  # W8: stable inversion on a 10 000-node grid
 
     res["failures"] = failures
     _write(res, args.out, smoke)
@@ -394,6 +396,8 @@ def _write(res, out, smoke):
         L += w6_mod.markdown(res["W6"])
     if "W7" in res:
         L += w7_mod.markdown(res["W7"], res.get("W3"))
+    if "W8" in res:
+        L += w8_mod.markdown(res["W8"])
     L += ["", "Agreement of final states (max relative difference), W1: "
           + ", ".join(f"{k} {v:.1e}" for k, v in w1.get("agreement", {}).items()), "",
           f"JSON: `{os.path.relpath(path, out)}`.  Failures: {res['failures'] or 'none'}.", ""]

@@ -237,3 +237,116 @@ def test_feedforward_ctc_follows_the_reference_and_its_feedback_helps(massive_ca
     assert float(jnp.max(jnp.abs(exact.servo_error))) < 1e-3
     e_fb, e_ff = (float(np.max(np.abs(np.asarray(x.servo_error))[tail])) for x in (fb, ff))
     assert e_fb < e_ff / 3, (e_fb, e_ff)
+
+
+# --- a flat task of relative degree 4: the two-car chain of docs/calibration.py (`two_cars`) ---
+# m1 x1'' = k (x2 - x1 - d), m2 x2'' = F - k (x2 - x1 - d), output x1 = p: x2 = p + d + m1 p'' / k and
+# F = (m1 + m2) p'' + m1 m2 p'''' / k (flatness, by hand); p a C^5 rest-to-rest move (the degree-11
+# smoothstep, the integral of tau^5 (1 - tau)^5 normalised), so that p'''' is continuous.
+CAR_K, CAR_D, CAR_A, CAR_T = 100.0, 0.5, 0.1, 0.5
+_S11 = (np.polynomial.Polynomial([0, 0, 0, 0, 0, 1]) * np.polynomial.Polynomial([1, -1]) ** 5).integ()
+_S11 = _S11 / _S11(1.0)
+
+
+def _car_move(t, p):
+    tau = jnp.clip(t / CAR_T, 0.0, 1.0)
+    return p["A"] * sum(float(c) * tau**i for i, c in enumerate(_S11.coef))
+
+
+def _car_forces(q, qd, t, p):
+    f = p["k"] * (q[1] - q[0] - p["d"])
+    return -jnp.stack([f, -f])
+
+
+def _car_flat_input(t):
+    tau = np.clip(t / CAR_T, 0.0, 1.0)
+    d = lambda j: CAR_A * _S11.deriv(j)(tau) / CAR_T**j
+    return 2.0 * d(2) + d(4) / CAR_K
+
+
+def test_flat_two_car_chain_of_relative_degree_4_matches_flatness_and_derivative_array():
+    """No zero dynamics (flat): with preview 0 the stable inverse is the causal one.  Its input agrees
+    with the flatness input and with DerivativeArray to the collocation's order 2 (error ratio ~4 per
+    halving of h; measured 3.7 and 3.8), and x2 with the flat p + d + p'' / k."""
+    model = jaxctc.Model(mass=jnp.eye(2), forces=_car_forces, inputs=jnp.array([[0.0], [1.0]]),
+                         params={"k": CAR_K, "d": CAR_D})
+    servo = jaxctc.ServoConstraint(lambda q, t, p: jnp.atleast_1d(q[0] - _car_move(t, p)), {"A": CAR_A})
+    q0, qd0 = jnp.array([0.0, CAR_D]), jnp.zeros(2)
+    st = jaxctc.task_structure(model, servo, q0, qd0, 0.0)
+    assert st.relative_degree == (4,) and st.phase != "non-minimum"
+    errs, errs_da = [], []
+    for h in (0.01, 0.005, 0.0025):
+        ts = _grid(h, 1.0)
+        r = jaxctc.stable_inversion(model, servo, ts, q0, qd0, preview=0.0, structure=st)
+        rc = jaxctc.inverse_dynamics(model, servo, ts, q0, qd0, method=jaxctc.DerivativeArray())
+        t = np.asarray(ts)
+        ue = _car_flat_input(t)
+        peak = np.max(np.abs(ue))
+        assert np.max(np.abs(np.asarray(rc.u[:, 0]) - ue)) < 1e-8 * peak  # the reference itself is exact
+        errs.append(float(np.max(np.abs(np.asarray(r.u[:, 0]) - ue)) / peak))
+        errs_da.append(float(np.max(np.abs(np.asarray(r.u - rc.u))) / peak))
+        x2 = CAR_D + CAR_A * _S11(np.clip(t / CAR_T, 0, 1)) + CAR_A * _S11.deriv(2)(np.clip(t / CAR_T, 0, 1)) / CAR_T**2 / CAR_K
+        assert np.max(np.abs(np.asarray(r.q[:, 1]) - x2)) < 2e-3 * CAR_A
+    rates = [errs[0] / errs[1], errs[1] / errs[2]]
+    assert all(3.3 < x < 4.5 for x in rates), (errs, rates)
+    assert errs[-1] < 3e-3 and np.allclose(errs, errs_da, rtol=1e-6), (errs, errs_da)
+
+
+def test_closed_loop_with_5_percent_mass_mismatch_tracks_where_causal_controllers_diverge(massive_cartpole):
+    """Plant: the pendulum (bar mass, its inertia, tip mass) 5 % heavier than the controller's model.
+    The causal controllers on the tip task (LagrangeCTC, the one `jaxctc.auto_controller` would
+    pick for relative degree 2 with an orthogonal realisation, and DerivativeArrayCTC) integrate
+    the unstable zero dynamics (+15.3 1/s) and blow up within 0.5 s: DIVERGED / NONFINITE, |u| >
+    1e6 (measured ~1e150).  FeedforwardCTC (the stable inverse of the nominal model plus LQR)
+    stays SUCCESS with |sigma| < 1 cm everywhere (2 % of the 0.5 m move; measured 4.5 mm) and
+    < 5 mm after the move (measured 1.9 mm), at most 0.6 of the pure feedforward's error (gains
+    = 0; measured 9.5 mm): a 5 % error in the pendulum's inertia gives a feedforward error of the
+    order of 5 % of the pendulum's share of the input, which the feedback halves."""
+    ex = massive_cartpole
+    servo = ex.tasks["noncollocated"]
+    p = dict(ex.model.params)
+    plant = ex.model.replace(params={**p, **{k: 1.05 * p[k] for k in ("m_tip", "m_pendulum", "J_pendulum")}})
+    ts = _grid(0.01, ex.t_final)
+    r = jaxctc.stable_inversion(ex.model, servo, ts, ex.q0, ex.qd0, preview=1.0)
+    t = np.asarray(r.t)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", jaxctc.NonMinimumPhaseWarning)
+        for causal in (jaxctc.LagrangeCTC(ex.model, servo), jaxctc.DerivativeArrayCTC(ex.model, servo)):
+            c = jaxctc.closed_loop(plant, causal, ex.q0, ex.qd0, ts, substeps=2, throw=False)
+            st, u = np.asarray(c.status), np.asarray(c.u)
+            assert np.any((st == jaxctc.Status.DIVERGED) | (st == jaxctc.Status.NONFINITE)), type(causal).__name__
+            assert np.max(np.abs(u[np.isfinite(u)])) > 1e6, type(causal).__name__
+        fb = jaxctc.closed_loop(plant, jaxctc.FeedforwardCTC(ex.model, servo, r), r.q[0], r.qd[0], r.t, substeps=2)
+        ff = jaxctc.closed_loop(plant, jaxctc.FeedforwardCTC(ex.model, servo, r, gains=jnp.zeros((1, 8))),
+                                r.q[0], r.qd[0], r.t, substeps=2)
+    assert np.all(np.asarray(fb.status) == jaxctc.Status.SUCCESS)
+    e = np.abs(np.asarray(fb.servo_error[:, 0]))
+    assert e.max() < 0.01 and e[t > ex.t_final].max() < 5e-3, (e.max(), e[t > ex.t_final].max())
+    assert e.max() < 0.6 * float(np.max(np.abs(np.asarray(ff.servo_error)))), e.max()
+    assert float(np.max(np.abs(np.asarray(fb.u)))) < 2.0
+
+
+def test_10000_node_grid_compiles_without_a_dense_jacobian(massive_cartpole):
+    """XLA's memory analysis of the compiled solve on a 10 000-node extended grid (the cart-pole tip,
+    p = 2 n + m + l = 11 unknowns per node): one dense (N p)^2 float64 Jacobian would take
+    (1.1e5)^2 * 8 B = 96.8 GB; the banded solve's scratch must stay below 1 % of that and within
+    O(N p^2) (64 * N p^2 * 8 B = 620 MB; measured 251 MB, 0.26 % of the dense size).  Compile only
+    (no run: 0.7 s on two CPU cores, bench/ times it)."""
+    ex = massive_cartpole
+    servo = ex.tasks["noncollocated"]
+    st = jaxctc.task_structure(ex.model, servo, ex.q0, ex.qd0, 0.0)
+    N, n_task = 10_000, 6000
+    h = ex.t_final / (n_task - 1)
+    ts = jnp.asarray(np.arange(n_task) * h)
+    pre = (N - n_task) / 2 * h
+
+    def solve(params):
+        return jaxctc.stable_inversion(ex.model, servo.replace(params=params), ts, ex.q0, ex.qd0, preview=pre,
+                                       structure=st, throw=False).u
+
+    compiled = jax.jit(solve).lower(servo.params).compile()
+    assert compiled.out_info.shape == (N, 1)
+    temp = compiled.memory_analysis().temp_size_in_bytes
+    p = 2 * 4 + 2 + 1
+    dense = (N * p) ** 2 * 8
+    assert 0 < temp < 0.01 * dense and temp < 64 * N * p**2 * 8, (temp, dense)

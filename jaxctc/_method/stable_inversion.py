@@ -3,7 +3,8 @@ as one boundary-value problem over the whole (extended) grid (docs/theory.md, se
 inversion").
 
 The servo-constraint DAE (3.1)-(3.3) is discretised on the uniform grid by a staggered
-trapezoidal collocation of order 2 (q, v at the nodes, (lam, u) at the interval midpoints), its
+central-difference (Stoermer-Verlet) collocation of order 2 (q, lam, u at the nodes, v at the half
+steps: no sampling zeros, so relative degree 4 inverts as well as 2), its
 boundary conditions split the zero dynamics (a dichotomy: the stable and marginal modes and the
 hidden constraint levels are fixed at the start, the unstable modes at the end), and the whole
 trajectory is solved by Newton with a block-tridiagonal Jacobian from autodiff, eliminated along
@@ -52,7 +53,11 @@ def _plan(structure: TaskStructure, where: str) -> tuple:
                          f"singular: {structure}); stable inversion needs a regular task")
     bad = structure.unstable_eigenvalues
     delta = 0.5 * float(np.min(bad.real)) if bad.size else 1.0
-    return int(bad.size), tuple(int(r) for r in structure.relative_degree), delta, bad
+    rdeg = tuple(int(r) for r in structure.relative_degree)
+    if max(rdeg) > 4:
+        raise ValueError(f"{where}: relative degree {max(rdeg)} > 4 is not supported (the collocation's "
+                         f"boundary rows cover outputs of relative degree up to 4); got {rdeg}")
+    return int(bad.size), rdeg, delta, bad
 
 
 def _sign(X: Array, iterations: int = 60) -> Array:
@@ -73,30 +78,36 @@ def _boundary_rows(model, servo, q, qd, t, n_unstable: int, rdeg: tuple, delta: 
     hold sigma^(r_i) = 0), E_U is the invariant subspace of the eigenvalues with Re > delta
     (from the matrix sign of A_cl - delta I).  Start rows: the annihilator of E_U and of the
     position-level output rows c_i (those are the node equations sigma = 0 already); end rows:
-    the left unstable invariant subspace."""
+    the left unstable invariant subspace.  Outputs of relative degree 3 or 4 also leave their
+    velocity-level row free at the start (sigma at nodes 0, 1 fixes it); the third result is their
+    decoupling rows D_i (for the hold rows at the end, `_residual`)."""
     n = q.shape[0]
     Fx, Fu, G, _ = _linearisation(model, q, qd, t)
     Cy = _output_jacobian(servo, q, t)
     k = 2 * n - G.shape[0]
     T = jnp.linalg.svd(G)[2][G.shape[0]:].T if G.shape[0] else jnp.eye(2 * n, dtype=q.dtype)
     Ar, Br, Cr = T.T @ Fx @ T, T.T @ Fu, Cy @ T
+    Drows, Crows, levels = [], [], [Cr]
+    for i, r in enumerate(rdeg):
+        c = Cr[i]
+        for j in range(r - 1):
+            c = c @ Ar
+            if j == 0 and r > 2:  # the velocity level of an output of relative degree 3 or 4: the
+                levels.append(c[None])  # node equations sigma at nodes 0, 1 fix it (docs/theory.md)
+        Drows.append(c @ Br)
+        Crows.append(c @ Ar)
+    D = jnp.stack(Drows)
     if n_unstable:
-        Drows, Crows = [], []
-        for i, r in enumerate(rdeg):
-            c = Cr[i]
-            for _ in range(r - 1):
-                c = c @ Ar
-            Drows.append(c @ Br)
-            Crows.append(c @ Ar)
-        Acl = Ar - Br @ jnp.linalg.solve(jnp.stack(Drows), jnp.stack(Crows))
+        Acl = Ar - Br @ jnp.linalg.solve(D, jnp.stack(Crows))
         P = 0.5 * (jnp.eye(k, dtype=q.dtype) + _sign(Acl - delta * jnp.eye(k, dtype=q.dtype)))
         Uu, _, Vt = jnp.linalg.svd(P)
         E, left = Uu[:, :n_unstable], Vt[:n_unstable]
-        fixed = jnp.concatenate([E.T, Cr])
+        fixed = jnp.concatenate([E.T] + levels)
     else:
-        left, fixed = jnp.zeros((0, k), q.dtype), Cr
+        left, fixed = jnp.zeros((0, k), q.dtype), jnp.concatenate(levels)
     start = jnp.linalg.svd(fixed)[2][fixed.shape[0]:] if fixed.shape[0] else jnp.eye(k, dtype=q.dtype)
-    return start @ T.T, left @ T.T
+    high = np.array([r > 2 for r in rdeg], bool)
+    return start @ T.T, left @ T.T, D[high]
 
 
 def _rest_state(model, sig, q_guess, t, tol, max_iter):
@@ -195,13 +206,17 @@ def _banded_newton(F, w0, tol, max_iter, xtol=1e-13):
     return w, jax.tree_util.tree_map(jax.lax.stop_gradient, aux)
 
 
-def _residual(model, sig, t, q0, qd0, q_end, rows_start, rows_end, dims):
+def _residual(model, sig, t, q0, qd0, q_end, rows_start, rows_end, rows_hold, dims):
     """w (N, p) -> the residual (N, p) of the collocation BVP (docs/theory.md, "Stable inversion"):
     block j holds (q_j, v_{j-1/2}, lam_j, u_j); the rows are [start conditions on (q_0, v_0);
     per node j < N-1: phi, sigma at node j, the q-row q_{j+1} - q_j - h v_{j+1/2} and the v-row
     M(q_j) (v_{j+1/2} - v_{j-1/2}) - h (H u_j - C(q_j, v_j, t_j) - A^T lam_j), v_j the mean of the
     two half-step velocities; last node: phi, sigma, the unused (lam, u) of the last block = 0,
-    end conditions], cut into N chunks of p rows (row chunk j touches w_{j-1}, w_j, w_{j+1}:
+    end conditions].  An output of relative degree 3 or 4 reaches its node equation two steps after
+    the input: its velocity level is left free at the start (fixed by sigma at nodes 0, 1) and its
+    input combination `rows_hold` (the decoupling row) held over the last two inputs,
+    D_i (u_{N-2} - u_{N-3}) = 0 (exact when the task is at rest there), a row placed before the
+    last group.  All cut into N chunks of p rows (row chunk j touches w_{j-1}, w_j, w_{j+1}:
     block tridiagonal)."""
     n, m = dims.n, dims.m
     N = t.shape[0]
@@ -220,12 +235,13 @@ def _residual(model, sig, t, q0, qd0, q_end, rows_start, rows_end, dims):
         vrows = jax.vmap(dyn)(q[:-1], vn, t[:-1], vh[:-1], vh[1:], lam[:-1], u[:-1])
         qrows = q[1:] - q[:-1] - h * vh[1:]
         groups = jnp.concatenate([node[:-1], vrows, qrows], axis=1)
+        hold = rows_hold @ (u[-2] - u[-3])
         phid = jax.jvp(model.phi, (q[0], t[0]), (vn[0], jnp.ones_like(t[0])))[1]
         x0 = jnp.concatenate([q[0] - q0, vn[0] - qd0])
         xe = jnp.concatenate([q[-1] - q_end, vh[-1]])
         start = jnp.concatenate([phid, rows_start @ x0])
         last = jnp.concatenate([node[-1], Y[-1], rows_end @ xe])
-        return jnp.concatenate([start, groups.ravel(), last]).reshape(N, -1)
+        return jnp.concatenate([start, groups[:-1].ravel(), hold, groups[-1], last]).reshape(N, -1)
 
     return F
 
@@ -255,9 +271,9 @@ def _core(model, servo, t, t_first, t_last, q0, qd0, plan, tol, max_iter):
     # the rows select directions only (no derivative through them: the SVDs of a projector are
     # degenerate); the solution depends on them at the level of exp(-Re(lambda) T_pre)
     frozen = jax.lax.stop_gradient((model, servo, q0, qd0, q_end, t_first, t_last))
-    rs, _ = _boundary_rows(*frozen[:4], frozen[5], n_unstable, rdeg, delta)
-    _, re = _boundary_rows(frozen[0], frozen[1], frozen[4], jnp.zeros_like(q0), frozen[6], n_unstable, rdeg, delta)
-    F = _residual(model, sig, t, q0, qd0, q_end, rs, re, dims)
+    rs, _, _ = _boundary_rows(*frozen[:4], frozen[5], n_unstable, rdeg, delta)
+    _, re, de = _boundary_rows(frozen[0], frozen[1], frozen[4], jnp.zeros_like(q0), frozen[6], n_unstable, rdeg, delta)
+    F = _residual(model, sig, t, q0, qd0, q_end, rs, re, de, dims)
     from .discretization import static_inputs
 
     lam0, u0 = static_inputs(model, q0, qd0, t[0])
@@ -294,14 +310,17 @@ def stable_inversion(model: Model, servo: ServoConstraint, ts: Array, q0: Array,
 
     Formulation.  On the extended uniform grid t_k = ts[0] - T_pre + k h (the step h of ts, up to
     ts[-1] + T_post), with the task held at its end values outside ts (sigma evaluated at
-    clip(t, ts[0], ts[-1])), the unknowns are q_k, v_k at the nodes and (lam, u) at the interval
-    midpoints; the equations are the staggered trapezoidal collocation of (3.1)-(3.3), order 2:
+    clip(t, ts[0], ts[-1])), the unknowns are q_k, lam_k, u_k at the nodes and v_{k+1/2} at the half
+    steps; the equations are the central-difference (Stoermer-Verlet) collocation of (3.1)-(3.3),
+    order 2:
 
-        q_{k+1} - q_k = h/2 (v_k + v_{k+1}),
-        M(q_m) (v_{k+1} - v_k) = h (H(q_m) u_{k+1/2} - C(q_m, v_m, t_m) - A(q_m)^T lam_{k+1/2}),
+        q_{k+1} - q_k = h v_{k+1/2},
+        M(q_k) (v_{k+1/2} - v_{k-1/2}) = h (H(q_k) u_k - C(q_k, v_k, t_k) - A(q_k)^T lam_k),
         phi(q_k, t_k) = 0,   sigma(q_k, t_k) = 0   at every node
 
-    (q_m, v_m, t_m the interval means), and 2 n - m - l boundary conditions that split the zero
+    (v_k the mean of the two half-step velocities; unlike the trapezoidal rule it has no sampling
+    zeros at z = -1, so outputs of relative degree 4 invert without a growing (-1)^k mode), and
+    2 n - m - l boundary conditions that split the zero
     dynamics (a dichotomy, from the linearisation of `task_structure`, section 8): at the start
     phi'(q_0, v_0) = 0 and every direction of the state except the unstable zero-dynamics modes
     (the hidden output levels, the stable and marginal modes) equal to (q0, qd0); at the end the
@@ -312,7 +331,8 @@ def stable_inversion(model: Model, servo: ServoConstraint, ts: Array, q0: Array,
     the output moves), and the start r.q[0], r.qd[0] deviates from (q0, qd0) along them by about
     exp(-Re(lambda) T_pre) of their size at ts[0]: a `PreviewWarning` names lambda and the needed
     preview when that exceeds `PREVIEW_TOL`.  A minimum-phase or flat task gets no end conditions
-    (everything is fixed at the start): the causal inverse, to O(h^2).  Newton (tolerance `tol`
+    (everything is fixed at the start): the causal inverse, to O(h^2).  Relative degrees up to 4
+    (docs/theory.md for the rows of degree 3, 4; above 4: ValueError).  Newton (tolerance `tol`
     on the equilibrated residual, at most `max_iter` iterations) uses the block-tridiagonal
     Jacobian from autodiff, eliminated along the grid by block QR (`jaxctc._numerics.banded`);
     its derivative comes from the implicit function theorem (`jax.lax.custom_root`, the same
@@ -330,10 +350,10 @@ def stable_inversion(model: Model, servo: ServoConstraint, ts: Array, q0: Array,
             and relative degrees shape the boundary conditions.
 
     Returns:
-        `Trajectory` on the extended grid (``r.t[0] = ts[0] - T_pre``): q, qd at the nodes, u, lam
-        at the nodes (averages of the midpoint values, O(h^2)), status per node (SUCCESS,
+        `Trajectory` on the extended grid (``r.t[0] = ts[0] - T_pre``): q, qd, u, lam at the nodes
+        (qd: means of the half-step velocities; the last qd, u, lam extrapolated), status per node (SUCCESS,
         NOT_CONVERGED, SINGULAR, NONFINITE), servo_error (the task imposed at the nodes:
-        round-off), constraint_error; stats: iterations, residual, rcond, u_midpoint (N, l).
+        round-off), constraint_error; stats: iterations, residual, rcond, v_half (N, n: v_{k-1/2}).
     """
     where = "stable_inversion"
     q0, qd0 = checks.state(model, q0, qd0, where)
@@ -366,6 +386,8 @@ def stable_inversion(model: Model, servo: ServoConstraint, ts: Array, q0: Array,
     n_pre, n_post = int(round(pre / h)), int(round(post / h))
     k = np.arange(-n_pre, ts.shape[0] + n_post)
     t = jnp.asarray(ts[0] + h * k, q0.dtype)
+    if t.shape[0] < 4:
+        raise ValueError(f"{where}: the extended grid needs at least 4 nodes, got {t.shape[0]}")
     traj = _core(model, servo, t, jnp.asarray(ts[0], q0.dtype), jnp.asarray(ts[-1], q0.dtype), q0, qd0,
                  (n_unstable, rdeg, delta), float(tol), int(max_iter))
     if throw:
