@@ -58,7 +58,7 @@ from ._method.discretization_ctc import DiscretizationCTC as DiscretizationCTC  
 from ._method.fully_actuated import FullyActuated as FullyActuated  # noqa: E402
 from ._method.derivative_array import DerivativeArray as DerivativeArray  # noqa: E402
 from ._method.derivative_array import DerivativeArrayCTC as DerivativeArrayCTC, relative_degree as relative_degree
-from ._method.stable_inversion import stable_inversion as stable_inversion  # noqa: E402
+from ._method.stable_inversion import PreviewWarning as PreviewWarning, stable_inversion as stable_inversion  # noqa: E402
 from ._structure import TaskStructure as TaskStructure, task_structure as task_structure  # noqa: E402
 from ._structure import NonMinimumPhaseWarning as NonMinimumPhaseWarning  # noqa: E402
 from ._auto import auto_controller as auto_controller  # noqa: E402
@@ -78,6 +78,7 @@ from ._bounds import InputBounds as InputBounds  # noqa: E402
 from ._batch.tasks import TaskSet as TaskSet  # noqa: E402
 from ._batch.evaluate import BatchResult as BatchResult, evaluate as evaluate, load as load  # noqa: E402
 from ._batch.evaluate import DEFAULT_SETTLE_TOL as DEFAULT_SETTLE_TOL  # noqa: E402
+from ._batch.feasibility import FeasibilityResult as FeasibilityResult, feasibility as feasibility  # noqa: E402
 from ._batch.results import ResultFileError as ResultFileError  # noqa: E402
 from ._batch.losses import (
     constraint_drift_loss as constraint_drift_loss,
@@ -106,6 +107,7 @@ __all__ = [
     "Discretization",
     "DiscretizationCTC",
     "Example",
+    "FeasibilityResult",
     "Float64Error",
     "Formulation",
     "FeedforwardCTC",
@@ -147,6 +149,7 @@ __all__ = [
     "ctc_accelerations",
     "effort_loss",
     "evaluate",
+    "feasibility",
     "forward_dynamics",
     "input_rate_loss",
     "inverse_dynamics",
@@ -162,6 +165,7 @@ __all__ = [
     "simulate",
     "stability_chart",
     "stable_inversion",
+    "PreviewWarning",
     "task_structure",
     "tracking_loss",
     "tune",

@@ -33,7 +33,7 @@ Array = jax.Array
 
 def lqr_gains(model: Model, q, t, *, q_weight=1.0, r_weight=1.0) -> np.ndarray:
     """(l, 2 n) constant state-feedback gains K at the rest state (q, 0, t): the continuous-time
-    LQR of x' = A x + B u linearised there (`jaxctc._structure._linearisation`), reduced to an
+    LQR of x' = A x + B u linearised there (as `jaxctc.task_structure` does), reduced to an
     orthonormal basis T of the tangent space of {phi = 0, phi' = 0}, with the cost
     int xi^T (q_weight I) xi + u^T (r_weight I) u dt; P from the stable invariant subspace
     [X1; X2] of the Hamiltonian [[A, -B R^-1 B^T], [-Q, -A^T]], P = X2 X1^-1; K = R^-1 B^T P T^T."""

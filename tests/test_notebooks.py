@@ -16,7 +16,8 @@ def test_notebooks_present():
     names = [p.name for p in NOTEBOOKS]
     assert names == ["01_crane_ctc.ipynb", "02_underactuated_discretization.ipynb",
                      "03_batch_task_sets.ipynb", "04_gain_tuning.ipynb", "05_stability.ipynb",
-                     "06_your_own_mechanism.ipynb"]
+                     "06_your_own_mechanism.ipynb", "07_stable_inversion.ipynb",
+                     "08_input_bounds.ipynb"]
     for p in NOTEBOOKS:  # committed executed: every code cell has run
         nb = nbformat.read(p, as_version=4)
         code = [c for c in nb.cells if c.cell_type == "code"]

@@ -52,6 +52,7 @@ from typing import Callable, NamedTuple, Optional, Sequence
 __all__ = ["main", "SUBCOMMANDS", "Subcommand", "build_parser", "UsageError", "cache_dir"]
 
 from ._common import EXIT_ERROR, EXIT_USAGE, UsageError, _Parser
+from ._invert import invert_args, invert_run
 from ._commands import (
     _demo_args,
     _demo_run,
@@ -78,6 +79,8 @@ SUBCOMMANDS: dict[str, Subcommand] = {
                        _demo_args, _demo_run),
     "evaluate": Subcommand("evaluate sampled tasks of an example model under a controller", _evaluate_args,
                            _evaluate_run),
+    "invert": Subcommand("open-loop inputs of one task (stable inversion where it is non-minimum phase)",
+                         invert_args, invert_run),
     "models": Subcommand("list the example models with their sizes and tasks", _models_args, _models_run),
     "tune": Subcommand("gradient tuning of CTC servo gains or plant Baumgarte gains (optax)", _tune_args,
                        _tune_run),

@@ -92,8 +92,11 @@ def _add_run_options(p: argparse.ArgumentParser, *, tasks: int, horizon: Optiona
                    help=f"settling threshold on |servo error| (default {DEFAULT_SETTLE_TOL:g}, task units; "
                         "jaxctc.DEFAULT_SETTLE_TOL)")
     p.add_argument("--bounds", choices=("model", "none"), default="model",
-                   help="input bounds of LagrangeCTC: 'model' (default: the model's input_bounds, e.g. the crane's "
-                        "cables only pull) or 'none' (unbounded)")
+                   help="input bounds of LagrangeCTC and DerivativeArrayCTC: 'model' (default: the model's "
+                        "input_bounds, e.g. the crane's cables only pull) or 'none' (unbounded)")
+    p.add_argument("--screen", action="store_true",
+                   help="before the closed loop, screen the tasks against the model's input bounds (jaxctc.feasibility: "
+                        "the unbounded open-loop inverse dynamics) and print how many need a slack cable")
     p.add_argument("--keep", type=_nonneg_int, default=keep, help=f"tasks whose trajectories are stored (default {keep})")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT/checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace an OUT/result.npz written by another run")
@@ -253,6 +256,12 @@ def _run_batch(args, *, model: str, controller_name: str, task_form: Optional[st
         say(f"  sampled in {time.perf_counter() - t0:.1f} s", flush=True)
     say(_report.scenario(ex, task, servo, controller, tasks, horizon=horizon, dt=dt, substeps=args.substeps,
                          disturbance=disturbance, noise=noise))
+    if getattr(args, "screen", False):  # issue 36: which tasks need an input beyond its bounds
+        if getattr(ex.model, "input_bounds", None) is None:
+            say("screen: the model has no input bounds")
+        else:
+            from .._batch.feasibility import feasibility
+            say("screen: " + feasibility(ex.model, servo, tasks, ts, chunk_size=chunk).summary())
     keep = list(range(n_keep))
     if jax.process_index() == 0:
         _Compiling.start(f"compiling the closed loop of {type(controller).__name__} on {ex.name} (first chunk)")

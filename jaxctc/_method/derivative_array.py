@@ -52,9 +52,12 @@ from .._numerics.taylor import (
     relative_degree,
 )
 from .._numerics.gauss_newton import DETERMINED_TOL, NULL_RCOND, _Opts, _solve
+from .._bounds import bounds_field, resolve_bounds
 from .._simulate import Trajectory
 from .._structure import task_structure
 from .base import InverseDynamicsMethod
+from .derivative_array_bounds import bounded_input
+from .multipliers import _check_bounds, _priority_field
 
 __all__ = [
     "relative_degree",
@@ -305,6 +308,11 @@ class DerivativeArrayCTC(Controller):
         relative_degree: the r_i as a tuple of ints (static); None: found by `relative_degree`
             at the first state in `init` (needs concrete values; `for_task` does it up front).
         mode: Taylor mode (static), "jet" or "jvp".
+        bounds, priority: input bounds (None, an `InputBounds` or "model") and servo-row priority
+            as for `LagrangeCTC`: u^(0) is then the box-constrained least-squares (or lexicographic)
+            best realisation of the laws L_i (docs/theory.md, section "Input bounds: saturation as
+            temporary underactuation", *The higher-order law*), bitwise the unbounded
+            one when that lies within the bounds; `ControlOutput.saturated` marks held inputs.
     """
 
     model: Model
@@ -317,6 +325,12 @@ class DerivativeArrayCTC(Controller):
     max_iter: int = dataclasses.field(default=8, metadata=dict(static=True))
     relative_degree: Optional[tuple] = dataclasses.field(default=None, metadata=dict(static=True))
     mode: str = dataclasses.field(default="jet", metadata=dict(static=True))
+    bounds: Any = None
+    priority: Any = dataclasses.field(default=None, metadata=dict(static=True))
+
+    def __post_init__(self):
+        object.__setattr__(self, "bounds", bounds_field(self.bounds, "DerivativeArrayCTC"))
+        object.__setattr__(self, "priority", _priority_field(self.priority, "DerivativeArrayCTC"))
 
     @classmethod
     def for_task(cls, model, servo, q0, qd0, t0=0.0, **kwargs) -> "DerivativeArrayCTC":
@@ -397,8 +411,11 @@ class DerivativeArrayCTC(Controller):
             y0 = y0.at[b:].set(0.0)
         opts = _Opts(self.tol, self.max_iter, (a, b), (b, k), lex=True) if b < k else _Opts(self.tol, self.max_iter, (a, b), None)
         sol = _solve(F, args, y0, opts)
-        u = lay.split(sol.z)[2][0]
-        return ControlOutput(u, DerivativeArrayState(sol.z, t, rdeg), sol.status)
+        u, sat = lay.split(sol.z)[2][0], None
+        bounds = resolve_bounds(self.bounds, self.model)
+        if bounds is not None:  # the state keeps the unbounded solution: the next warm start
+            u, sat = bounded_input(F, args, sol.z, lay, rdeg, bounds, self.priority)
+        return ControlOutput(u, DerivativeArrayState(sol.z, t, rdeg), sol.status, sat)
 
     def check(self, q0, qd0=None, t0=0.0, dt=None) -> None:
         """Eager checks before a run: warns on float32 data; raises when the model or the task do
@@ -414,6 +431,7 @@ class DerivativeArrayCTC(Controller):
             warnings.warn("DerivativeArrayCTC: float32 state; the derivative array needs float64", stacklevel=2)
         dims = checks.controller_task(self, q0, t0, "DerivativeArrayCTC", matrix=())
         checks.per_output_gains(self.gains, dims.l, self.relative_degree, "DerivativeArrayCTC")
+        _check_bounds(resolve_bounds(self.bounds, self.model), self.priority, dims.l, "DerivativeArrayCTC")
 
 
 # ------------------------------------------------------------------------------------------------

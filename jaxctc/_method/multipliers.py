@@ -188,7 +188,7 @@ def ctc_accelerations(
             transformation and compile paid for them.
         bounds: optional `InputBounds` (or "model": the model's `input_bounds`): the input is then the bounded least-squares (or, with
             `priority`, lexicographic) best realisation of the servo accelerations
-            (`jaxctc._numerics.bounded`; docs/theory.md, section "Input bounds: saturation as
+            (exact active-set enumeration; docs/theory.md, section "Input bounds: saturation as
             temporary underactuation"), bitwise the unbounded one when that lies in the box; q''
             and lam follow from the bounded u.  Needs l <= 6.
         priority: tuple of servo-constraint row indices, highest first (static; with bounds).
@@ -407,7 +407,7 @@ class LagrangeCTC(Controller):
             With bounds each step applies the input within the box whose servo-constraint
             accelerations come closest to the stabilised target (3.31) in least squares
             (docs/theory.md, section "Input bounds: saturation as temporary underactuation"; exact
-            active-set enumeration, `jaxctc._numerics.bounded`): an input held at its bound is one
+            active-set enumeration, *The solver*): an input held at its bound is one
             input fewer, the task is relaxed.  Bitwise the unbounded input when that lies within
             the bounds; `ControlOutput.saturated` marks the held inputs.  Needs l <= 6.
         priority: with bounds, a tuple of servo-constraint row indices, highest first (static):

@@ -8,7 +8,7 @@ steps: no sampling zeros, so relative degree 4 inverts as well as 2), its
 boundary conditions split the zero dynamics (a dichotomy: the stable and marginal modes and the
 hidden constraint levels are fixed at the start, the unstable modes at the end), and the whole
 trajectory is solved by Newton with a block-tridiagonal Jacobian from autodiff, eliminated along
-the grid by block QR (`jaxctc._numerics.banded`), never as a dense (N p)^2 matrix.
+the grid by block QR, never as a dense (N p)^2 matrix.
 """
 
 from __future__ import annotations
@@ -334,7 +334,7 @@ def stable_inversion(model: Model, servo: ServoConstraint, ts: Array, q0: Array,
     (everything is fixed at the start): the causal inverse, to O(h^2).  Relative degrees up to 4
     (docs/theory.md for the rows of degree 3, 4; above 4: ValueError).  Newton (tolerance `tol`
     on the equilibrated residual, at most `max_iter` iterations) uses the block-tridiagonal
-    Jacobian from autodiff, eliminated along the grid by block QR (`jaxctc._numerics.banded`);
+    Jacobian from autodiff, eliminated along the grid by block QR;
     its derivative comes from the implicit function theorem (`jax.lax.custom_root`, the same
     banded solve).
 
