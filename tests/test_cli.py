@@ -37,6 +37,9 @@ def test_demo_end_to_end(tmp_path):
     head = next(line for line in out.stdout.splitlines() if line.startswith("metric (ok tasks)"))
     assert head.split()[3:] == ["unit", "p0", "p50", "p90", "p99", "p100"]
     assert "|F12| peak            N" in out.stdout and "settling_time" not in out.stdout
+    # the crane's cables pull only (--bounds model, the default): the bounds are stated and reported
+    assert "inputs bounded (F12 >= 0 N, F23 >= 0 N, F24 >= 0 N" in scenario
+    assert "F12 held (share)" in out.stdout and "min F24" in out.stdout and "FT held" not in out.stdout
     for f in ("result.npz", "servo_rms_hist.png", "servo_error_kept.png", "servo_outputs.png", "snapshots.png",
               "animation.gif"):
         assert (tmp_path / f).stat().st_size > 0

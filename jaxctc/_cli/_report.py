@@ -127,7 +127,31 @@ def summary_table(result, ex, servo) -> str:
         up = np.asarray(result.metrics["u_peak"], np.float64)[ok]
         for i, (n, u) in enumerate(zip(ex.model.name_of("u", dims.l), ex.model.unit_of("u", dims.l))):
             lines.append(_row(f"|{n}| peak", u, up[:, i]))
+    lines += _saturation_rows(result, ex, s_unit, ok)
     return "\n".join(lines)
+
+
+def _saturation_rows(result, ex, s_unit: str, ok) -> list[str]:
+    """With input bounds (issue 36): per bounded input the share of samples held at a bound and its
+    minimum (the smallest cable tension), and the servo error while an input is held; nothing
+    when the run applied no bounds."""
+    bounds = getattr(ex.model, "input_bounds", None)
+    if bounds is None or "saturated_share" not in result.metrics or not ok.any():
+        return []
+    l = ex.dims.l
+    lo = np.broadcast_to(np.asarray(bounds.lower, float), (l,))
+    hi = np.broadcast_to(np.asarray(bounds.upper, float), (l,))
+    share = np.asarray(result.metrics["saturated_share"], np.float64)[ok]
+    rows = []
+    for i, (n, u) in enumerate(zip(ex.model.name_of("u", l), ex.model.unit_of("u", l))):
+        if np.isfinite(lo[i]) or np.isfinite(hi[i]):
+            rows.append(_row(f"{n} held (share)", "-", share[:, i]))
+            if "u_min" in result.metrics:
+                rows.append(_row(f"min {n}", u, np.asarray(result.metrics["u_min"], np.float64)[ok][:, i]))
+    if "servo_max_saturated" in result.metrics and share.any():
+        rows.append(_row("servo_max while held", s_unit,
+                         np.asarray(result.metrics["servo_max_saturated"], np.float64)[ok]))
+    return rows
 
 
 def _save(fig, path: str, paths: list) -> None:
