@@ -165,13 +165,141 @@ def _diagnostics(Js, opts: _Opts):
     return cond, und, jnp.sum(null) - jnp.sum(null_r)
 
 
+# ------------------------------------------------------------------------------------------------
+# A square array without SVDs: LU, a rigorous condition bound, and the SVDs only where needed
+
+
+#: the fast path is used when ||Js||_F ||Jr^-1||_F (Jr: the columns other than the lexicographic
+#: first block, square) is at most this.  It bounds s_max(Js) / s_p(Js) and s_max(Jr) / s_min(Jr)
+#: from above, so every one of the p singular values is > 1e-6 s_max, far above both truncations
+#: (_STEP_RCOND, NULL_RCOND): the truncated pseudo-inverse of Jr is Jr^-1, the projector Q of
+#: `_step` is 0 (the first block's step is 0, as the SVDs decide), and the null spaces are
+#: exactly the padding: what the SVDs would conclude, up to round-off in the values
+_FAST_BOUND = 1e6
+
+
+def _fast_cols(Js, opts: _Opts):
+    """(si, ri) as slices when the fast path applies, else None: Jr = Js[:, ri] square and one
+    contiguous block (slices: no index constants, which the batching of `_fast_or_exact` could not
+    take), and the step either plain minimum norm without a first block (the controller of
+    relative degree 2 in every output) or lexicographic (the controller's u^(1..r-2) first)."""
+    p, k = Js.shape
+    if opts.state_cols is None:
+        si, ri = slice(0, 0), slice(0, k)
+    elif not opts.lex:
+        return None
+    else:
+        a, b = opts.state_cols
+        if a != 0 and b != k:
+            return None
+        si, ri = slice(a, b), (slice(b, k) if a == 0 else slice(0, a))
+    return (si, ri) if len(range(k)[ri]) == p else None
+
+
+def _lu_fast(Js, b, ri):
+    """(Jr^-1 b, ||Js||_F ||Jr^-1||_F, ok) with Jr = Js[:, ri] (non-finite entries zeroed) by one
+    LU (getrf: a batch is one LAPACK call, 1.2 us per 11 x 11 matrix against 17.5 us for gesdd)
+    and triangular solves with [b, I]; ok: the bound finite and <= _FAST_BOUND."""
+    Js = jnp.where(jnp.isfinite(Js), Js, 0.0)
+    k = Js.shape[0]
+    X = jax.scipy.linalg.lu_solve(jax.scipy.linalg.lu_factor(Js[:, ri]),
+                                  jnp.concatenate([b[:, None], jnp.eye(k, dtype=Js.dtype)], axis=1))
+    bound = jnp.sqrt(jnp.sum(Js * Js)) * jnp.sqrt(jnp.sum(X[:, 1:] * X[:, 1:]))
+    return X[:, 0], bound, jnp.isfinite(bound) & (bound <= _FAST_BOUND) & jnp.all(jnp.isfinite(X))
+
+
+def _fast_or_exact(fast, exact, skip, *xs):
+    """fast(*xs) -> (out, ok) where every member of a batch is ok, else exact(*xs) (the same
+    values up to round-off where ok; docs/theory.md, section 4D); zeros where `skip` (a bool).
+    Unbatched: real branches.  Under `jax.vmap` (custom_vmap): nothing where every member skips,
+    else the fast path for the whole batch, and the exact one for the whole batch in a real branch
+    when any member needs it, so a batch that never needs the SVDs runs none (a per-member select
+    would run both).  fast and exact close over no traced values and no array constants."""
+
+    def zeros(xs):
+        return jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda: fast(*xs)[0]))
+
+    @jax.custom_batching.custom_vmap
+    def f(skip, *xs):
+        def run():
+            out, ok = fast(*xs)
+            return jax.lax.cond(ok, lambda: out, lambda: exact(*xs))
+
+        return jax.lax.cond(skip, lambda: zeros(xs), run)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, skip, *xs):
+        xs = [x if bt else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, bt in zip(xs, in_batched[1:])]
+        skip = skip if in_batched[0] else jnp.broadcast_to(skip, (axis_size,))
+
+        def run():
+            out, ok = jax.vmap(fast)(*xs)
+            res = jax.lax.cond(jnp.all(ok | skip), lambda: out, lambda: jax.vmap(exact)(*xs))
+            return jax.tree_util.tree_map(lambda r: jnp.where(skip.reshape((-1,) + (1,) * (r.ndim - 1)), 0, r), res)
+
+        # a batch of one: no branch around the step (measured: the branch cost 10 us per sample
+        # at B = 1 under vmap, more than the LU it skips)
+        res = jax.lax.cond(jnp.all(skip), lambda: jax.vmap(zeros)(xs), run) if axis_size > 1 else run()
+        return res, jax.tree_util.tree_map(lambda _: True, res)
+
+    return f(skip, *xs)
+
+
+def _loop_step(done, Js, b, opts: _Opts):
+    """The Gauss-Newton step of `_solve_impl`, `_step`(Js, b, 0, opts) (zeros where `done`: the
+    final pass takes none), by LU where Js[:, ri] is square and well conditioned (`_fast_cols`,
+    `_lu_fast`): then the step is Jr^-1 b in ri and 0 in the first block (docs/theory.md, section
+    4D)."""
+    def exact(Js, b):
+        return _step(Js, b, jnp.zeros(Js.shape[1], b.dtype), opts)
+
+    cols = _fast_cols(Js, opts)
+    if cols is None:
+        return jax.lax.cond(done, lambda: jnp.zeros_like(b, shape=(Js.shape[1],)), lambda: exact(Js, b))
+    si, ri = cols
+    nsi = len(range(Js.shape[1])[si])
+
+    def fast(Js, b):
+        xr, _, ok = _lu_fast(Js, b, ri)
+        zs = jnp.zeros(nsi, b.dtype)
+        return (jnp.concatenate([zs, xr]) if ri.start else jnp.concatenate([xr, zs])), ok
+
+    return _fast_or_exact(fast, exact, done, Js, b)
+
+
+def _final_diagnostics(Js, opts: _Opts):
+    """`_diagnostics`(Js, opts), without SVDs where Js[:, ri] is square and well conditioned: u^(0)
+    is then determined (undetermined 0), the free directions are the first block's columns
+    (internal = their number, 0 without one) and cond is the bound ||Js||_F ||Jr^-1||_F (above
+    the condition number by at most a factor sqrt(p); the controller does not report it)."""
+    cols = _fast_cols(Js, opts)
+    if cols is None:
+        return _diagnostics(Js, opts)
+    si, ri = cols
+    dt, nsi = Js.dtype, len(range(Js.shape[1])[si])
+
+    def fast(Js):
+        _, bound, ok = _lu_fast(Js, jnp.zeros(Js.shape[0], dt), ri)
+        return (bound, jnp.zeros((), dt), jnp.full((), nsi, jnp.int32)), ok
+
+    def exact(Js):
+        cond, und, internal = _diagnostics(Js, opts)
+        return cond, und, internal.astype(jnp.int32)
+
+    return _fast_or_exact(fast, exact, jnp.zeros((), bool), Js)
+
+
 def _solve_impl(F, args, z0, opts: _Opts):
     """Min-norm Gauss-Newton (`_step`).  One residual-and-Jacobian evaluation per loop pass
     (traced once): evaluate at z, freeze the equilibration at the first pass, stop when the
     scaled residual is <= tol and the last step reached round-off (tiny, or no longer
-    shrinking), or when the residual is within its round-off floor (`_within`) and the last step
-    no longer halved it (a residual at the floor of the arithmetic: further steps only reshuffle
-    its round-off), else step.  SUCCESS: the final residual within tol or that floor."""
+    shrinking), or when it is <= tol and the next step is predicted below round-off (the last
+    step x the residual's reduction) or the residual is at its round-off floor (no polishing pass:
+    1 iteration per sample for the crane's controller, 2 before), or when the residual is within
+    its round-off floor (`_within`) and the last step no longer halved it (a residual at the floor
+    of the arithmetic: further steps only reshuffle its round-off), else step.  The step and the
+    diagnostics avoid SVDs where the array allows (`_loop_step`, `_final_diagnostics`).  SUCCESS:
+    the final residual within tol or that floor."""
     fj = _value_and_jacfwd(lambda z: F(z, args))
     p = jax.eval_shape(lambda z: F(z, args), z0).shape[0]
     k, dt = z0.shape[0], z0.dtype
@@ -188,10 +316,15 @@ def _solve_impl(F, args, z0, opts: _Opts):
         polished = (prev <= _XTOL * (1.0 + jnp.max(jnp.abs(z / c)))) | (prev > 0.5 * prev2)
         # above tol (below it the test above decides, as before): at the floor and no longer halving
         stalled = (res > opts.tol) & (res > 0.5 * res_prev) & _within(jnp.abs(r * Fz), Js, z, c, opts.tol)
-        done = bad | ((res <= opts.tol) & polished) | stalled | (it >= opts.max_iter)
+        # within tol and the next step predicted below round-off (the last step x the residual's
+        # reduction: the controller's affine array of relative degree 2 after one step), or the
+        # residual at the round-off floor of its rows (an exact predictor): the polishing pass saved
+        ahead = prev * res / jnp.where(res_prev > 0, res_prev, 1.0) <= _XTOL * (1.0 + jnp.max(jnp.abs(z / c)))
+        early = (res <= opts.tol) & (ahead | _within(jnp.abs(r * Fz), Js, z, c, 0.0))
+        done = bad | ((res <= opts.tol) & polished) | early | stalled | (it >= opts.max_iter)
         # the step of the final pass is not taken: a real branch skips its factorisations for an
-        # unbatched solve (under vmap both branches run, as a select)
-        dy = jax.lax.cond(done, lambda: jnp.zeros_like(z), lambda: _step(Js, -r * Fz, jnp.zeros_like(z), opts))
+        # unbatched solve, and on the fast path (`_fast_or_exact`) for a batch whose members are all done
+        dy = _loop_step(done, Js, -r * Fz, opts)
         step = jnp.max(jnp.abs(dy))
         return (jnp.where(done, z, z + c * dy), r, c, it + jnp.where(done, 0, 1), done, jnp.where(done, prev, step),
                 jnp.where(done, prev2, prev), Fz, Js, res)
@@ -208,7 +341,7 @@ def _solve_impl(F, args, z0, opts: _Opts):
     # condition number are properties of the solution)
     J = Js / (r[:, None] * c[None, :])
     r2, c2 = equilibrate(J)
-    cond, und, internal = _diagnostics(r2[:, None] * J * c2[None, :], opts)
+    cond, und, internal = _final_diagnostics(r2[:, None] * J * c2[None, :], opts)
     finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz))
     status = jnp.where(
         ~finite,
