@@ -164,4 +164,9 @@ def test_trolley_crane_tangential_screen_uses_the_derivative_array():
     for i in range(B):
         servo = ex.servo.replace(params={k: v[i] for k, v in sp.items()})
         tr = jaxctc.inverse_dynamics(ex.model, servo, ts, ex.q0, ex.qd0, throw=False)
-        np.testing.assert_allclose(res.u_min[i], np.asarray(tr.u).min(axis=0), rtol=1e-9, atol=1e-9)
+        u = np.asarray(tr.u)
+        # the eager and the vmapped Gauss-Newton may stop at different iterations (a batch runs until
+        # its last member converges), each within the solver's tol = 1e-10 of the scaled residual:
+        # they agree to that times the input's scale, not absolutely (an input near 0, the trolley's
+        # force at rest, differs by ~1e-9 N against a 40 N hoist tension)
+        np.testing.assert_allclose(res.u_min[i], u.min(axis=0), rtol=1e-9, atol=1e-10 * np.abs(u).max())
