@@ -72,15 +72,13 @@ def scenario(ex, task: str, servo, controller, tasks, *, horizon: float, dt: flo
 
 def _limits(ex, controller) -> str:
     """", inputs bounded: F12 >= 0, ..." when the controller applies input bounds (--bounds model)."""
-    bounds = getattr(controller, "bounds", None)
-    if bounds is None:
-        return ""
-    if isinstance(bounds, str) or not hasattr(bounds, "lower"):  # "model": the model's own limits
-        bounds = getattr(ex.model, "input_bounds", None)
+    from .._bounds import resolve_bounds
+
+    bounds = resolve_bounds(getattr(controller, "bounds", None), ex.model)
     if bounds is None:
         return ""
     l = ex.dims.l
-    lo, hi = np.broadcast_to(np.asarray(bounds.lower, float), (l,)), np.broadcast_to(np.asarray(bounds.upper, float), (l,))
+    lo, hi = (np.asarray(a, float) for a in bounds.arrays(l))
     names, units = ex.model.name_of("u", l), ex.model.unit_of("u", l)
     parts = []
     for name, unit, a, b in zip(names, units, lo, hi):
@@ -139,8 +137,7 @@ def _saturation_rows(result, ex, s_unit: str, ok) -> list[str]:
     if bounds is None or "saturated_share" not in result.metrics or not ok.any():
         return []
     l = ex.dims.l
-    lo = np.broadcast_to(np.asarray(bounds.lower, float), (l,))
-    hi = np.broadcast_to(np.asarray(bounds.upper, float), (l,))
+    lo, hi = (np.asarray(a, float) for a in bounds.arrays(l))
     share = np.asarray(result.metrics["saturated_share"], np.float64)[ok]
     rows = []
     for i, (n, u) in enumerate(zip(ex.model.name_of("u", l), ex.model.unit_of("u", l))):

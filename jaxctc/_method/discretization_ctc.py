@@ -18,7 +18,7 @@ from .._model import Model, ServoConstraint
 from .._status import Status
 from .._numerics.monitor import MONITOR_WINDOW
 from .._numerics.newton import equilibrate
-from .discretization import _value_and_jac, implicit_step, input_relative_degree, static_inputs
+from .discretization import implicit_step, input_relative_degree, static_inputs
 
 __all__ = ["DiscretizationCTC", "MAX_RELATIVE_DEGREE"]
 
@@ -141,13 +141,12 @@ class DiscretizationCTC(Controller):
             # (`roundoff_bound`), which a smooth input cannot reach.  A sample within
             # MONITOR_WINDOW samples after one over rtol is flagged too (the error of a noisy
             # input spreads over a few samples, as in `input_error_estimate`).
-            fj = _value_and_jac(self.model, servo_fn, q, qd, t + h, h, dims, held)[1]
             # the rounding of the task's own evaluation: its 4th difference over five times h/1024
             # apart at the measured q (the q-dependent part cancels, the smooth time-dependent part
             # is (h/1024)^4 d4p/dt4, negligible: what is left is the rounding of the reference)
             times = t + (h / 1024.0) * jnp.arange(5, dtype=q.dtype)
             task_noise = jnp.abs(jax.vmap(lambda tk: servo(q, tk))(times).T @ _D4) / 16.0
-            bound = roundoff_bound(fj, sol.z, qd, held, dims, task_noise)
+            bound = roundoff_bound(sol, qd, held, dims, task_noise)
             d1, d2 = state.d4_hist[1], state.d4_hist[0]  # the previous sample's, the one before
             alternating = (d4 * d1 < 0) & (d1 * d2 < 0)
             growing = jnp.abs(d4) > 2.0 * jnp.maximum(jnp.abs(d1), jnp.abs(d2))
@@ -197,9 +196,10 @@ class DiscretizationCTC(Controller):
             )
 
 
-def roundoff_bound(fj, z: Array, va: Array, held, dims, task_noise: Array) -> Array:
-    """Bound (l,) on the round-off that the held-input step's solution z = (v1, lam, u) can carry
-    in u: |J^-1|_u (eps |terms| + |F(z)|), J = dF/dz at z (fj of `_value_and_jac`), where
+def roundoff_bound(sol, va: Array, held, dims, task_noise: Array) -> Array:
+    """Bound (l,) on the round-off that the held-input step's solution z = (v1, lam, u) (a
+    `NewtonSolution`) can carry in u: |J^-1|_u (eps |terms| + |F(z)|), with F(z) and J = dF/dz at
+    z as the Newton's last iteration evaluated them, where
     eps |terms| bounds the rounding of each residual row (dynamics: |J_v| (|v1| + |va|) +
     |J_(lam,u)| |(lam, u)|; phi and the task at qs = qb + cb v1: |F_q| |qs| = |J_v| |qs| / cb)
     and |F(z)| is what the Newton left; the task rows add twice `task_noise` (l,), the rounding of
@@ -208,7 +208,7 @@ def roundoff_bound(fj, z: Array, va: Array, held, dims, task_noise: Array) -> Ar
     both the task row and its PD target).  On the equilibrated system (`equilibrate`),
     J^-1 = C Js^-1 R."""
     n, m = dims.n, dims.m
-    F, J = fj(z)
+    z, F, J = sol.z, sol.value, sol.jacobian
     eps = jnp.finfo(z.dtype).eps
     qb, cb = held
     av = jnp.abs(J[:, :n])

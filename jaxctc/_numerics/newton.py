@@ -42,6 +42,8 @@ class NewtonSolution:
         residual: max |R F(z)| (scaled residual) at z.
         rcond: smallest / largest |pivot| of the scaled Jacobian at the last iterate: a cheap
             estimate of the reciprocal condition number after scaling (loss-of-accuracy monitor).
+        value, jacobian: F(z) and dF/dz at z, unscaled, as the last iteration evaluated them (for
+            monitors: no further pass; not differentiated).
     """
 
     z: Array
@@ -49,6 +51,8 @@ class NewtonSolution:
     iterations: Array
     residual: Array
     rcond: Array
+    value: Array = None
+    jacobian: Array = None
 
 
 def equilibrate(J: Array) -> tuple[Array, Array]:
@@ -165,7 +169,7 @@ def _newton(F, value_and_jac, z0, *, tol=1e-10, xtol=1e-13, max_iter=20, scale=T
         one = jnp.ones((), guess.dtype)
         init = (guess, Fz0, J0, jnp.asarray(0), one, jnp.asarray(False), jnp.asarray(jnp.inf, guess.dtype))
         init = entangle(init, guess, Fz0, J0)  # batched as the iterations will be: vmap traces the body once
-        z, Fz, _, k, rc, _, _ = jax.lax.while_loop(cond, body, init)
+        z, Fz, Jz, k, rc, _, _ = jax.lax.while_loop(cond, body, init)
         resid = res_norm(Fz)
         # Fz is F(z) (the residual is carried with its iterate)
         finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(Fz)) & jnp.isfinite(resid)
@@ -180,7 +184,7 @@ def _newton(F, value_and_jac, z0, *, tol=1e-10, xtol=1e-13, max_iter=20, scale=T
         status = jnp.where(jnp.all(jnp.isfinite(Fz0)) & jnp.all(jnp.isfinite(guess)), status, Status.NONFINITE)
         # aux leaves of custom_root must be floating point: its JVP rule builds aux tangents with
         # zeros_like, which for integer leaves is not the float0 JAX expects (grad would fail).
-        return z, (status.astype(z.dtype), k.astype(z.dtype), resid, rc)
+        return z, (status.astype(z.dtype), k.astype(z.dtype), resid, rc, Fz, Jz)
 
     def tangent_solve(g, y):
         # implicit function theorem: one linear solve with the Jacobian at the root, on the same
@@ -191,7 +195,8 @@ def _newton(F, value_and_jac, z0, *, tol=1e-10, xtol=1e-13, max_iter=20, scale=T
             return c * jnp.linalg.solve(r[:, None] * J * c[None, :], r * y)
         return jnp.linalg.solve(J, y)
 
-    z, (status, k, resid, rc) = jax.lax.custom_root(F, z0, solve, tangent_solve, has_aux=True)
+    z, (status, k, resid, rc, Fz, Jz) = jax.lax.custom_root(F, z0, solve, tangent_solve, has_aux=True)
     status = jax.lax.stop_gradient(status).astype(jnp.int32)
     k = jax.lax.stop_gradient(k).astype(jnp.asarray(0).dtype)
-    return NewtonSolution(z, status, k, resid, rc)
+    Fz, Jz = jax.lax.stop_gradient(Fz), jax.lax.stop_gradient(Jz)
+    return NewtonSolution(z, status, k, resid, rc, Fz, Jz)
